@@ -1,0 +1,100 @@
+"""`hil bench`: run every benchmark of the project and write docs/performance.md.
+
+Benchmarks are scripts under `bench/` (each also runs on its own with `python bench/X.py`).
+They are listed here explicitly, in the order they appear in the report. Each exposes
+`run(quick: bool) -> hil.benchreport.BenchReport`. The report opens with the machine it
+ran on, because numbers from this 2-vCPU VM only compare within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+from hil.benchreport import BenchReport
+from hil.errors import ConfigError
+
+REPO = Path(__file__).resolve().parent.parent
+BENCH_DIR = REPO / "bench"
+# name -> script file under bench/. Explicit wiring: add a line to plug a benchmark in.
+BENCHMARKS: dict[str, str] = {
+    "fmu": "bench_fmu.py",
+    "controller": "bench_controller.py",
+    "transport": "bench_transport.py",
+    "rt": "bench_rt.py",
+    "recording": "bench_recording.py",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
+    parser.add_argument("--quick", action="store_true", help="shorter runs (smoke check, noisier numbers)")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "performance.md",
+                        help="report file to write (default docs/performance.md)")
+
+
+def _load(name: str) -> ModuleType:
+    path = BENCH_DIR / BENCHMARKS[name]
+    if not path.is_file():
+        raise ConfigError(f"benchmark {name!r}: script {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def machine_summary() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                             text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = "unknown"
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"- machine: {platform.node()}, {os.cpu_count()} CPUs ({cpu}), "
+            f"Linux {platform.release()}, Python {platform.python_version()}\n"
+            f"- git revision: {rev}; run at {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    names = args.names or list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise ConfigError(f"unknown benchmark(s) {unknown}; choose from {list(BENCHMARKS)}")
+    sections = []
+    failed = []
+    for i, name in enumerate(names, 1):
+        print(f"[{i}/{len(names)}] benchmark {name} ...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        try:
+            report: BenchReport = _load(name).run(quick=args.quick)
+        except Exception as exc:  # a broken benchmark must not hide the others' numbers
+            failed.append(name)
+            sections.append(f"## {name}\n\nFAILED: {type(exc).__name__}: {exc}\n")
+            print(f"  failed: {exc}", file=sys.stderr)
+            continue
+        md = report.to_markdown()
+        print(md)
+        sections.append(md)
+        print(f"  done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    text = ("# Performance\n\nWritten by `hil bench`" + (" --quick" if args.quick else "") +
+            ". Medians and percentiles; ratios are against baselines measured in the same run.\n\n"
+            + machine_summary() + "\n" + "\n".join(sections))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 1 if failed else 0
