@@ -1,1 +1,12 @@
-"""controller package."""
+"""Pure control laws of the paper: IFTC (impedance + finite-time TDE), and the baselines IC and AVIC.
+
+Depends on `hil/` only (the arm model and the config schema `hil.scenario.ControllerConfig`).
+`make_controller(kind, cfg, arm, period_s)` returns an object with `update(Measurement) ->
+tau_nm` and `internals()`; see `controller/api.py` (contracts.md §4).
+"""
+
+from controller.api import Controller, Measurement
+from controller.impedance import ImpedanceController, make_controller
+from controller.laws import sat, sig
+
+__all__ = ["Controller", "ImpedanceController", "Measurement", "make_controller", "sat", "sig"]

@@ -1,0 +1,26 @@
+"""The controller API of contracts.md §4: one measurement in, one torque command out.
+
+`Measurement` is what the controller process decodes from the wire each cycle; a
+`Controller` is pure (no I/O, no clocks, no sleeping): all its state is explicit in the
+object and advances only through `update`. `internals()` is for recording and plots and is
+off the hot path (it copies). `Measurement` is defined in `hil/sensors.py` (beside its
+decoder, so hil never imports controller) and re-exported here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+
+from hil.sensors import Measurement
+
+
+class Controller(Protocol):
+    def update(self, m: Measurement) -> np.ndarray: ...
+
+    def internals(self) -> Mapping[str, np.ndarray]: ...
+
+
+__all__ = ["Controller", "Measurement"]

@@ -1,0 +1,65 @@
+"""The three controllers of the paper's comparison: IC, AVIC and IFTC.
+
+Each is an outer loop (`controller/outer.py`: IC = eq. 14, AVIC = adaptive variable
+impedance, IFTC = eq. 14 on the force error with K_d = 0 along force axes) in front of
+the same finite-time + time-delay-estimation inner loop (`controller/inner.py`), as
+control-notes prescribes for a like-for-like comparison. A cycle is: kinematics of the
+measured q, X_c'' from the outer loop with the measured (world-rotated) force, the inner
+loop's torque, then the outer loop integrates X_c to the next sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from controller.api import Measurement
+from controller.inner import FiniteTimeTdeInnerLoop
+from controller.outer import ImpedanceOuterLoop, OuterKind
+from hil.errors import ConfigError
+from hil.model import ArmModel
+from hil.scenario import CONTROLLER_KINDS, ControllerConfig
+
+
+class ImpedanceController:
+    """Outer impedance loop + finite-time TDE inner loop; `kind` picks the outer law."""
+
+    def __init__(self, kind: OuterKind, cfg: ControllerConfig, arm: ArmModel, period_s: float) -> None:
+        if not period_s > 0.0:
+            raise ConfigError(f"controller period_s = {period_s}: must be > 0")
+        self.kind = kind
+        self.cfg = cfg
+        self.period_s = float(period_s)
+        self.outer = ImpedanceOuterLoop(kind, cfg, period_s)
+        self.inner = FiniteTimeTdeInnerLoop(cfg, arm, period_s, cfg.alpha1)
+
+    def update(self, m: Measurement) -> np.ndarray:
+        inner, outer = self.inner, self.outer
+        t_s = m.t_ns * 1e-9
+        if not outer.initialized:
+            outer.reset(inner.start(m.q_rad, m.dq_rad_s))
+        f_w = inner.sense(m.q_rad, m.dq_rad_s, m.wrench_S)
+        xdd_c = outer.step(f_w, t_s)
+        tau = inner.command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer.x_c, outer.xd_c, xdd_c)
+        outer.advance()
+        return tau
+
+    def internals(self) -> Mapping[str, np.ndarray]:
+        o, i = self.outer, self.inner
+        return {
+            "X": i.x_task(), "Xdot": np.asarray(i.xd).copy(),
+            "X_c": o.x_c.copy(), "X_c_dot": o.xd_c.copy(), "X_c_dd": o.xdd_c.copy(),
+            "X_d": o.x_d.copy(), "F_d": o.f_d.copy(), "F_e_W": i.f_w.copy(),
+            "e": i.e.copy(), "e_dot": np.asarray(i.ed).copy(), "u": np.asarray(i.u).copy(),
+            "H_hat": i.h_hat.copy(), "qdd_est": i.qdd_est.copy(), "Mbar": i.mbar.copy(),
+            "phi": o.phi.copy(), "tau": i.tau.copy(),
+        }
+
+
+def make_controller(kind: str, cfg: ControllerConfig, arm: ArmModel, period_s: float) -> ImpedanceController:
+    """Build one of the paper's controllers: kind in {"iftc", "ic", "avic"}."""
+    if kind not in CONTROLLER_KINDS:
+        raise ConfigError(f"controller kind {kind!r}: choose from {list(CONTROLLER_KINDS)}")
+    k: OuterKind = "ic" if kind == "ic" else ("avic" if kind == "avic" else "iftc")
+    return ImpedanceController(k, cfg, arm, period_s)

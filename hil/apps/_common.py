@@ -1,0 +1,115 @@
+"""Arguments and wiring shared by `hil plant`, `hil control`, `hil run` and `hil demo`.
+
+Both processes of a run are started with the same scenario, overrides, layout and transport
+arguments, so they agree on scaling, timing and buses by construction; `hil run` passes its
+own arguments through to both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+from pathlib import Path
+
+from hil.buses import TRANSPORTS, TransportConfig, parse_channel_map
+from hil.errors import ConfigError
+from hil.fieldbus.drive import EDS_PATH
+from hil.fieldbus.layout import LAYOUT_DIR, Layout, load_layout
+from hil.model import ArmModel, load_arm
+from hil.recording.provenance import attachment_from_file, collect_provenance
+from hil.recording.recorder import Recorder
+from hil.scenario import Scenario, load_scenario, parse_overrides
+from hil.sensors import SensorSuite
+
+DEFAULT_LAYOUT = "canfd_1bus"
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario name (hil/scenarios/*.toml) or path to a TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set scenario.duration_s=2 (repeatable)")
+    p.add_argument("--layout", default=DEFAULT_LAYOUT,
+                   help=f"bus layout name (hil/data/layouts) or TOML path (default {DEFAULT_LAYOUT})")
+    p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
+                   help="what carries the CAN frames (default zenoh on loopback)")
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447",
+                   help="Zenoh endpoint: the plant listens, the controller connects (loopback)")
+    p.add_argument("--zenoh-config", default=None, help="your own Zenoh json5 config (routers, TLS)")
+    p.add_argument("--key-prefix", default="hil/can", help="Zenoh key prefix of the buses")
+    p.add_argument("--channels", default=None,
+                   help="socketcan: layout bus -> interface, e.g. can0=vcan0,can1=vcan1 (default vcanN)")
+    p.add_argument("--bus-config", default=None,
+                   help="transport 'config': TOML with [buses.<name>] python-can settings per bus")
+    p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
+    p.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(asctime)s %(processName)s %(name)s %(levelname)s: %(message)s")
+
+
+def scenario_of(args: argparse.Namespace) -> Scenario:
+    return load_scenario(args.scenario, parse_overrides(args.overrides))
+
+
+def layout_of(args: argparse.Namespace, sc: Scenario) -> Layout:
+    layout = load_layout(args.layout, check=False)
+    period_ns = round(sc.scenario.period_s * 1e9)
+    if layout.period_ns != period_ns:
+        raise ConfigError(f"layout {layout.name} is made for a {layout.period_ns / 1e3:.0f} us period, "
+                          f"the scenario runs at {period_ns / 1e3:.0f} us: choose a layout for the "
+                          f"scenario's period (shipped: {sorted(p.stem for p in LAYOUT_DIR.glob('*.toml'))})")
+    layout.check(period_ns)
+    return layout
+
+
+def transport_of(args: argparse.Namespace) -> TransportConfig:
+    return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint,
+                           zenoh_config=args.zenoh_config, key_prefix=args.key_prefix,
+                           socketcan_channels=parse_channel_map(args.channels),
+                           bus_config=args.bus_config)
+
+
+def sensors_of(sc: Scenario, arm: ArmModel) -> SensorSuite:
+    if sc.sensors.encoder.ideal or sc.sensors.torque.ideal or sc.sensors.ft.ideal:
+        raise ConfigError("ideal sensor models carry float bit patterns and cannot go on a real "
+                          "CAN frame; set sensors.*.ideal = false for a HIL run (use `hil sim` for ideal)")
+    return SensorSuite.from_config(sc.sensors, arm)
+
+
+def pin_cpu(cpu: int | None) -> None:
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError as exc:
+            raise ConfigError(f"--cpu {cpu}: cannot pin this process ({exc})") from exc
+
+
+def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argparse.Namespace,
+                  process: str, fmu_path: Path | None = None) -> Recorder | None:
+    if path is None:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    md = collect_provenance(fmu_path=fmu_path)
+    md["scenario"] = {"name": sc.scenario.name, "json": json.dumps(dataclasses.asdict(sc))}
+    md["run"] = {"process": process, "layout": layout.name, "transport": args.transport,
+                 "overrides": json.dumps(args.overrides), "period_ns": str(round(sc.scenario.period_s * 1e9))}
+    attachments = [attachment_from_file(EDS_PATH, "text/plain")]
+    dbc = EDS_PATH.parent / f"{layout.name}.dbc"
+    if dbc.is_file():
+        attachments.append(attachment_from_file(dbc, "text/plain"))
+    # The writer thread goes to another CPU than the pinned loop: on this 2-vCPU kind a
+    # writer sharing the loop's CPU halved the lock-step speed.
+    n_cpu = os.cpu_count() or 1
+    writer_cpu = (args.cpu + 1) % n_cpu if args.cpu is not None and n_cpu > 1 else None
+    return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu)
+
+
+def load_arms(sc: Scenario) -> tuple[ArmModel, ArmModel]:
+    """The plant's arm and the controller's model of it (which may carry another payload)."""
+    return load_arm(), load_arm(payload_mass_kg=sc.controller_model.payload_mass_kg)

@@ -1,0 +1,100 @@
+"""`hil control`: the controller process. Configures the drives over SDO, enables them, runs
+the chosen control law at a fixed period (lock-step or real time) over the buses.
+
+Exit code 0 on a completed run, 3 on a safe stop (watchdog, drive fault, limit), 1 on any
+other error; the arm is commanded torque-off in every case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+from hil.apps._common import (
+    add_run_arguments,
+    layout_of,
+    load_arms,
+    open_recorder,
+    pin_cpu,
+    scenario_of,
+    sensors_of,
+    setup_logging,
+    transport_of,
+)
+from hil.buses import open_layout_buses
+from hil.busset import BusSet
+from hil.controller_node import ControllerNode, result_summary
+from hil.errors import HilError, SafetyStop
+from hil.rt import RtConfig, apply_process_rt
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"),
+                        help="control law (default iftc)")
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
+                        help="lockstep: next cycle when feedback is in (deterministic); "
+                             "realtime: absolute deadlines at the scenario period")
+    parser.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                        help="real-time mode: SCHED_FIFO priority (needs root / CAP_SYS_NICE)")
+    parser.add_argument("--mlockall", action="store_true", help="lock memory (no page faults mid-run)")
+    parser.add_argument("--feedback-timeout", type=float, default=5.0,
+                        help="lock-step: give up when a cycle's feedback takes longer, s")
+    parser.add_argument("--watchdog-cycles", type=int, default=3,
+                        help="real-time: safe stop after this many cycles of missing feedback")
+    parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller import make_controller
+
+    setup_logging(args.verbose)
+    pin_cpu(args.cpu)
+    sc = scenario_of(args)
+    layout = layout_of(args, sc)
+    arm, ctrl_arm = load_arms(sc)
+    sensors = sensors_of(sc, arm)
+    controller = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
+    rt = RtConfig(period_ns=round(sc.scenario.period_s * 1e9),
+                  cpu_affinity=(args.cpu,) if args.cpu is not None else None,
+                  sched_fifo_priority=args.fifo if args.mode == "realtime" else None,
+                  mlockall=args.mlockall)
+    if args.mode == "realtime":
+        report = apply_process_rt(rt)
+        print(report.summary(), file=sys.stderr)
+    rec = open_recorder(args.record, sc, layout, args, "controller")
+    raw, release = open_layout_buses(layout, transport_of(args), "controller")
+    buses = BusSet(raw, recorder=rec, process="controller")
+    rc = 0
+
+    def _on_term(_sig: int, _frame: object) -> None:
+        # `hil run` stops us with SIGTERM when the plant fails: raise, so the loop's
+        # handler commands the safe stop before the process ends.
+        raise SafetyStop("terminated by SIGTERM (supervisor stop)")
+
+    signal.signal(signal.SIGTERM, _on_term)
+    try:
+        node = ControllerNode(sc, layout, buses, controller, sensors, recorder=rec, mode=args.mode,
+                              rt=rt, feedback_timeout_s=args.feedback_timeout,
+                              watchdog_cycles=args.watchdog_cycles)
+        result = node.run(sc.n_steps)
+        summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
+                       layout=layout.name, transport=args.transport)
+        print("control: " + ", ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
+        if args.summary_json:
+            with open(args.summary_json, "w") as f:
+                json.dump(summary, f, indent=1)
+    except SafetyStop as exc:
+        print(f"hil control: SAFE STOP: {exc}", file=sys.stderr)
+        rc = 3
+    except HilError as exc:
+        print(f"hil control: error: {exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        buses.close()
+        release()
+        if rec is not None:
+            rec.close()
+    return rc

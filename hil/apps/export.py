@@ -1,0 +1,246 @@
+"""`hil export`: recorded frames to candump log / ASC / BLF, or a candump log into MCAP.
+
+Export goes through python-can's own writers (CanutilsLogWriter, ASCWriter, BLFWriter),
+so other CAN tools read the result. Frames are written in application wall-clock order
+(or `--clock mono|hw`). candump keeps the bus name as its channel; ASC and BLF only have
+channel numbers, so buses are numbered in sorted name order (printed, and 0-based as
+python-can reads them back). candump and ASC keep microseconds, BLF nanoseconds.
+
+Import parses each line of a candump -L log, checks it strictly (an odd number of hex
+digits, a cut-off last line or a malformed field is an error naming the line, where
+python-can's reader would quietly misread it), lets python-can's CanutilsLogReader turn
+it into a Message, and writes a finished MCAP with the recorder's schemas. On a bad line
+the readable part before it is still written, then the error is raised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import logging
+import re
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+from can.io.asc import ASCWriter
+from can.io.blf import BLFWriter
+from can.io.canutils import CanutilsLogReader, CanutilsLogWriter
+from mcap.writer import CompressionType, IndexType, Writer
+
+from hil.errors import ConfigError, FrameError, RecordingError
+from hil.recording import schemas as S
+from hil.recording.provenance import package_versions
+from hil.recording.reader import FrameRecord, ReadReport, open_recording
+
+log = logging.getLogger(__name__)
+
+FORMATS = {".log": "candump", ".asc": "asc", ".blf": "blf"}
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    path: Path
+    fmt: str
+    frames: int
+    channel_numbers: dict[str, int]  # bus -> channel number (ASC/BLF), empty for candump
+    source: ReadReport
+
+
+def _clock_s(fr: FrameRecord, clock: str) -> float:
+    if clock == "wall":
+        return fr.wall_ns / 1e9
+    if clock == "mono":
+        return fr.mono_ns / 1e9
+    if fr.hw_ns is None:
+        raise ConfigError(f"--clock hw: frame 0x{fr.msg.arbitration_id:X} on {fr.bus} at wall "
+                          f"{fr.wall_ns} ns has no kernel/hardware timestamp; use --clock wall")
+    return fr.hw_ns / 1e9
+
+
+def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | None = None,
+                  direction: str | None = None, process: str | None = None,
+                  clock: str = "wall", strict: bool = False) -> ExportResult:
+    """Write the chosen recorded frames of `src` (MCAP) to `dst` (.log, .asc or .blf)."""
+    dst = Path(dst)
+    fmt = FORMATS.get(dst.suffix.lower())
+    if fmt is None:
+        raise ConfigError(f"export: unknown output format {dst.suffix!r} of {dst}; use one of {list(FORMATS)}")
+    if clock not in ("wall", "mono", "hw"):
+        raise ConfigError(f"export: --clock {clock!r}: choose wall, mono or hw")
+    rec = open_recording(src, strict=strict)
+    if not rec.report.complete:
+        log.warning("%s", rec.report.describe())
+    bus_set = set(buses) if buses else None
+    frames = [fr for fr in rec.iter_frames(direction=direction, process=process)
+              if bus_set is None or fr.bus in bus_set]
+    frames.sort(key=lambda fr: _clock_s(fr, clock))  # stable: equal times keep file order
+    numbers = {} if fmt == "candump" else {b: i for i, b in enumerate(sorted({f.bus for f in frames}))}
+    writer: can.io.generic.MessageWriter
+    if fmt == "candump":
+        writer = CanutilsLogWriter(dst)
+    elif fmt == "asc":
+        writer = ASCWriter(dst)
+    else:
+        writer = BLFWriter(dst)
+    try:
+        for fr in frames:
+            m = fr.msg
+            out = can.Message(timestamp=_clock_s(fr, clock), arbitration_id=m.arbitration_id,
+                              is_extended_id=m.is_extended_id, is_remote_frame=m.is_remote_frame,
+                              is_error_frame=m.is_error_frame, is_fd=m.is_fd,
+                              bitrate_switch=m.bitrate_switch, error_state_indicator=m.error_state_indicator,
+                              dlc=m.dlc, data=m.data, is_rx=m.is_rx,
+                              channel=fr.bus if fmt == "candump" else numbers[fr.bus], check=False)
+            writer.on_message_received(out)
+    finally:
+        writer.stop()
+    return ExportResult(dst, fmt, len(frames), numbers, rec.report)
+
+
+# ------------------------------------------------------------------------------ import
+
+_CANDUMP_LINE = re.compile(
+    r"^\((?P<sec>\d+)(?:\.(?P<frac>\d{1,9}))?\)\s+(?P<chan>\S+)\s+"
+    r"(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#"
+    r"(?P<payload>[Rr]\d{0,2}|#[0-9A-Fa-f](?:[0-9A-Fa-f]{2}){0,64}|(?:[0-9A-Fa-f]{2}){0,8})"
+    r"(?:\s+(?P<dir>[RrTt]))?$")
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    path: Path
+    frames: int
+    lines: int
+    error: str | None  # the first bad line, if the import stopped or skipped
+
+
+def _parse_candump_line(line: str, lineno: int, src: Path) -> tuple[can.Message, str, int]:
+    text = line.strip()
+    m = _CANDUMP_LINE.match(text)
+    if m is None:
+        raise FrameError(f"{src}:{lineno}: not a candump -L frame line: {text[:80]!r} "
+                         "(expected '(sec.usec) <bus> <id>#<hex data>[ R|T]')")
+    msg = next(iter(CanutilsLogReader(io.StringIO(text + "\n"))))
+    frac = (m.group("frac") or "").ljust(9, "0")
+    # The bus from the line itself: python-can drops the channel of error frames.
+    return msg, m.group("chan"), int(m.group("sec")) * 1_000_000_000 + int(frac)
+
+
+def import_candump(src: str | Path, dst: str | Path, *, process: str = "candump",
+                   on_error: str = "stop") -> ImportResult:
+    """Write every frame of the candump -L log `src` into a finished MCAP `dst`.
+
+    `on_error="stop"` (default): at the first bad line, finish `dst` with the frames before
+    it and raise FrameError naming the line. `"skip"`: skip bad lines, report the first.
+    """
+    src, dst = Path(src), Path(dst)
+    if on_error not in ("stop", "skip"):
+        raise ConfigError(f"import_candump on_error={on_error!r}: choose 'stop' or 'skip'")
+    if not src.is_file():
+        raise RecordingError(f"candump log {src} does not exist")
+    raw = src.read_bytes()
+    try:
+        text = raw.decode("ascii")
+    except UnicodeDecodeError as exc:
+        lineno = raw[: exc.start].count(b"\n") + 1
+        if on_error == "stop":
+            text = raw[: raw.rfind(b"\n", 0, exc.start) + 1].decode("ascii")
+            first_error: str | None = f"{src}:{lineno}: byte {exc.start} is not ASCII (corrupted file)"
+        else:
+            text = raw.decode("ascii", errors="replace")
+            first_error = None
+    else:
+        first_error = None
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    elif lines and first_error is None:
+        # A log written by candump ends with a newline: a last line without one was cut off.
+        first_error = (f"{src}:{len(lines)}: last line has no newline, the file was cut off: "
+                       f"{lines[-1][:80]!r}")
+        lines.pop()
+    frames = 0
+    schema_id = 0
+    channels: dict[tuple[str, str], tuple[int, bytes]] = {}
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.LZ4, index_types=IndexType.ALL)
+        w.start(library="hil-iftc export --from-candump")
+        w.add_metadata("import", {"source": str(src), "format": "candump -L",
+                                  "clock": "candump timestamps used as wall and mono time",
+                                  "imported_at_ns": str(time.time_ns())})
+        w.add_metadata("versions", package_versions())
+        schema_id = w.register_schema(S.CAN_FRAME, "jsonschema", S.schema_bytes(S.CAN_FRAME))
+        for lineno, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                msg, bus, t_ns = _parse_candump_line(line, lineno, src)
+            except (FrameError, ValueError, StopIteration) as exc:
+                err = str(exc) if isinstance(exc, FrameError) else f"{src}:{lineno}: {exc}"
+                if first_error is None or (on_error == "stop" and "cut off" in first_error):
+                    first_error = err
+                if on_error == "stop":
+                    break
+                continue
+            direction = "rx" if msg.is_rx else "tx"
+            key = (bus, direction)
+            if key not in channels:
+                cid = w.register_channel(S.frame_topic(bus, direction, process), "json", schema_id,
+                                         {"bus": bus, "direction": direction, "process": process})
+                channels[key] = (cid, S.frame_prefix(bus, direction, process))
+            cid, prefix = channels[key]
+            data = b"" if msg.is_remote_frame else bytes(msg.data)
+            w.add_message(cid, t_ns, S.encode_frame(
+                prefix, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                msg.error_state_indicator, msg.is_error_frame, msg.is_remote_frame, msg.dlc, data,
+                t_ns, t_ns, None), t_ns)
+            frames += 1
+        w.finish()
+    result = ImportResult(dst, frames, len(lines), first_error)
+    if first_error is not None and on_error == "stop":
+        raise FrameError(f"{first_error}; the {frames} frames before it were written to {dst}")
+    return result
+
+
+# --------------------------------------------------------------------------------- CLI
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", nargs="?", type=Path, help="MCAP recording to export")
+    parser.add_argument("--to", type=Path, required=True,
+                        help="output: .log (candump -L), .asc or .blf; with --from-candump an .mcap")
+    parser.add_argument("--from-candump", type=Path, metavar="LOG", help="import this candump -L log instead")
+    parser.add_argument("--bus", action="append", help="only this bus (repeatable; default all)")
+    parser.add_argument("--direction", choices=["rx", "tx"], help="only frames received / sent")
+    parser.add_argument("--process", help="only frames seen by this process (export); "
+                        "process name to record under (import, default 'candump')")
+    parser.add_argument("--clock", choices=["wall", "mono", "hw"], default="wall",
+                        help="timestamp to write (default wall)")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse a truncated recording instead of exporting its readable part")
+    parser.add_argument("--skip-bad-lines", action="store_true",
+                        help="import: skip malformed lines instead of stopping at the first")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.from_candump is not None:
+        if args.recording is not None:
+            raise ConfigError("hil export: give either a recording or --from-candump, not both")
+        res = import_candump(args.from_candump, args.to, process=args.process or "candump",
+                             on_error="skip" if args.skip_bad_lines else "stop")
+        print(f"imported {res.frames} frames from {args.from_candump} into {res.path}")
+        if res.error:
+            print(f"warning: skipped bad lines, first: {res.error}", file=sys.stderr)
+        return 0
+    if args.recording is None:
+        raise ConfigError("hil export: give a recording to export, or --from-candump LOG")
+    out = export_frames(args.recording, args.to, buses=args.bus, direction=args.direction,
+                        process=args.process, clock=args.clock, strict=args.strict)
+    if not out.source.complete:
+        print(f"warning: {out.source.describe()}", file=sys.stderr)
+    numbers = "".join(f", {b} = channel {n}" for b, n in out.channel_numbers.items())
+    print(f"wrote {out.frames} frames to {out.path} ({out.fmt}{numbers})")
+    return 0

@@ -1,0 +1,91 @@
+"""`hil plant`: the plant process. Emulated CiA 402 drives and F/T sensor around the arm FMU.
+
+It contains no controller: it answers SYNCs with TPDOs and sensor frames until the master
+stops it (NMT stop) or SYNCs stop. Exit code 0 on a clean stop, 1 on a fault or timeout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil.apps._common import (
+    add_run_arguments,
+    layout_of,
+    load_arms,
+    open_recorder,
+    pin_cpu,
+    scenario_of,
+    sensors_of,
+    setup_logging,
+    transport_of,
+)
+from hil.buses import open_layout_buses
+from hil.busset import BusSet
+from hil.errors import HilError
+from hil.model import ArmModel
+from hil.plant_node import PlantNode
+from hil.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--fmu", type=Path, default=None,
+                        help="FMU to run (default: the project's arm FMU, built if needed)")
+    parser.add_argument("--idle-timeout", type=float, default=20.0,
+                        help="give up when no SYNC arrives for this long, s (default 20)")
+    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
+                        help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
+
+
+def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
+    from hil.apps.sim import make_plant
+
+    if fmu_path is None:
+        return make_plant(sc, arm, "fmu")
+    import numpy as np
+
+    from hil.fmu import ArmFmu
+    from hil.scenario import plant_parameters
+
+    params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])
+    return ArmFmu(fmu_path, parameters=params, q0_rad=np.array(sc.start.q_rad),
+                  dq0_rad_s=np.array(sc.start.dq_rad_s))
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    pin_cpu(args.cpu)
+    sc = scenario_of(args)
+    layout = layout_of(args, sc)
+    arm, _ = load_arms(sc)
+    sensors = sensors_of(sc, arm)
+    plant = make_fmu_plant(sc, arm, args.fmu)
+    fmu_path = getattr(plant, "path", None)
+    rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path)
+    raw, release = open_layout_buses(layout, transport_of(args), "plant")
+    buses = BusSet(raw, recorder=rec, process="plant")
+    rc = 0
+    try:
+        node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
+                         rpdo_timeout_syncs=args.rpdo_timeout_syncs)
+        result = node.run(idle_timeout_s=args.idle_timeout)
+        print(f"plant: {result.cycles} cycles, {result.syncs} SYNCs, t = {result.t_s:.3f} s; "
+              f"{result.reason}", file=sys.stderr)
+    except HilError as exc:
+        if rec is not None:
+            rec.event("plant_error", str(exc), level="error", process="plant")
+        print(f"hil plant: error: {exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        buses.close()
+        release()
+        plant.close()
+        if rec is not None:
+            rec.close()
+    return rc

@@ -1,0 +1,252 @@
+"""`hil run <scenario>`: start the plant and controller processes, supervise, stop, report.
+
+Both processes get the same scenario, overrides, layout and transport arguments. The
+plant starts first; the controller finds it by NMT reset + boot-up (no start-order race).
+If either process fails, the other is stopped (the controller with SIGTERM, which ends in
+its safe stop), and the exit code is non-zero with a message naming the process and the
+tail of its error output. With `--transport virtual` both run as threads of this process
+(python-can's virtual bus is in-process only). Each process writes its own MCAP into
+`--out` (plant.mcap, controller.mcap).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil.apps._common import add_run_arguments, setup_logging
+from hil.errors import ConfigError, HilError
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    returncode: int
+    summary: dict[str, object]
+    out_dir: Path
+    message: str
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    parser.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                        help="real-time mode: SCHED_FIFO priority of the controller")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder for the MCAP files (default out/<scenario>_<controller>_<transport>)")
+    parser.add_argument("--no-record", action="store_true", help="do not write MCAP files")
+    parser.add_argument("--cpus", default="0,0",
+                        help="CPU of the plant and of the controller, e.g. 0,1; 'none' to leave "
+                             "them unpinned (default 0,0: one CPU, the cheapest hand-over here)")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="kill both processes after this many seconds (default 120 + 40 x duration)")
+    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0)
+
+
+def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> list[str]:
+    argv = [str(args.scenario)]
+    for o in args.overrides:
+        argv += ["--set", o]
+    argv += ["--layout", args.layout, "--transport", args.transport, "--endpoint", endpoint,
+             "--key-prefix", key_prefix]
+    if args.zenoh_config:
+        argv += ["--zenoh-config", args.zenoh_config]
+    if args.channels:
+        argv += ["--channels", args.channels]
+    if args.bus_config:
+        argv += ["--bus-config", args.bus_config]
+    if args.verbose:
+        argv.append("-v")
+    return argv
+
+
+def _cpus(text: str) -> tuple[int | None, int | None]:
+    if text == "none":
+        return None, None
+    try:
+        a, b = (int(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--cpus {text!r}: expected two CPU numbers like 0,0 or 'none'") from None
+    n = os.cpu_count() or 1
+    if not (0 <= a < n and 0 <= b < n):
+        raise ConfigError(f"--cpus {text!r}: this machine has CPUs 0..{n - 1}")
+    return a, b
+
+
+def _tail(path: Path, n: int = 12) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(lines[-n:])
+
+
+def run_processes(args: argparse.Namespace) -> RunOutcome:
+    from hil.scenario import load_scenario, parse_overrides
+    from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
+
+    sc = load_scenario(args.scenario, parse_overrides(args.overrides))  # fail early on bad config
+    out = args.out or Path("out") / f"{sc.scenario.name}_{args.controller}_{args.transport}"
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = args.endpoint
+    if args.transport == "zenoh" and endpoint == "tcp/127.0.0.1:7447" and not args.zenoh_config:
+        endpoint = tcp_endpoint(free_tcp_port())  # parallel runs must not share a port
+    key_prefix = args.key_prefix if args.key_prefix != "hil/can" else f"hil/can/run{os.getpid()}"
+    common = _common_argv(args, endpoint, key_prefix)
+    cpu_p, cpu_c = _cpus(args.cpus)
+    plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs)]
+    ctrl_argv = ["control", *common, "--controller", args.controller, "--mode", args.mode,
+                 "--summary-json", str(out / "summary.json")]
+    if args.fifo is not None:
+        ctrl_argv += ["--fifo", str(args.fifo)]
+    if not args.no_record:
+        plant_argv += ["--record", str(out / "plant.mcap")]
+        ctrl_argv += ["--record", str(out / "controller.mcap")]
+    if cpu_p is not None:
+        plant_argv += ["--cpu", str(cpu_p)]
+    if cpu_c is not None:
+        ctrl_argv += ["--cpu", str(cpu_c)]
+    timeout = args.timeout if args.timeout is not None else 120.0 + 40.0 * sc.scenario.duration_s
+    (out / "summary.json").unlink(missing_ok=True)
+    exe = [sys.executable, "-m", "hil.cli"]
+    logs = {name: out / f"{name}.log" for name in ("plant", "controller")}
+    with open(logs["plant"], "w") as plog, open(logs["controller"], "w") as clog:
+        plant = subprocess.Popen([*exe, *plant_argv], stdout=plog, stderr=subprocess.STDOUT)
+        ctrl = subprocess.Popen([*exe, *ctrl_argv], stdout=clog, stderr=subprocess.STDOUT)
+        procs = {"plant": plant, "controller": ctrl}
+        t_end = time.monotonic() + timeout
+        failed: str | None = None
+        while True:
+            rc_p, rc_c = plant.poll(), ctrl.poll()
+            if rc_c is not None and rc_p is not None:
+                break
+            if rc_p not in (None, 0) and rc_c is None:
+                failed = "plant"
+                ctrl.send_signal(signal.SIGTERM)  # the controller's safe stop
+            if rc_c is not None and rc_p is None:
+                try:
+                    plant.wait(timeout=10.0)
+                except subprocess.TimeoutExpired:
+                    plant.terminate()
+            if time.monotonic() > t_end:
+                failed = failed or "timeout"
+                for p in procs.values():
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                for p in procs.values():
+                    try:
+                        p.wait(timeout=5.0)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                break
+            time.sleep(0.05)
+    rc_p, rc_c = plant.wait(), ctrl.wait()
+    summary: dict[str, object] = {}
+    if (out / "summary.json").is_file():
+        summary = json.loads((out / "summary.json").read_text())
+    if failed == "timeout":
+        return RunOutcome(124, summary, out, f"run exceeded {timeout:.0f} s and was stopped\n"
+                          f"--- controller ---\n{_tail(logs['controller'])}\n--- plant ---\n{_tail(logs['plant'])}")
+    if rc_c != 0 or rc_p != 0:
+        who = "controller" if rc_c != 0 else "plant"
+        return RunOutcome(rc_c or rc_p or 1, summary, out,
+                          f"{who} process failed (controller exit {rc_c}, plant exit {rc_p}); "
+                          f"last lines of {logs[who]}:\n{_tail(logs[who])}")
+    return RunOutcome(0, summary, out, "ok")
+
+
+def run_in_process(args: argparse.Namespace) -> RunOutcome:
+    """`--transport virtual`: both nodes as threads on python-can's in-process bus."""
+    from controller import make_controller
+    from hil.apps._common import (
+        layout_of,
+        load_arms,
+        open_recorder,
+        scenario_of,
+        sensors_of,
+        transport_of,
+    )
+    from hil.apps.plant import make_fmu_plant
+    from hil.buses import open_layout_buses
+    from hil.busset import BusSet
+    from hil.controller_node import ControllerNode, result_summary
+    from hil.plant_node import PlantNode
+
+    sc = scenario_of(args)
+    layout = layout_of(args, sc)
+    arm, ctrl_arm = load_arms(sc)
+    sensors = sensors_of(sc, arm)
+    out = args.out or Path("out") / f"{sc.scenario.name}_{args.controller}_virtual"
+    out.mkdir(parents=True, exist_ok=True)
+    tc = transport_of(args)
+    tc = type(tc)(kind="virtual", virtual_prefix=f"run{time.monotonic_ns()}")
+    plant = make_fmu_plant(sc, arm, None)
+    rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
+    rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
+    pbus = BusSet(open_layout_buses(layout, tc, "plant")[0], recorder=rec_p, process="plant")
+    cbus = BusSet(open_layout_buses(layout, tc, "controller")[0], recorder=rec_c, process="controller")
+    errors: dict[str, BaseException] = {}
+
+    def serve() -> None:
+        try:
+            PlantNode(sc, layout, pbus, plant, sensors, recorder=rec_p,
+                      rpdo_timeout_syncs=args.rpdo_timeout_syncs).run(idle_timeout_s=10.0)
+        except BaseException as exc:
+            errors["plant"] = exc
+
+    th = threading.Thread(target=serve, name="plant", daemon=True)
+    th.start()
+    summary: dict[str, object] = {}
+    try:
+        ctrl = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
+        node = ControllerNode(sc, layout, cbus, ctrl, sensors, recorder=rec_c, mode=args.mode)
+        result = node.run(sc.n_steps)
+        summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
+                       layout=layout.name, transport="virtual")
+    except HilError as exc:
+        errors["controller"] = exc
+    finally:
+        th.join(timeout=15.0)
+        for b in (pbus, cbus):
+            b.close()
+        plant.close()
+        for r in (rec_p, rec_c):
+            if r is not None:
+                r.close()
+    if errors:
+        who, exc = next(iter(errors.items()))
+        return RunOutcome(1, summary, out, f"{who} failed: {type(exc).__name__}: {exc}")
+    return RunOutcome(0, summary, out, "ok")
+
+
+def execute(args: argparse.Namespace) -> RunOutcome:
+    return run_in_process(args) if args.transport == "virtual" else run_processes(args)
+
+
+def print_summary(outcome: RunOutcome, stream: object = sys.stdout) -> None:
+    s = outcome.summary
+    rows: Sequence[tuple[str, object]] = [(k, s[k]) for k in s]
+    width = max((len(k) for k, _ in rows), default=0)
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}", file=stream)  # type: ignore[arg-type]
+    print(f"  {'recordings':<{width}}  {outcome.out_dir}", file=stream)  # type: ignore[arg-type]
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    outcome = execute(args)
+    if outcome.returncode != 0:
+        print(f"hil run: {outcome.message}", file=sys.stderr)
+        return outcome.returncode
+    print("hil run: completed")
+    print_summary(outcome)
+    return 0

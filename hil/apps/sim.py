@@ -1,0 +1,140 @@
+"""`hil sim`: run scenarios x controllers in the in-process closed loop; metrics and plots.
+
+The composition root of the simulation: it loads each scenario (TOML, with `--set`
+overrides), builds the plant (the FMU through `hil.fmu.ArmFmu`, the reference; or the
+pure-Python `hil.pyplant.PyArmPlant` with `--plant py`), the sensor models and, for each
+controller kind, the controller on its own arm model (payload mismatch is a scenario
+field), and runs `hil.closed_loop.run_closed_loop`. It writes `metrics.md`, `metrics.csv`
+and per-scenario PNGs (`<scenario>_{position,error,force,torques,overview}.png`) into the
+output directory (default `out/sim/`), with a progress bar on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from hil.closed_loop import Trace, run_closed_loop
+from hil.errors import ConfigError
+from hil.metrics import RunMetrics, compute_metrics, csv_text, markdown_table
+from hil.model import ArmModel, load_arm
+from hil.scenario import (
+    CONTROLLER_KINDS,
+    Scenario,
+    load_scenario,
+    parse_overrides,
+    plant_parameters,
+    shipped_scenarios,
+)
+from hil.sensors import SensorSuite
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenarios", nargs="*",
+                        help=f"scenario names or TOML files (default: all shipped: {', '.join(shipped_scenarios())})")
+    parser.add_argument("--controllers", default=None,
+                        help="comma-separated subset of ic,avic,iftc (default: the scenario's run.controllers)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a scenario field, e.g. --set controller.alpha1=0.8 (repeatable)")
+    parser.add_argument("--out", type=Path, default=Path("out/sim"), help="output directory (default out/sim)")
+    parser.add_argument("--plant", choices=("fmu", "py"), default="fmu",
+                        help="fmu: the built FMU through fmpy (reference); py: the pure-Python plant")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+
+
+class _Progress:
+    """A one-line text progress bar on stderr (redrawn at most every 1 %)."""
+
+    def __init__(self, label: str, total: int, width: int = 30) -> None:
+        self.label, self.total, self.width = label, total, width
+        self.last = -1
+        self.t0 = time.perf_counter()
+
+    def __call__(self, done: int) -> None:
+        pct = done * 100 // self.total
+        if pct == self.last:
+            return
+        self.last = pct
+        fill = done * self.width // self.total
+        el = time.perf_counter() - self.t0
+        sys.stderr.write(f"\r{self.label:<28} [{'#' * fill}{'.' * (self.width - fill)}] {pct:3d}% {el:5.1f} s")
+        if done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def make_plant(sc: Scenario, arm: ArmModel, kind: str) -> object:
+    params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])
+    q0, dq0 = np.array(sc.start.q_rad), np.array(sc.start.dq_rad_s)
+    if kind == "fmu":
+        from hil.fmu import ArmFmu
+        from plant_fmu.build import ensure_built
+
+        return ArmFmu(ensure_built(), parameters=params, q0_rad=q0, dq0_rad_s=dq0)
+    from hil.pyplant import PyArmPlant
+
+    return PyArmPlant(parameters=params, q0_rad=q0, dq0_rad_s=dq0)
+
+
+def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel | None = None,
+            progress: bool = False) -> Trace:
+    """One scenario with one controller, on a fresh plant."""
+    from controller import make_controller
+
+    arm = arm or load_arm()
+    ctrl_arm = load_arm(payload_mass_kg=sc.controller_model.payload_mass_kg)
+    controller = make_controller(kind, sc.controller, ctrl_arm, sc.scenario.period_s)
+    sensors = SensorSuite.from_config(sc.sensors, arm)
+    plant = make_plant(sc, arm, plant_kind)
+    bar = _Progress(f"{sc.scenario.name} / {kind}", sc.n_steps) if progress else None
+    try:
+        return run_closed_loop(plant, controller, sensors, sc.environment, sc.scenario.period_s,  # type: ignore[arg-type]
+                               sc.n_steps, progress=bar)
+    finally:
+        plant.close()  # type: ignore[attr-defined]
+
+
+def metrics_of(sc: Scenario, kind: str, trace: Trace) -> RunMetrics:
+    return compute_metrics(trace, scenario=sc.scenario.name, controller=kind, events_s=sc.events_s(),
+                           desired_force_n=sc.task.desired_force_n, normal=sc.environment.normal,
+                           side=sc.environment.material_side)
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = parse_overrides(args.overrides)
+    names: Sequence[str] = args.scenarios or shipped_scenarios()
+    scenarios = [load_scenario(n, overrides) for n in names]
+    arm = load_arm()
+    rows: list[RunMetrics] = []
+    plot_paths: list[Path] = []
+    for sc in scenarios:
+        kinds = list(sc.run.controllers) if args.controllers is None else [k.strip() for k in args.controllers.split(",")]
+        bad = [k for k in kinds if k not in CONTROLLER_KINDS]
+        if bad:
+            raise ConfigError(f"--controllers {args.controllers!r}: unknown {bad}; choose from {list(CONTROLLER_KINDS)}")
+        traces: dict[str, Trace] = {}
+        for kind in kinds:
+            tr = run_one(sc, kind, plant_kind=args.plant, arm=arm, progress=True)
+            traces[kind] = tr
+            rows.append(metrics_of(sc, kind, tr))
+        if not args.no_plots:
+            from hil.plots import plot_scenario
+
+            plot_paths += plot_scenario(args.out, sc.scenario.name, traces, normal=sc.environment.normal,
+                                        side=sc.environment.material_side, desired_force_n=sc.task.desired_force_n)
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = markdown_table(rows)
+    task = {sc.scenario.name: sc.controller.task for sc in scenarios}
+    header = (f"# hil sim metrics\n\nplant: {args.plant}; tasks: {task}; overrides: {args.overrides or 'none'}\n"
+              f"force band: +-{rows[0].band_n:.3g} N around F_d; settling per segment (start, then after each "
+              "stiffness switch); 'never' = not within the band at the segment's end.\n\n")
+    (args.out / "metrics.md").write_text(header + table + "\n")
+    (args.out / "metrics.csv").write_text(csv_text(rows))
+    print(table)
+    print(f"wrote {args.out / 'metrics.md'}, {args.out / 'metrics.csv'} and {len(plot_paths)} PNGs", file=sys.stderr)
+    return 0

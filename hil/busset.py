@@ -1,0 +1,166 @@
+"""Several named python-can buses read as one stream, and every frame handed to the recorder.
+
+A process of the HIL owns one bus per layout bus ("can0", "can1", ...). With one bus the
+reader calls `bus.recv(timeout)` directly (no thread hop: on this 2-vCPU machine waking
+another thread costs more than the frame). With several, one reader thread per bus feeds
+a single queue, so the node's loop still blocks on one call. Every frame received or sent
+goes to the optional Recorder with its monotonic and wall-clock times and, where the
+transport stamps one (SocketCAN's kernel time), the hardware/kernel timestamp.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Iterable, Mapping
+
+import can
+
+from hil.errors import TransportError
+from hil.recording.recorder import Recorder
+
+log = logging.getLogger(__name__)
+
+
+def send_batch(bus: can.BusABC, msgs: list[can.Message]) -> None:
+    """Send frames back to back; one transport message where the bus can (ZenohBus)."""
+    batch = getattr(bus, "send_batch", None)
+    if batch is not None:
+        batch(msgs)
+        return
+    for m in msgs:
+        bus.send(m)
+
+
+class RecordedBus(can.BusABC):
+    """A python-can Bus that hands every frame it sends or receives to a Recorder.
+
+    Wrapping at the Bus API means third-party users of the bus (canopen's SDO client during
+    set-up) are recorded too, not only the node's own cyclic frames.
+    """
+
+    def __init__(self, inner: can.BusABC, recorder: Recorder, name: str, process: str) -> None:
+        self.inner = inner
+        self._recorder = recorder
+        self._rx = recorder.frame_channel(name, "rx", process)
+        self._tx = recorder.frame_channel(name, "tx", process)
+        self.channel_info = f"recorded:{getattr(inner, 'channel_info', name)}"
+        super().__init__(channel=name)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+        self._recorder.frame(self._tx, msg, time.monotonic_ns(), time.time_ns())
+
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        send_batch(self.inner, msgs)
+        now_m, now_w = time.monotonic_ns(), time.time_ns()
+        for m in msgs:
+            self._recorder.frame(self._tx, m, now_m, now_w)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self.inner.recv(timeout)
+        if msg is not None:
+            # SocketCAN stamps frames with the kernel's receive time (SO_TIMESTAMPNS).
+            hw_ns = int(msg.timestamp * 1e9) if msg.timestamp else None
+            self._recorder.frame(self._rx, msg, time.monotonic_ns(), time.time_ns(), hw_ns)
+        return msg, True
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()
+
+
+class BusSet:
+    """Named buses of one process; `recv` returns (bus name, frame) or None on timeout.
+
+    With several buses, reader threads start on the first `recv()`, so set-up code that
+    uses a bus directly (`bus(name)`, e.g. canopen's SDO client) before that sees every frame.
+    """
+
+    def __init__(self, buses: Mapping[str, can.BusABC], *, recorder: Recorder | None = None,
+                 process: str = "") -> None:
+        if not buses:
+            raise TransportError("BusSet needs at least one bus")
+        self.recorder = recorder
+        self.process = process
+        self.buses: dict[str, can.BusABC] = {
+            name: (RecordedBus(b, recorder, name, process) if recorder is not None else b)
+            for name, b in buses.items()
+        }
+        self.names = tuple(self.buses)
+        self._single = self.buses[self.names[0]] if len(self.names) == 1 else None
+        self._queue: queue.SimpleQueue[tuple[str, can.Message]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.sent = 0
+        self.received = 0
+
+    def bus(self, name: str) -> can.BusABC:
+        return self.buses[name]
+
+    def _start_readers(self) -> None:
+        for name in self.names:
+            t = threading.Thread(target=self._reader, args=(name,), name=f"rx-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _reader(self, name: str) -> None:
+        bus = self.buses[name]
+        while not self._stop.is_set():
+            try:
+                msg = bus.recv(0.05)
+            except (can.CanError, OSError, ValueError) as exc:
+                if self._stop.is_set():
+                    return
+                log.error("bus %s: receive failed: %s", name, exc)
+                time.sleep(0.01)
+                continue
+            if msg is not None:
+                self._queue.put((name, msg))
+
+    def recv(self, timeout_s: float | None) -> tuple[str, can.Message] | None:
+        if self._single is not None:
+            msg = self._single.recv(timeout_s)
+            if msg is None:
+                return None
+            self.received += 1
+            return self.names[0], msg
+        if not self._threads:
+            self._start_readers()
+        try:
+            item = self._queue.get(timeout=timeout_s) if timeout_s is None or timeout_s > 0 \
+                else self._queue.get_nowait()
+        except queue.Empty:
+            return None
+        self.received += 1
+        return item
+
+    def send(self, bus_name: str, msg: can.Message) -> None:
+        try:
+            self.buses[bus_name].send(msg)
+        except can.CanError as exc:
+            raise TransportError(f"bus {bus_name}: send of 0x{msg.arbitration_id:X} failed: {exc}") from exc
+        self.sent += 1
+
+    def send_all(self, bus_name: str, msgs: Iterable[can.Message]) -> None:
+        """Send frames back to back (batched into one transport message where possible)."""
+        frames = list(msgs)
+        if not frames:
+            return
+        try:
+            send_batch(self.buses[bus_name], frames)
+        except can.CanError as exc:
+            raise TransportError(f"bus {bus_name}: send of {len(frames)} frame(s) failed: {exc}") from exc
+        self.sent += len(frames)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        for bus in self.buses.values():
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError) as exc:
+                log.warning("bus shutdown failed: %s", exc)

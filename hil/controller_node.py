@@ -1,0 +1,400 @@
+"""The controller side of the HIL: a CANopen master running the control law at a fixed period.
+
+The node knows the bus and the drives; the control law it runs is injected (anything with
+`update(Measurement) -> tau_nm` and `internals()`), so this module never imports
+`controller/`. The same code drives emulated drives today and real CiA 402 drives tomorrow:
+all it assumes is the layout (which node IDs on which bus), the EDS and the F/T layout.
+
+Start-up, per bus: NMT reset communication until every node's boot-up heartbeat is seen
+(this also finds a plant that started before us), SDO configuration through python
+canopen (identity, 0x6060 = 10 CST, 0x6072/0x6076 checked against the scenario's torque
+scaling, encoder resolution), NMT start, then the CiA 402 enable sequence over the cyclic
+frames. The first feedback in which every drive reports OPERATION ENABLED is control cycle
+0. Cycle k (read -> update -> write):
+
+    meas_k = sensors.measurement(k * period, feedback)    # integers -> SI, as the closed loop
+    u_k = controller.update(meas_k)
+    send RPDOs(u_k) + SYNC on every bus                    # the plant latches, steps, samples
+    wait for every TPDO + the F/T frames of cycle k+1
+
+Lock-step mode waits for the feedback (up to `feedback_timeout_s`), so a run is
+deterministic and runs as fast as the machine allows. Real-time mode paces the sends on
+absolute deadlines (`hil.rt.FixedPeriodLoop`), counts late or missing feedback, and stops
+the arm when it is missing for `watchdog_cycles` cycles. Any error ends in a safe stop:
+quick stop controlword and zero torque to every drive, then the error is raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import can
+import numpy as np
+
+from hil.busset import BusSet
+from hil.closed_loop import ControllerLike
+from hil.errors import ConfigError, HilError, HilTimeoutError, SafetyStop
+from hil.fieldbus import pdo
+from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
+from hil.fieldbus.drive import EDS_PATH
+from hil.fieldbus.ftsensor import FtDecoder
+from hil.fieldbus.layout import Layout
+from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
+from hil.recording.recorder import Recorder
+from hil.recording.schemas import ControllerCycle, JointState, TaskState, Wrench
+from hil.rt import FixedPeriodLoop, RtConfig
+from hil.scenario import Scenario
+from hil.sensors import DriveFeedback, Measurement, SensorSuite
+
+log = logging.getLogger(__name__)
+
+JOINT_NAMES = tuple(f"joint_{i + 1}" for i in range(6))
+Mode = Literal["lockstep", "realtime"]
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    cycles: int  # control cycles computed
+    period_s: float
+    mode: Mode
+    wall_s: float  # wall time of the control cycles
+    overruns: int = 0  # real-time mode: cycles whose work ended after the next deadline
+    missing_feedback_cycles: int = 0  # cycles whose feedback was incomplete at the deadline
+    jitter_p99_us: float | None = None
+    tau_cmd_wire: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), np.int64))
+    q_counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), np.int64))
+
+    @property
+    def speed_x_real_time(self) -> float:
+        """Simulated seconds per wall-clock second."""
+        return 0.0 if self.wall_s <= 0 else self.cycles * self.period_s / self.wall_s
+
+
+class _BusCycle:
+    """Per-bus codec + which layout joints its slots are."""
+
+    def __init__(self, name: str, node_ids: Sequence[int], joints: Sequence[int], *,
+                 fd_packed: bool, velocity_tpdo: bool, sync_counter: bool) -> None:
+        self.name = name
+        self.node_ids = tuple(node_ids)
+        self.joints = tuple(joints)
+        self.codec = CyclicCodec(node_ids, fd_packed=fd_packed, velocity_tpdo=velocity_tpdo,
+                                 sync_counter=sync_counter)
+        self.velocity_tpdo = velocity_tpdo or fd_packed
+
+
+class ControllerNode:
+    def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet,
+                 controller: ControllerLike, sensors: SensorSuite, *,
+                 recorder: Recorder | None = None, mode: Mode = "lockstep",
+                 rt: RtConfig | None = None, feedback_timeout_s: float = 5.0,
+                 watchdog_cycles: int = 3, boot_timeout_s: float = 30.0,
+                 eds_path: Path = EDS_PATH, record_internals: bool = True) -> None:
+        if mode not in ("lockstep", "realtime"):
+            raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
+        missing = [b.name for b in layout.buses if b.name not in buses.buses]
+        if missing:
+            raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
+        ft_bus = layout.ft_bus()
+        if ft_bus is None or ft_bus.ft_sensor is None:
+            raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
+        self.scenario = scenario
+        self.layout = layout
+        self.buses = buses
+        self.controller = controller
+        self.sensors = sensors
+        self.recorder = recorder
+        self.mode: Mode = mode
+        self.period_s = scenario.scenario.period_s
+        self.period_ns = round(self.period_s * 1e9)
+        self.rt = rt or RtConfig(period_ns=self.period_ns)
+        self.feedback_timeout_s = feedback_timeout_s
+        self.watchdog_cycles = watchdog_cycles
+        self.boot_timeout_s = boot_timeout_s
+        self.eds_path = eds_path
+        self.record_internals = record_internals
+        self.cycles = [
+            _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
+                      velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
+            for b in layout.buses
+        ]
+        self.ft_bus = ft_bus.name
+        self.ft = FtDecoder(ft_bus.ft_sensor)
+        self.all_nodes = tuple(n for b in layout.buses for n in b.node_ids)
+        self.drive_infos: dict[int, DriveInfo] = {}
+        self._cws: dict[str, list[int]] = {c.name: [0] * len(c.node_ids) for c in self.cycles}
+        self._pos = np.zeros(6, np.int64)
+        self._vel = np.zeros(6, np.int64)
+        self._tq = np.zeros(6, np.int64)
+        self._states: list[State] = [State.NOT_READY_TO_SWITCH_ON] * 6
+        self._emcy: list[pdo.Emcy] = []
+        self._prev_q: np.ndarray | None = None
+        self.velocity_from_position = not all(c.velocity_tpdo for c in self.cycles)
+
+    # --- set-up -------------------------------------------------------------------------
+
+    def wait_for_boot(self) -> None:
+        """NMT reset communication until every node has sent its boot-up heartbeat."""
+        for name in self.buses.names:
+            wait = getattr(self.buses.bus(name), "wait_for_peer", None)
+            if wait is None and hasattr(self.buses.bus(name), "inner"):
+                wait = getattr(self.buses.bus(name).inner, "wait_for_peer", None)  # type: ignore[attr-defined]
+            if wait is not None:
+                wait(self.boot_timeout_s)
+        deadline = time.monotonic() + self.boot_timeout_s
+        seen: set[int] = set()
+        while time.monotonic() < deadline:
+            for name in self.buses.names:
+                self.buses.send(name, pdo.encode_nmt(pdo.NMT_RESET_COMMUNICATION, 0))
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end and len(seen) < len(self.all_nodes):
+                for name in self.buses.names:
+                    msg = self.buses.bus(name).recv(0.01)
+                    if msg is None:
+                        continue
+                    if (msg.arbitration_id & 0x780) == pdo.HEARTBEAT_BASE and len(msg.data) == 1 \
+                            and msg.data[0] == pdo.HB_BOOTUP:
+                        seen.add(msg.arbitration_id & 0x7F)
+            if seen >= set(self.all_nodes):
+                return
+        raise HilTimeoutError(
+            f"no boot-up from node(s) {sorted(set(self.all_nodes) - seen)} within "
+            f"{self.boot_timeout_s:.0f} s: is the plant (or are the drives) on the same buses?")
+
+    def configure(self) -> None:
+        """SDO set-up of every drive; the drives' torque scaling must be the scenario's."""
+        for c in self.cycles:
+            infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path)
+            self.drive_infos.update(infos)
+            for j, nid in zip(c.joints, c.node_ids, strict=True):
+                info = infos[nid]
+                rated_mnm = round(self.sensors.torque.rated_nm[j] * 1000.0)
+                if info.rated_torque_mnm != rated_mnm or \
+                        info.max_torque_permille != self.sensors.torque.max_permille[j]:
+                    raise ConfigError(
+                        f"drive {nid} (joint {j + 1}) reports 0x6076 rated torque "
+                        f"{info.rated_torque_mnm} mN.m and 0x6072 max {info.max_torque_permille} "
+                        f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
+                        f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
+                        "max_permille to the drive's values")
+        for name in self.buses.names:
+            self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))
+
+    # --- one cycle's frames ---------------------------------------------------------------
+
+    def _send_cycle(self, torque_wire: np.ndarray) -> None:
+        for c in self.cycles:
+            tq = [int(torque_wire[j]) for j in c.joints]
+            self.buses.send_all(c.name, c.codec.cycle_frames(self._cws[c.name], tq))
+        self.ft.reset()
+
+    def _feedback_complete(self) -> bool:
+        return self.ft.complete and all(c.codec.feedback.complete for c in self.cycles)
+
+    def _on_frame(self, bus_name: str, msg: can.Message) -> None:
+        for c in self.cycles:
+            if c.name == bus_name:
+                if c.codec.feedback.on_frame(msg):
+                    return
+                break
+        if bus_name == self.ft_bus and self.ft.on_frame(msg):
+            return
+        if (msg.arbitration_id & 0x780) == pdo.EMCY_BASE and msg.arbitration_id != pdo.SYNC_ID \
+                and len(msg.data) == 8:
+            emcy = pdo.decode_emcy(msg)
+            if emcy.error_code != pdo.EMCY_NO_ERROR:
+                self._emcy.append(emcy)
+
+    def _wait_feedback(self, deadline_ns: int) -> bool:
+        """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes."""
+        while not self._feedback_complete():
+            left = (deadline_ns - time.monotonic_ns()) * 1e-9
+            if left <= 0:
+                return False
+            item = self.buses.recv(left)
+            if item is not None:
+                self._on_frame(*item)
+        return True
+
+    def _collect(self) -> DriveFeedback:
+        for c in self.cycles:
+            fb = c.codec.feedback
+            for slot, j in enumerate(c.joints):
+                self._pos[j] = fb.position_counts[slot]
+                self._vel[j] = fb.velocity_counts_s[slot]
+                self._tq[j] = fb.torque_permille[slot]
+            for slot, st in enumerate(fb.states()):
+                self._states[c.joints[slot]] = st
+        return DriveFeedback(self._pos.copy(), self._vel.copy(), self._tq.copy(),
+                             np.asarray(self.ft.wrench_counts, dtype=np.int64))
+
+    def enable(self) -> DriveFeedback:
+        """CiA 402 enable sequence; returns the feedback of control cycle 0."""
+        deadline = time.monotonic() + self.boot_timeout_s
+        zeros = self.sensors.zero_torque_wire()
+        while True:
+            self._send_cycle(zeros)
+            ok = self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
+            if ok:
+                fb = self._collect()
+                if all(s == State.OPERATION_ENABLED for s in self._states):
+                    return fb
+                for c in self.cycles:
+                    self._cws[c.name] = [next_controlword(self._states[j], cw)
+                                         for j, cw in zip(c.joints, self._cws[c.name], strict=True)]
+            if time.monotonic() > deadline:
+                raise HilTimeoutError(
+                    f"drives not OPERATION ENABLED within {self.boot_timeout_s:.0f} s "
+                    f"(states {[s.name for s in self._states]}, feedback complete={ok})")
+
+    def safe_stop(self, reason: str) -> None:
+        """Quick stop + zero torque to every drive (twice: a lost frame must not leave torque on)."""
+        log.error("safe stop: %s", reason)
+        if self.recorder is not None:
+            self.recorder.event("safe_stop", reason, level="error", process="controller")
+        zeros = self.sensors.zero_torque_wire()
+        for c in self.cycles:
+            self._cws[c.name] = [CW_QUICK_STOP] * len(c.node_ids)
+        for _ in range(2):
+            try:
+                self._send_cycle(zeros)
+            except HilError as exc:
+                log.error("safe stop: could not send: %s", exc)
+
+    def finish(self) -> None:
+        """End of run: disable the drives (torque off), then NMT stop every node."""
+        zeros = self.sensors.zero_torque_wire()
+        for c in self.cycles:
+            self._cws[c.name] = [0] * len(c.node_ids)
+        self._send_cycle(zeros)
+        self._wait_feedback(time.monotonic_ns() + int(0.5e9))
+        for name in self.buses.names:
+            self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
+
+    # --- the loop -----------------------------------------------------------------------
+
+    def _measurement(self, k: int, fb: DriveFeedback) -> Measurement:
+        meas = self.sensors.measurement(k * self.period_ns, fb)
+        if self.velocity_from_position:
+            # Layouts without a velocity TPDO: backward difference of the decoded positions.
+            dq = np.zeros(6) if self._prev_q is None else (meas.q_rad - self._prev_q) / self.period_s
+            self._prev_q = meas.q_rad
+            meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
+        return meas
+
+    def _record(self, k: int, meas: Measurement, u: np.ndarray, timing: ControllerCycle) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        wall = time.time_ns()
+        mono = time.monotonic_ns()
+        rec.controller_cycle(timing, wall_ns=wall)
+        rec.joint_state(JointState(mono, wall, JOINT_NAMES, tuple(meas.q_rad.tolist()),
+                                   tuple(meas.dq_rad_s.tolist()), tuple(u.tolist())),
+                        topic="/controller/joint_state")
+        rec.wrench(Wrench(mono, wall, "sensor", tuple(meas.wrench_S.tolist())),
+                   topic="/controller/wrench_measured")
+        if self.record_internals:
+            ints = self.controller.internals()
+
+            def vec(name: str) -> tuple[float, ...]:
+                v = ints.get(name)
+                return () if v is None else tuple(np.ravel(v).tolist())
+
+            extra = {key: tuple(np.ravel(v).tolist()) for key, v in ints.items()
+                     if key not in ("X", "X_c", "X_d", "F_d")}
+            rec.task_state(TaskState(mono, wall, k, vec("X"), vec("X_c"), vec("X_d"), vec("F_d"),
+                                     extra), topic="/controller/task_state")
+
+    def run(self, n_cycles: int) -> ControlResult:
+        """Set up, then `n_cycles` control cycles; always ends torque-off (finish or safe stop)."""
+        if n_cycles <= 0:
+            raise ConfigError(f"n_cycles = {n_cycles}: must be > 0")
+        self.wait_for_boot()
+        self.configure()
+        fb = self.enable()
+        cmd_log = np.zeros((n_cycles, 6), np.int64)
+        q_log = np.zeros((n_cycles, 6), np.int64)
+        pacing = self.mode == "realtime"
+        loop = FixedPeriodLoop(replace(self.rt, period_ns=self.period_ns, pacing=pacing))
+        cmd = self.sensors.zero_torque_wire()
+        missing_cycles = 0
+        consecutive_missing = 0
+        overruns = 0
+        t_start = time.perf_counter()
+        k = 0
+        try:
+            for timing in loop.cycles(n_cycles):
+                k = timing.index
+                fb_ns: int | None = time.monotonic_ns()
+                if k > 0:
+                    self._send_cycle(cmd)  # the command of cycle k-1
+                    if pacing:
+                        # Feedback must be in before the next deadline, minus compute headroom.
+                        limit = timing.scheduled_ns + self.period_ns - self.rt.spin_margin_ns
+                    else:
+                        limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
+                    complete = self._wait_feedback(limit)
+                    if not complete:
+                        if not pacing:
+                            raise HilTimeoutError(
+                                f"cycle {k}: feedback incomplete after {self.feedback_timeout_s} s "
+                                f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
+                                f"F/T {self.ft.complete})")
+                        missing_cycles += 1
+                        consecutive_missing += 1
+                        fb_ns = None
+                        if consecutive_missing >= self.watchdog_cycles:
+                            raise SafetyStop(f"feedback missing for {consecutive_missing} cycles "
+                                             f"at cycle {k} (watchdog {self.watchdog_cycles})")
+                    else:
+                        consecutive_missing = 0
+                        fb_ns = time.monotonic_ns()
+                    fb = self._collect()
+                    if self._emcy:
+                        e = self._emcy[0]
+                        raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
+                    if any(s != State.OPERATION_ENABLED for s in self._states):
+                        raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
+                c0 = time.monotonic_ns()
+                meas = self._measurement(k, fb)
+                u = np.asarray(self.controller.update(meas), dtype=np.float64)
+                if u.shape != (6,) or not np.all(np.isfinite(u)):
+                    raise SafetyStop(f"cycle {k}: controller returned {u}")
+                cmd = self.sensors.encode_command(u)
+                compute_ns = time.monotonic_ns() - c0
+                cmd_log[k] = cmd
+                q_log[k] = fb.position_counts
+                if timing.overrun:
+                    overruns += 1
+                self._record(k, meas, u, ControllerCycle(
+                    k, timing.scheduled_ns, timing.woke_ns, compute_ns, fb_ns, timing.overrun,
+                    overruns, 0 if fb_ns is not None else 1, 0))
+                for c in self.cycles:
+                    self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+            # The last command goes out too, so the plant steps n_cycles times like the closed loop.
+            self._send_cycle(cmd)
+            self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
+        except BaseException as exc:
+            self.safe_stop(f"{type(exc).__name__}: {exc}")
+            raise
+        wall = time.perf_counter() - t_start
+        self.finish()
+        summary = loop.summary()
+        return ControlResult(
+            cycles=k + 1, period_s=self.period_s, mode=self.mode, wall_s=wall, overruns=summary.overruns,
+            missing_feedback_cycles=missing_cycles,
+            jitter_p99_us=summary.jitter.p99_us if pacing else None,
+            tau_cmd_wire=cmd_log[:k + 1], q_counts=q_log[:k + 1])
+
+
+def result_summary(r: ControlResult) -> Mapping[str, object]:
+    return {"cycles": r.cycles, "mode": r.mode, "wall_s": round(r.wall_s, 3),
+            "speed_x_real_time": round(r.speed_x_real_time, 3),
+            "overruns": r.overruns, "missing_feedback_cycles": r.missing_feedback_cycles,
+            "jitter_p99_us": r.jitter_p99_us}

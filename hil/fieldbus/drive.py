@@ -1,0 +1,437 @@
+"""An emulated CiA 402 servo drive node in cyclic synchronous torque mode (no physics).
+
+What a real CANopen drive does on the bus, driven by frames and by the plant: NMT
+(boot-up heartbeat on `start()`, start/stop/pre-operational/reset), an SDO server backed by
+python canopen's `LocalNode` and the shipped EDS (`hil/data/cia402_drive.eds`), the CiA 402
+state machine on controlword/statusword, SYNC-latched RPDOs (the last RPDO received before
+SYNC k is applied from SYNC k), SYNC-sampled TPDOs and a heartbeat producer (0x1017). The
+cyclic frames are hand-packed (`hil.fieldbus.pdo`); canopen's own PDO/NMT machinery is not
+used on the drive side because it neither sends TPDOs on SYNC nor runs without wall-clock
+threads (its heartbeat is a `send_periodic` task), which would break lock-step determinism.
+
+The drive holds no physics. The plant process, per SYNC k (canonical cycle, contracts 3):
+
+    torque_permille = drive.latch()           # RPDO latched at SYNC k: applied over [t_k-1, t_k]
+    ... plant.step(torque_permille * rated / 1000, period)  ...
+    frames = drive.sample(JointSample(...))   # TPDOs carry the state at t_k
+
+`on_sync(sample)` does both for a plant that already knows the sampled state. No method
+touches a bus: every method returns the frames to send, so N drives on one or several
+buses live in one process and time is whatever the caller says (`tick(now_ns)`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from hil.errors import ConfigError, FrameError
+from hil.fieldbus import pdo
+from hil.fieldbus.cia402 import Cia402StateMachine, State
+
+log = logging.getLogger(__name__)
+
+EDS_PATH = Path(__file__).resolve().parent.parent / "data" / "cia402_drive.eds"
+MODE_CST = 10
+DEVICE_TYPE = 0x00020192  # CiA 402, servo drive
+SUPPORTED_MODES = (0, MODE_CST)  # 0 = no mode assigned (power-on value)
+_ABORT_VALUE_RANGE = 0x06090030
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """One drive's parameters, written into its object dictionary at construction."""
+
+    node_id: int
+    rated_torque_mnm: int = 100_000  # 0x6076, mN.m
+    max_torque_permille: int = 1000  # 0x6072, per-mille of 0x6076
+    encoder_increments: int = 1 << 20  # 0x608F:1, counts per encoder_revolutions of the joint
+    encoder_revolutions: int = 1  # 0x608F:2
+    heartbeat_ms: int = 100  # 0x1017; 0 = no heartbeat
+    quick_stop_option: int = 2  # 0x605A, see hil.fieldbus.cia402
+    vendor_id: int = 0x00000000  # 0x1018 (an emulator has no CiA-assigned vendor id)
+    product_code: int = 0x00000402
+    revision: int = 0x00010000
+    serial: int = 0
+    velocity_tpdo: bool = True  # classical: also send TPDO2 (velocity) at SYNC
+    fd_slot: int | None = None  # CAN FD packed profile: slot in the broadcast command frame
+    fd_slots: int = 0  # number of slots in the broadcast command frame
+    fd_command_id: int = pdo.FD_COMMAND_ID
+    rpdo_timeout_syncs: int = 0  # >0: fault with EMCY 0x8250 after this many SYNCs without RPDO
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.node_id <= 127:
+            raise ConfigError(f"drive node_id {self.node_id} out of range 1..127")
+        if not 0 < self.max_torque_permille <= 0xFFFF:
+            raise ConfigError(f"drive {self.node_id}: max_torque_permille must be 1..65535")
+        if self.rated_torque_mnm <= 0:
+            raise ConfigError(f"drive {self.node_id}: rated_torque_mnm must be > 0")
+        if self.encoder_increments <= 0 or self.encoder_revolutions <= 0:
+            raise ConfigError(f"drive {self.node_id}: encoder resolution must be > 0")
+        if self.fd_slot is not None and not 0 <= self.fd_slot < self.fd_slots:
+            raise ConfigError(
+                f"drive {self.node_id}: fd_slot {self.fd_slot} outside 0..{self.fd_slots - 1}"
+            )
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """The joint state the plant measured at a SYNC, already in wire integers."""
+
+    position_counts: int
+    velocity_counts_s: int
+    torque_actual_permille: int | None = None  # None: report the torque the drive applied
+
+
+class _CaptureNetwork:
+    """Stands in for canopen.Network: the SDO server's responses land in a list."""
+
+    def __init__(self) -> None:
+        self.outbox: list[can.Message] = []
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        self.outbox.append(
+            can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False)
+        )
+
+    def send_periodic(self, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("the emulated drive produces its heartbeat in tick(), not a thread")
+
+    def subscribe(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def unsubscribe(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+
+class EmulatedDrive:
+    """A CiA 402 CST drive node; see the module docstring for the call sequence."""
+
+    def __init__(self, config: DriveConfig, *, eds_path: Path = EDS_PATH) -> None:
+        self.config = config
+        self.node_id = config.node_id
+        self._eds_path = eds_path
+        self._net = _CaptureNetwork()
+        self._node = canopen.LocalNode(config.node_id, str(eds_path))
+        # LocalNode registers NmtSlave.on_write (0x1017 -> a wall-clock send_periodic
+        # thread); the heartbeat here is produced by tick() instead.
+        self._node._write_callbacks.clear()
+        self._node.sdo.network = self._net  # type: ignore[assignment]
+        self._node.add_read_callback(self._on_sdo_read)
+        self._node.add_write_callback(self._on_sdo_write)
+        self.sm = Cia402StateMachine(quick_stop_option=config.quick_stop_option)
+        self._rpdo_id = pdo.RPDO1_BASE + self.node_id
+        self._sdo_rx_id = pdo.SDO_RX_BASE + self.node_id
+        self.sync_id = config.fd_command_id if config.fd_slot is not None else pdo.SYNC_ID
+        self.nmt_state = pdo.HB_BOOTUP
+        self._reset_application()
+
+    # --- configuration / identity -------------------------------------------------------
+
+    def _reset_application(self) -> None:
+        """Power-on values (NMT reset node): the config's parameters, no mode, torque off."""
+        c = self.config
+        self._node.data_store.clear()
+        self._store(0x1018, 1, c.vendor_id)
+        self._store(0x1018, 2, c.product_code)
+        self._store(0x1018, 3, c.revision)
+        self._store(0x1018, 4, c.serial)
+        self._store(0x1017, 0, c.heartbeat_ms)
+        self._store(0x605A, 0, c.quick_stop_option)
+        self._store(0x6072, 0, c.max_torque_permille)
+        self._store(0x6076, 0, c.rated_torque_mnm)
+        self._store(0x608F, 1, c.encoder_increments)
+        self._store(0x608F, 2, c.encoder_revolutions)
+        self.mode = 0
+        self.max_torque_permille = c.max_torque_permille
+        self.rated_torque_mnm = c.rated_torque_mnm
+        self.heartbeat_ms = c.heartbeat_ms
+        self.sm = Cia402StateMachine(quick_stop_option=c.quick_stop_option)
+        self.error_code = 0
+        self.error_register = 0
+        self._pending_cw = 0
+        self._pending_torque = 0
+        self._applied_torque = 0
+        self._limit_active = False
+        self._syncs_without_rpdo = 0
+        self._position = 0
+        self._velocity = 0
+        self._torque_actual = 0
+        self._queued: list[can.Message] = []
+        self._next_heartbeat_ns: int | None = None
+
+    def _store(self, index: int, subindex: int, value: int) -> None:
+        obj = self._node._find_object(index, subindex)
+        self._node.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
+
+    def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
+        if index == 0x6041:
+            return self.statusword
+        if index == 0x6061:
+            return self.mode
+        if index == 0x6064:
+            return self._position
+        if index == 0x606C:
+            return self._velocity
+        if index == 0x6077:
+            return self._torque_actual
+        if index == 0x603F:
+            return self.error_code
+        if index == 0x1001:
+            return self.error_register
+        if index == 0x6040:
+            return self._pending_cw
+        if index == 0x6071:
+            return self._pending_torque
+        return None
+
+    def _on_sdo_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        value = od.decode_raw(data)
+        if index == 0x6060:
+            if value not in SUPPORTED_MODES:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)  # only CST (10) is implemented
+            self.mode = value
+        elif index == 0x6072:
+            self.max_torque_permille = value
+        elif index == 0x6076:
+            if value == 0:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            self.rated_torque_mnm = value
+        elif index == 0x1017:
+            self.heartbeat_ms = value
+            self._next_heartbeat_ns = None
+        elif index == 0x605A:
+            self.sm.quick_stop_option = value
+        elif index == 0x6040:
+            self._pending_cw = value
+        elif index == 0x6071:
+            self._pending_torque = value
+
+    # --- NMT, heartbeat -----------------------------------------------------------------
+
+    def start(self) -> list[can.Message]:
+        """Power on: initialisation -> pre-operational, the boot-up heartbeat frame."""
+        self._reset_application()
+        self.sm.boot()
+        self.nmt_state = pdo.HB_PRE_OPERATIONAL
+        return [pdo.encode_heartbeat(self.node_id, pdo.HB_BOOTUP)]
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        """Heartbeat producer: one frame each 0x1017 ms, on the caller's clock."""
+        out = self._flush()
+        if self.heartbeat_ms <= 0 or self.nmt_state == pdo.HB_BOOTUP:
+            return out
+        if self._next_heartbeat_ns is None:
+            self._next_heartbeat_ns = now_ns
+        if now_ns >= self._next_heartbeat_ns:
+            out.append(pdo.encode_heartbeat(self.node_id, self.nmt_state))
+            period_ns = self.heartbeat_ms * 1_000_000
+            # Next slot on the period grid: a late tick does not accumulate drift.
+            missed = (now_ns - self._next_heartbeat_ns) // period_ns
+            self._next_heartbeat_ns += (missed + 1) * period_ns
+        return out
+
+    def _on_nmt(self, msg: can.Message) -> list[can.Message]:
+        cmd, target = pdo.decode_nmt(msg)
+        if target not in (0, self.node_id) or self.nmt_state == pdo.HB_BOOTUP:
+            return []
+        if cmd == pdo.NMT_START:
+            self.nmt_state = pdo.HB_OPERATIONAL
+        elif cmd == pdo.NMT_STOP:
+            self.nmt_state = pdo.HB_STOPPED
+        elif cmd == pdo.NMT_PRE_OPERATIONAL:
+            self.nmt_state = pdo.HB_PRE_OPERATIONAL
+        elif cmd == pdo.NMT_RESET_NODE:
+            return self.start()
+        elif cmd == pdo.NMT_RESET_COMMUNICATION:
+            self._node.sdo._buffer = None
+            self.nmt_state = pdo.HB_PRE_OPERATIONAL
+            self._next_heartbeat_ns = None
+            return [pdo.encode_heartbeat(self.node_id, pdo.HB_BOOTUP)]
+        if self.nmt_state != pdo.HB_OPERATIONAL and self.sm.torque_enabled:
+            # Leaving OPERATIONAL stops PDOs: a real drive treats that as a comm fault.
+            return self.fault(pdo.EMCY_RPDO_TIMEOUT)
+        return []
+
+    # --- frames in ----------------------------------------------------------------------
+
+    def on_frame(self, msg: can.Message) -> list[can.Message]:
+        """Handle one received frame (NMT, SDO, RPDO, FD command); returns frames to send.
+
+        SYNC (and the FD command frame's SYNC role) is *not* acted on here: the plant
+        calls `latch()` / `sample()` so that it controls the order with the physics step.
+        Malformed frames never raise: a drive ignores them or answers with EMCY, as on a
+        real bus.
+        """
+        can_id = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return []
+        try:
+            if can_id == pdo.NMT_ID:
+                return self._on_nmt(msg)
+            if self.nmt_state == pdo.HB_BOOTUP:
+                return []
+            if can_id == self._sdo_rx_id:
+                if self.nmt_state == pdo.HB_STOPPED or len(msg.data) != 8:
+                    return []
+                self._node.sdo.on_request(can_id, msg.data, msg.timestamp)
+                out = self._net.outbox
+                self._net.outbox = []
+                return out
+            if self.nmt_state != pdo.HB_OPERATIONAL:
+                return []
+            if can_id == self._rpdo_id:
+                if len(msg.data) != pdo.RPDO1_LEN:
+                    return [self._emcy(pdo.EMCY_PDO_LENGTH)]
+                _, self._pending_cw, self._pending_torque = pdo.decode_rpdo1(msg)
+                self._syncs_without_rpdo = 0
+                return []
+            if self.config.fd_slot is not None and can_id == self.config.fd_command_id:
+                if len(msg.data) != pdo.fd_command_length(self.config.fd_slots):
+                    return [self._emcy(pdo.EMCY_PDO_LENGTH)]
+                self._pending_cw, self._pending_torque = pdo.decode_fd_command_slot(
+                    msg, self.config.fd_slot, self.config.fd_slots
+                )
+                self._syncs_without_rpdo = 0
+                return []
+        except FrameError as exc:
+            log.debug("drive %d ignores frame 0x%03X: %s", self.node_id, can_id, exc)
+        return []
+
+    # --- SYNC: latch and sample ---------------------------------------------------------
+
+    def latch(self) -> int:
+        """SYNC: apply the last received RPDO; returns the torque applied, per-mille of 0x6076.
+
+        Zero unless NMT operational, CiA 402 OPERATION ENABLED and mode CST (0x6061 = 10);
+        clamped at +-0x6072.
+        """
+        if self.nmt_state != pdo.HB_OPERATIONAL:
+            self._applied_torque = 0
+            return 0
+        prev = self.sm.state
+        self.sm.cycle()  # complete fault reaction / quick stop entered at an earlier SYNC
+        self.sm.apply_controlword(self._pending_cw)
+        if prev == State.FAULT and self.sm.state == State.SWITCH_ON_DISABLED:
+            self.error_code = 0
+            self.error_register = 0
+            self._queued.append(self._emcy(pdo.EMCY_NO_ERROR))  # CiA 301: "error reset"
+        timeout = self.config.rpdo_timeout_syncs
+        if timeout > 0 and self.sm.torque_enabled:
+            self._syncs_without_rpdo += 1
+            if self._syncs_without_rpdo > timeout:
+                self._queued.extend(self.fault(pdo.EMCY_RPDO_TIMEOUT))
+        torque = 0
+        self._limit_active = False
+        if self.sm.torque_enabled and self.mode == MODE_CST:
+            limit = self.max_torque_permille
+            torque = self._pending_torque
+            if torque > limit:
+                torque, self._limit_active = limit, True
+            elif torque < -limit:
+                torque, self._limit_active = -limit, True
+        self._applied_torque = torque
+        return torque
+
+    def sample(self, sample: JointSample) -> list[can.Message]:
+        """SYNC: sample the plant's values into the TPDOs; returns the frames to send."""
+        self._position = sample.position_counts
+        self._velocity = sample.velocity_counts_s
+        tq = sample.torque_actual_permille
+        self._torque_actual = self._applied_torque if tq is None else tq
+        out = self._flush()
+        if self.nmt_state != pdo.HB_OPERATIONAL:
+            return out
+        sw = self.statusword
+        try:
+            if self.config.fd_slot is not None:
+                out.append(
+                    pdo.encode_fd_tpdo(
+                        self.node_id, sw, self._position, self._velocity, self._torque_actual
+                    )
+                )
+                return out
+            out.append(pdo.encode_tpdo1(self.node_id, sw, self._position, self._torque_actual))
+            if self.config.velocity_tpdo:
+                out.append(
+                    pdo.encode_tpdo2(self.node_id, self._velocity, self.error_code, self.mode)
+                )
+        except FrameError as exc:
+            raise ConfigError(
+                f"drive {self.node_id}: sampled value does not fit its TPDO ({exc}); "
+                "check the encoder resolution 0x608F and the torque scaling"
+            ) from None
+        return out
+
+    def on_sync(self, sample: JointSample) -> tuple[int, list[can.Message]]:
+        """`latch()` then `sample(sample)`: applied torque per-mille and the TPDO frames."""
+        torque = self.latch()
+        return torque, self.sample(sample)
+
+    # --- faults, status -----------------------------------------------------------------
+
+    def fault(self, error_code: int) -> list[can.Message]:
+        """Enter FAULT REACTION ACTIVE (torque off) and produce the EMCY frame."""
+        self.sm.fault()
+        self.error_code = error_code
+        self.error_register |= 0x01  # generic error
+        self._applied_torque = 0
+        return [self._emcy(error_code)]
+
+    def _emcy(self, code: int) -> can.Message:
+        return pdo.encode_emcy(self.node_id, code, self.error_register)
+
+    def _flush(self) -> list[can.Message]:
+        out, self._queued = self._queued, []
+        return out
+
+    @property
+    def statusword(self) -> int:
+        return self.sm.statusword(limit_active=self._limit_active)
+
+    @property
+    def applied_torque_permille(self) -> int:
+        return self._applied_torque
+
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+
+class DriveHost:
+    """N drives sharing one bus: routes each frame to the drives it concerns."""
+
+    def __init__(self, drives: list[EmulatedDrive]) -> None:
+        ids = [d.node_id for d in drives]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"duplicate node ids on one bus: {sorted(ids)}")
+        self.drives = drives
+        self._by_id: dict[int, EmulatedDrive] = {}
+        for d in drives:
+            for cob in (pdo.RPDO1_BASE + d.node_id, pdo.SDO_RX_BASE + d.node_id):
+                self._by_id[cob] = d
+        self._broadcast_ids = {pdo.NMT_ID} | {
+            d.config.fd_command_id for d in drives if d.config.fd_slot is not None
+        }
+        self.sync_ids = frozenset(d.sync_id for d in drives)
+
+    def start(self) -> list[can.Message]:
+        return [m for d in self.drives for m in d.start()]
+
+    def on_frame(self, msg: can.Message) -> list[can.Message]:
+        if msg.arbitration_id in self._broadcast_ids:
+            return [m for d in self.drives for m in d.on_frame(msg)]
+        d = self._by_id.get(msg.arbitration_id)
+        return d.on_frame(msg) if d is not None else []
+
+    def is_sync(self, msg: can.Message) -> bool:
+        return msg.arbitration_id in self.sync_ids and not msg.is_extended_id
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        return [m for d in self.drives for m in d.tick(now_ns)]

@@ -1,0 +1,336 @@
+"""Bus topology as configuration, and the bus time it costs per control cycle.
+
+A layout names the buses, says which drive node ids (and which joint each is) and which
+F/T sensor live on each, classical CAN or CAN FD, and the bitrates. From it this module
+derives the frames every cycle puts on each bus, their worst-case duration and the load
+at the control period; it refuses a layout over 100 % (ConfigError) and warns above
+`warn_load`. vcan and Zenoh deliver frames instantly, so `BusTimeModel` gives a
+co-simulation the time a real bus would need (arbitration by ID, frames serialised).
+
+Frame length in bits, worst-case stuffing (Linux include/linux/can/length.h):
+- classical: stuff(H + 8n + 16) + 9 + 3, H = 19 (11-bit ID) or 39 (29-bit ID),
+  stuff(x) = x + (x - 1) // 4; for an 11-bit ID this is exactly 55 + 10 n.
+- CAN FD: stuff(H + 8n) + CRC + 9 + 3, H = 22 / 41, CRC field (stuff count, CRC,
+  fixed stuff bits, delimiter) = 28 bits for n <= 16, 33 for n > 16.
+- With bit-rate switch the frame splits at BRS and at the CRC delimiter. Counted at the
+  nominal rate (worst case, both boundary bits nominal): the stuffed arbitration part
+  SOF..BRS (17 bits -> 21 stuffed; 29-bit: 36 -> 44), the CRC delimiter, ACK slot,
+  ACK delimiter, EOF and intermission (1 + 9 + 3): 34 bits for an 11-bit ID. The rest
+  runs at the data rate. 64 bytes at 1/5 Mbit/s: 34 us + 678 bits / 5 = 169.6 us.
+"""
+
+from __future__ import annotations
+
+import logging
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.errors import ConfigError
+from hil.fieldbus import pdo
+from hil.fieldbus.ftsensor import FtSensorConfig
+
+log = logging.getLogger(__name__)
+
+LAYOUT_DIR = Path(__file__).resolve().parent.parent / "data" / "layouts"
+PROFILES = ("cia402", "fd_packed")
+
+
+def _stuffed(bits: int) -> int:
+    return bits + (bits - 1) // 4
+
+
+def frame_bits(length: int, *, fd: bool = False, extended: bool = False) -> int:
+    """Worst-case bits on the wire of one data frame incl. 3 bits intermission."""
+    if fd:
+        if length not in pdo.FD_LENGTHS:
+            raise ConfigError(f"CAN FD payload length {length} invalid (one of {pdo.FD_LENGTHS})")
+        header = 41 if extended else 22
+        crc = 28 if length <= 16 else 33
+        return _stuffed(header + 8 * length) + crc + 9 + 3
+    if not 0 <= length <= 8:
+        raise ConfigError(f"classical CAN payload length {length} invalid (0..8)")
+    header = 39 if extended else 19
+    return _stuffed(header + 8 * length + 16) + 9 + 3
+
+
+def fd_nominal_bits(*, extended: bool = False) -> int:
+    """Bits of a BRS frame that run at the nominal rate (see module docstring)."""
+    return _stuffed(36 if extended else 17) + 1 + 9 + 3
+
+
+def frame_time_ns(
+    length: int,
+    *,
+    nominal_bitrate: int,
+    data_bitrate: int | None = None,
+    fd: bool = False,
+    brs: bool = False,
+    extended: bool = False,
+) -> float:
+    """Worst-case duration of one frame in ns (float: 1 Mbit/s bits are whole us)."""
+    total = frame_bits(length, fd=fd, extended=extended)
+    if fd and brs:
+        if not data_bitrate:
+            raise ConfigError("a CAN FD frame with bit-rate switch needs data_bitrate")
+        nominal = fd_nominal_bits(extended=extended)
+        return nominal * 1e9 / nominal_bitrate + (total - nominal) * 1e9 / data_bitrate
+    return total * 1e9 / nominal_bitrate
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """One frame a cycle puts on a bus."""
+
+    name: str
+    can_id: int
+    length: int
+    fd: bool = False
+    brs: bool = False
+    extended: bool = False
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    name: str
+    node_ids: tuple[int, ...]
+    joints: tuple[int, ...]  # joint index (0-based) of each node id, same order
+    fd: bool = False
+    nominal_bitrate: int = 1_000_000
+    data_bitrate: int | None = None
+    profile: str = "cia402"
+    velocity_tpdo: bool = True
+    sync_counter: bool = False
+    fd_command_id: int = pdo.FD_COMMAND_ID
+    ft_sensor: FtSensorConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ConfigError(f"bus {self.name}: profile {self.profile!r} not in {PROFILES}")
+        if len(self.node_ids) != len(self.joints):
+            raise ConfigError(f"bus {self.name}: node_ids and joints must have equal length")
+        if self.profile == "fd_packed" and not self.fd:
+            raise ConfigError(f"bus {self.name}: profile fd_packed needs fd = true")
+        if self.fd and self.data_bitrate is None:
+            raise ConfigError(f"bus {self.name}: a CAN FD bus needs data_bitrate")
+        if self.nominal_bitrate <= 0:
+            raise ConfigError(f"bus {self.name}: nominal_bitrate must be > 0")
+
+    @property
+    def fd_packed(self) -> bool:
+        return self.profile == "fd_packed"
+
+    def cycle_frames(self) -> list[FrameSpec]:
+        """Every frame of one control cycle on this bus, in send order."""
+        frames: list[FrameSpec] = []
+        if self.fd_packed:
+            n = pdo.fd_command_length(len(self.node_ids))
+            frames.append(FrameSpec("FD_COMMAND", self.fd_command_id, n, True, True))
+            for nid in self.node_ids:
+                frames.append(FrameSpec(f"FD_TPDO_{nid}", pdo.TPDO1_BASE + nid, 12, True, True))
+        else:
+            for nid in self.node_ids:
+                frames.append(FrameSpec(f"RPDO1_{nid}", pdo.RPDO1_BASE + nid, pdo.RPDO1_LEN))
+            frames.append(FrameSpec("SYNC", pdo.SYNC_ID, 1 if self.sync_counter else 0))
+            for nid in self.node_ids:
+                frames.append(FrameSpec(f"TPDO1_{nid}", pdo.TPDO1_BASE + nid, pdo.TPDO1_LEN))
+                if self.velocity_tpdo:
+                    frames.append(FrameSpec(f"TPDO2_{nid}", pdo.TPDO2_BASE + nid, pdo.TPDO2_LEN))
+        if self.ft_sensor is not None:
+            a, b = self.ft_sensor.frame_ids
+            # ATI Net F/T speaks classical CAN; an FD controller carries those frames as is.
+            frames.append(FrameSpec("FT_A", a, 8))
+            frames.append(FrameSpec("FT_B", b, 8))
+        return frames
+
+    def spec_time_ns(self, spec: FrameSpec) -> float:
+        return frame_time_ns(
+            spec.length,
+            nominal_bitrate=self.nominal_bitrate,
+            data_bitrate=self.data_bitrate,
+            fd=spec.fd,
+            brs=spec.brs,
+            extended=spec.extended,
+        )
+
+    def message_time_ns(self, msg: can.Message) -> float:
+        """Worst-case duration of a python-can frame on this bus."""
+        return frame_time_ns(
+            len(msg.data),
+            nominal_bitrate=self.nominal_bitrate,
+            data_bitrate=self.data_bitrate,
+            fd=msg.is_fd,
+            brs=msg.bitrate_switch,
+            extended=msg.is_extended_id,
+        )
+
+    def cycle_time_ns(self) -> float:
+        return sum(self.spec_time_ns(s) for s in self.cycle_frames())
+
+    def drive_profile(self, node_id: int) -> dict[str, object]:
+        """The DriveConfig fields this bus imposes on drive `node_id`."""
+        if node_id not in self.node_ids:
+            raise ConfigError(f"node {node_id} is not on bus {self.name} ({self.node_ids})")
+        if self.fd_packed:
+            return {
+                "velocity_tpdo": False,
+                "fd_slot": self.node_ids.index(node_id),
+                "fd_slots": len(self.node_ids),
+                "fd_command_id": self.fd_command_id,
+            }
+        return {"velocity_tpdo": self.velocity_tpdo}
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    bus: str
+    frames: int
+    time_ns: float
+    load: float  # fraction of the period
+
+
+@dataclass(frozen=True)
+class Layout:
+    name: str
+    period_ns: int
+    buses: tuple[BusConfig, ...]
+    warn_load: float = 0.8
+    description: str = ""
+    _check: bool = field(default=True, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.period_ns <= 0:
+            raise ConfigError(f"layout {self.name}: period must be > 0")
+        seen: dict[int, str] = {}
+        joints: list[int] = []
+        for b in self.buses:
+            for nid in b.node_ids:
+                if nid in seen:
+                    raise ConfigError(f"layout {self.name}: node {nid} on {seen[nid]} and {b.name}")
+                seen[nid] = b.name
+            joints.extend(b.joints)
+        if sorted(joints) != list(range(len(joints))):
+            raise ConfigError(
+                f"layout {self.name}: joints {sorted(joints)} must be 0..n-1, once each"
+            )
+        if self._check:
+            self.check(self.period_ns)
+
+    @property
+    def n_joints(self) -> int:
+        return sum(len(b.joints) for b in self.buses)
+
+    def joint_map(self) -> list[tuple[str, int]]:
+        """(bus name, node id) of joint 0, 1, ..."""
+        out: list[tuple[str, int]] = [("", 0)] * self.n_joints
+        for b in self.buses:
+            for j, nid in zip(b.joints, b.node_ids, strict=True):
+                out[j] = (b.name, nid)
+        return out
+
+    def ft_bus(self) -> BusConfig | None:
+        for b in self.buses:
+            if b.ft_sensor is not None:
+                return b
+        return None
+
+    def loads(self, period_ns: int | None = None) -> list[BusLoad]:
+        p = self.period_ns if period_ns is None else period_ns
+        return [
+            BusLoad(b.name, len(b.cycle_frames()), b.cycle_time_ns(), b.cycle_time_ns() / p)
+            for b in self.buses
+        ]
+
+    def check(self, period_ns: int | None = None) -> list[BusLoad]:
+        """Refuse a bus over 100 % at the period; log a warning above warn_load."""
+        loads = self.loads(period_ns)
+        p = self.period_ns if period_ns is None else period_ns
+        for bl in loads:
+            if bl.load > 1.0:
+                raise ConfigError(
+                    f"layout {self.name}: bus {bl.bus} needs {bl.time_ns / 1e3:.1f} us per "
+                    f"{p / 1e3:.0f} us cycle ({100 * bl.load:.1f} % load, worst-case stuffing); "
+                    "split the nodes over more buses, use CAN FD or a longer period"
+                )
+            if bl.load > self.warn_load:
+                log.warning(
+                    "layout %s: bus %s at %.1f %% load (%d frames, %.1f us per %.0f us)",
+                    self.name,
+                    bl.bus,
+                    100 * bl.load,
+                    bl.frames,
+                    bl.time_ns / 1e3,
+                    p / 1e3,
+                )
+        return loads
+
+
+def _bus_from_dict(d: dict[str, Any]) -> BusConfig:
+    ft = d.get("ft_sensor")
+    ft_cfg = FtSensorConfig(**ft) if isinstance(ft, dict) else None
+    known = {f for f in BusConfig.__dataclass_fields__ if f != "ft_sensor"}
+    unknown = set(d) - known - {"ft_sensor"}
+    if unknown:
+        raise ConfigError(f"bus {d.get('name')}: unknown keys {sorted(unknown)}")
+    kw = {k: v for k, v in d.items() if k in known}
+    for k in ("node_ids", "joints"):
+        kw[k] = tuple(kw.get(k, ()))
+    return BusConfig(ft_sensor=ft_cfg, **kw)
+
+
+def load_layout(path: Path | str, *, check: bool = True) -> Layout:
+    """Read a layout TOML; a bare name means `hil/data/layouts/<name>.toml`."""
+    p = Path(path)
+    if p.suffix != ".toml":
+        p = LAYOUT_DIR / f"{p}.toml"
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"layout file {p} not found (shipped: {shipped_layouts()})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"layout file {p}: {exc}") from None
+    try:
+        buses = tuple(_bus_from_dict(b) for b in data["bus"])
+        return Layout(
+            name=data["name"],
+            period_ns=int(data["period_us"]) * 1000,
+            buses=buses,
+            warn_load=float(data.get("warn_load", 0.8)),
+            description=str(data.get("description", "")),
+            _check=check,
+        )
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"layout file {p}: missing or bad field {exc}") from None
+
+
+def shipped_layouts() -> list[str]:
+    return sorted(p.stem for p in LAYOUT_DIR.glob("*.toml"))
+
+
+class BusTimeModel:
+    """When frames queued on one bus are delivered: CAN arbitration, one frame at a time.
+
+    `deliveries` takes (ready time ns, frame) pairs and returns (delivery time ns, frame)
+    in bus order: whenever the bus is idle, the lowest ID among the frames ready wins
+    (the ID with most leading dominant bits), and a frame is delivered when its last bit
+    (incl. intermission) has passed. Error frames and retransmissions are not modelled.
+    """
+
+    def __init__(self, bus: BusConfig) -> None:
+        self.bus = bus
+
+    def deliveries(self, queued: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
+        pending = sorted(queued, key=lambda t: t[0])
+        out: list[tuple[int, can.Message]] = []
+        t = 0.0
+        while pending:
+            t = max(t, float(pending[0][0]))
+            ready = [q for q in pending if q[0] <= t]
+            win = min(ready, key=lambda q: (q[1].arbitration_id, q[0]))
+            pending.remove(win)
+            t += self.bus.message_time_ns(win[1])
+            out.append((round(t), win[1]))
+        return out

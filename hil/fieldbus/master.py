@@ -1,0 +1,279 @@
+"""Controller-side helpers: configure CiA 402 drives, bring them up, run the cyclic codec.
+
+Setup goes through python canopen (SDO client of a `RemoteNode` built from the shipped
+EDS, NMT), because that is what it does well; the cyclic path is the hand-packed
+`hil.fieldbus.pdo` codec on the bare python-can Bus. Setup runs a canopen Notifier on the
+caller's bus only for its duration and stops it (without shutting the bus down) before
+returning, so the cyclic loop can `bus.recv()` directly afterwards.
+
+Sequence of the controller process, per bus:
+
+    infos = configure_drives(bus, node_ids)          # identity, 0x6060 = 10, limits, encoder
+    nmt_start(bus)                                   # all nodes OPERATIONAL
+    codec = CyclicCodec(node_ids, fd_packed=..., velocity_tpdo=...)
+    enable_operation(bus, codec, period_s=...)       # 0x06 -> 0x0F via the cyclic frames
+    loop: bus.send(codec.cycle_frames(cws, torques)); feed codec.feedback.on_frame(msg)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import canopen
+
+from hil.errors import ConfigError, HilTimeoutError, ProtocolError
+from hil.fieldbus import pdo
+from hil.fieldbus.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_SHUTDOWN,
+    State,
+    state_from_statusword,
+)
+from hil.fieldbus.drive import DEVICE_TYPE, EDS_PATH, MODE_CST
+
+
+@dataclass(frozen=True)
+class DriveInfo:
+    """What the master read from one drive over SDO."""
+
+    node_id: int
+    device_type: int
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial: int
+    rated_torque_mnm: int
+    max_torque_permille: int
+    encoder_increments: int
+    encoder_revolutions: int
+    mode_display: int
+
+
+def configure_drives(
+    bus: can.BusABC,
+    node_ids: Sequence[int],
+    *,
+    eds_path: Path = EDS_PATH,
+    sdo_timeout_s: float = 0.5,
+    max_torque_permille: Mapping[int, int] | None = None,
+) -> dict[int, DriveInfo]:
+    """SDO setup of each drive: check 0x1000, read 0x1018, write 0x6060 = 10 and check 0x6061.
+
+    `max_torque_permille` (node id -> value) writes 0x6072 before reading it back.
+    Raises ProtocolError when a node is not a CiA 402 drive or refuses CST, HilTimeoutError
+    when it does not answer.
+    """
+    network = canopen.Network(bus)
+    network.notifier = can.Notifier(bus, network.listeners, 0.05)
+    try:
+        out: dict[int, DriveInfo] = {}
+        for node_id in node_ids:
+            node = canopen.RemoteNode(node_id, str(eds_path))
+            network.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+            node.sdo.MAX_RETRIES = 0
+            try:
+                device_type = node.sdo[0x1000].raw
+                if device_type & 0xFFFF != DEVICE_TYPE & 0xFFFF:
+                    raise ProtocolError(
+                        f"node {node_id}: device type 0x{device_type:08X} is not CiA 402 "
+                        f"(expected 0x{DEVICE_TYPE:08X}); check the node id / bus config"
+                    )
+                if max_torque_permille and node_id in max_torque_permille:
+                    node.sdo[0x6072].raw = max_torque_permille[node_id]
+                node.sdo[0x6060].raw = MODE_CST
+                mode = node.sdo[0x6061].raw
+                if mode != MODE_CST:
+                    raise ProtocolError(
+                        f"node {node_id}: 0x6061 reads {mode} after writing 0x6060 = 10 (CST)"
+                    )
+                ident = node.sdo[0x1018]
+                out[node_id] = DriveInfo(
+                    node_id=node_id,
+                    device_type=device_type,
+                    vendor_id=ident[1].raw,
+                    product_code=ident[2].raw,
+                    revision=ident[3].raw,
+                    serial=ident[4].raw,
+                    rated_torque_mnm=node.sdo[0x6076].raw,
+                    max_torque_permille=node.sdo[0x6072].raw,
+                    encoder_increments=node.sdo[0x608F][1].raw,
+                    encoder_revolutions=node.sdo[0x608F][2].raw,
+                    mode_display=mode,
+                )
+            except canopen.SdoCommunicationError as exc:
+                raise HilTimeoutError(
+                    f"node {node_id}: no SDO answer within {sdo_timeout_s} s ({exc}); "
+                    "is the drive powered and on this bus?"
+                ) from None
+            except canopen.SdoAbortedError as exc:
+                raise ProtocolError(f"node {node_id}: SDO aborted: {exc}") from None
+        return out
+    finally:
+        network.notifier.stop(0.5)
+        network.notifier = None
+
+
+def nmt_start(bus: can.BusABC, node_id: int = 0) -> None:
+    """NMT start remote node (0 = all nodes)."""
+    bus.send(pdo.encode_nmt(pdo.NMT_START, node_id))
+
+
+class Feedback:
+    """The feedback of one cycle from a bus's drives, as wire integers (index = slot)."""
+
+    def __init__(self, node_ids: Sequence[int], *, fd_packed: bool, velocity_tpdo: bool) -> None:
+        self.node_ids = tuple(node_ids)
+        n = len(self.node_ids)
+        self._slot = {nid: i for i, nid in enumerate(self.node_ids)}
+        self._fd = fd_packed
+        self._vel = velocity_tpdo and not fd_packed
+        self.statusword = [0] * n
+        self.position_counts = [0] * n
+        self.velocity_counts_s = [0] * n
+        self.torque_permille = [0] * n
+        self.error_code = [0] * n
+        self._expected = n * (2 if self._vel else 1)
+        self._seen: set[int] = set()
+
+    def reset(self) -> None:
+        self._seen.clear()
+
+    @property
+    def complete(self) -> bool:
+        return len(self._seen) >= self._expected
+
+    def on_frame(self, msg: can.Message) -> bool:
+        """Take a TPDO of this bus's drives; returns False for any other frame."""
+        can_id = msg.arbitration_id
+        base = can_id & 0x780
+        node = can_id & 0x7F
+        slot = self._slot.get(node)
+        if slot is None or msg.is_extended_id:
+            return False
+        if base == pdo.TPDO1_BASE:
+            if self._fd:
+                _, sw, pos, vel, tq = pdo.decode_fd_tpdo(msg)
+                self.velocity_counts_s[slot] = vel
+            else:
+                _, sw, pos, tq = pdo.decode_tpdo1(msg)
+            self.statusword[slot] = sw
+            self.position_counts[slot] = pos
+            self.torque_permille[slot] = tq
+            self._seen.add(can_id)
+            return True
+        if base == pdo.TPDO2_BASE and self._vel:
+            _, vel, err, _mode = pdo.decode_tpdo2(msg)
+            self.velocity_counts_s[slot] = vel
+            self.error_code[slot] = err
+            self._seen.add(can_id)
+            return True
+        return False
+
+    def states(self) -> list[State]:
+        return [state_from_statusword(sw) for sw in self.statusword]
+
+
+class CyclicCodec:
+    """Per-bus cyclic frames of the controller: commands out, feedback in."""
+
+    def __init__(
+        self,
+        node_ids: Sequence[int],
+        *,
+        fd_packed: bool = False,
+        velocity_tpdo: bool = True,
+        fd_command_id: int = pdo.FD_COMMAND_ID,
+        sync_counter: bool = False,
+    ) -> None:
+        if not node_ids:
+            raise ConfigError("CyclicCodec needs at least one node id")
+        self.node_ids = tuple(node_ids)
+        self.fd_packed = fd_packed
+        self.fd_command_id = fd_command_id
+        self._counter = 0 if sync_counter else None
+        self.feedback = Feedback(node_ids, fd_packed=fd_packed, velocity_tpdo=velocity_tpdo)
+
+    def cycle_frames(
+        self, controlwords: Sequence[int], torques_permille: Sequence[int]
+    ) -> list[can.Message]:
+        """The frames of one cycle, in send order: RPDOs then SYNC, or the FD command alone."""
+        self.feedback.reset()
+        if self.fd_packed:
+            return [
+                pdo.encode_fd_command(
+                    list(zip(controlwords, torques_permille, strict=True)), self.fd_command_id
+                )
+            ]
+        frames = [
+            pdo.encode_rpdo1(nid, cw, tq)
+            for nid, cw, tq in zip(self.node_ids, controlwords, torques_permille, strict=True)
+        ]
+        if self._counter is None:
+            frames.append(pdo.encode_sync())
+        else:
+            self._counter = self._counter % 240 + 1
+            frames.append(pdo.encode_sync(self._counter))
+        return frames
+
+
+def next_controlword(state: State, previous_cw: int) -> int:
+    """The controlword that moves a drive one step towards OPERATION ENABLED."""
+    if state == State.FAULT:
+        # Rising edge of bit 7: send 0 first if bit 7 was already high.
+        return CW_DISABLE_VOLTAGE if previous_cw & CW_FAULT_RESET else CW_FAULT_RESET
+    if state == State.SWITCH_ON_DISABLED:
+        return CW_SHUTDOWN
+    if state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED):
+        return CW_ENABLE_OPERATION
+    if state == State.QUICK_STOP_ACTIVE:
+        return CW_DISABLE_VOLTAGE
+    return CW_DISABLE_VOLTAGE  # not ready / fault reaction: wait
+
+
+def enable_operation(
+    bus: can.BusABC,
+    codec: CyclicCodec,
+    *,
+    period_s: float = 0.001,
+    timeout_s: float = 2.0,
+    on_other: Callable[[can.Message], None] | None = None,
+) -> list[int]:
+    """Walk every drive to OPERATION ENABLED with zero torque; returns the last controlwords.
+
+    Each cycle sends the cyclic frames (so SYNC-latched RPDOs take effect) and waits up to
+    `period_s` for the feedback; frames that are not this bus's TPDOs go to `on_other`.
+    """
+    n = len(codec.node_ids)
+    cws = [CW_DISABLE_VOLTAGE] * n
+    zeros = [0] * n
+    deadline = time.monotonic() + timeout_s
+    fb = codec.feedback
+    while True:
+        for m in codec.cycle_frames(cws, zeros):
+            bus.send(m)
+        cycle_end = time.monotonic() + period_s
+        while not fb.complete:
+            left = cycle_end - time.monotonic()
+            if left <= 0:
+                break
+            msg = bus.recv(left)
+            if msg is not None and not fb.on_frame(msg) and on_other is not None:
+                on_other(msg)
+        if fb.complete:
+            states = fb.states()
+            if all(s == State.OPERATION_ENABLED for s in states):
+                return cws
+            cws = [next_controlword(s, cw) for s, cw in zip(states, cws, strict=True)]
+        if time.monotonic() > deadline:
+            states = fb.states()
+            raise HilTimeoutError(
+                f"drives {list(codec.node_ids)} not OPERATION ENABLED within {timeout_s} s "
+                f"(states {[s.name for s in states]}, feedback complete={fb.complete})"
+            )

@@ -1,0 +1,239 @@
+"""The plant side of the HIL: six emulated CiA 402 drives and an F/T sensor around the arm FMU.
+
+It holds no controller. It speaks only what the hardware speaks: NMT, SDO, SYNC, RPDOs in,
+TPDOs, heartbeats, EMCY and the sensor's frames out. Its one cycle, on SYNC k (a SYNC, or
+the CAN FD command frame that doubles as SYNC, seen on every bus of the layout):
+
+    torques = [drive.latch()]                 # per-mille latched from the last RPDO, clamped
+    if running: y = plant.step(torques in N.m, period)   # physics over [t_k-1, t_k]
+    plant.set_environment(env(t_k))
+    wire = sensors.encode_feedback(y, torques, rng)      # counts, counts/s, per-mille, F/T counts
+    send each drive's TPDOs and the sensor's frames
+
+which is the canonical cycle of `hil/closed_loop.py` split at the bus, so a lock-step run
+reproduces the in-process closed loop bit for bit. "running" starts at the first SYNC at
+which every drive latched OPERATION ENABLED (control cycle 0); before it, and whenever a
+drive leaves OPERATION ENABLED afterwards, the joints' holding brakes hold the arm: the FMU
+is not stepped and velocity reads zero. The F/T noise generator is drawn only in control
+cycles, so the noise sequence matches the closed loop's. The node ends when the master
+puts every drive in NMT STOPPED after the run, or when SYNCs stop for `idle_timeout_s`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.busset import BusSet
+from hil.closed_loop import PlantLike, environment_at
+from hil.errors import ConfigError, HilTimeoutError
+from hil.fieldbus import pdo
+from hil.fieldbus.cia402 import State
+from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample
+from hil.fieldbus.ftsensor import FtSensorEmulator
+from hil.fieldbus.layout import Layout
+from hil.recording.recorder import Recorder
+from hil.recording.schemas import JointState, PlantCycle, Wrench
+from hil.scenario import Scenario
+from hil.sensors import SensorSuite
+
+log = logging.getLogger(__name__)
+
+JOINT_NAMES = tuple(f"joint_{i + 1}" for i in range(6))
+
+
+@dataclass(frozen=True)
+class PlantResult:
+    cycles: int  # control cycles stepped (cycle 0 is not stepped)
+    syncs: int  # SYNCs seen (including the enable phase)
+    reason: str  # why the node stopped
+    t_s: float  # plant time at the end
+
+
+def drive_configs(layout: Layout, sensors: SensorSuite, *, rpdo_timeout_syncs: int = 0,
+                  heartbeat_ms: int = 100) -> dict[int, DriveConfig]:
+    """Each joint's DriveConfig, scaled exactly as `sensors` encodes (one source of scaling)."""
+    out: dict[int, DriveConfig] = {}
+    buses = {b.name: b for b in layout.buses}
+    for j, (bus_name, node_id) in enumerate(layout.joint_map()):
+        bus = buses[bus_name]
+        rated = sensors.torque.rated_nm[j]
+        cpr = abs(sensors.encoder.counts_per_rad[j]) * 2.0 * np.pi
+        out[j] = DriveConfig(
+            node_id=node_id,
+            rated_torque_mnm=round(rated * 1000.0),
+            max_torque_permille=int(sensors.torque.max_permille[j]),
+            encoder_increments=max(1, round(cpr)),
+            encoder_revolutions=1,
+            heartbeat_ms=heartbeat_ms,
+            rpdo_timeout_syncs=rpdo_timeout_syncs,
+            **bus.drive_profile(node_id),  # type: ignore[arg-type]
+        )
+    return out
+
+
+def check_ft_scaling(layout: Layout, sensors: SensorSuite) -> None:
+    """The sensor's counts per unit are stated twice (layout for the DBC, scenario for the
+    physics); refuse a run where they disagree, since the DBC would then decode wrong values."""
+    bus = layout.ft_bus()
+    if bus is None or bus.ft_sensor is None:
+        raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor (add ft_sensor to one bus)")
+    cpf, cpt = sensors.ft.counts_per_unit[0], sensors.ft.counts_per_unit[3]
+    if cpf != bus.ft_sensor.counts_per_force or cpt != bus.ft_sensor.counts_per_torque:
+        raise ConfigError(
+            f"F/T scaling differs: scenario sensors.ft counts_per_n={cpf}, counts_per_nm={cpt} but "
+            f"layout {layout.name} bus {bus.name} ft_sensor counts_per_force="
+            f"{bus.ft_sensor.counts_per_force}, counts_per_torque={bus.ft_sensor.counts_per_torque}; "
+            "set them equal (e.g. --set sensors.ft.counts_per_n=...)")
+
+
+class PlantNode:
+    """Drives + sensor + FMU on a BusSet; `run()` serves SYNCs until the master stops it."""
+
+    def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet, plant: PlantLike,
+                 sensors: SensorSuite, *, recorder: Recorder | None = None,
+                 rpdo_timeout_syncs: int = 0) -> None:
+        check_ft_scaling(layout, sensors)
+        if layout.n_joints != 6:
+            raise ConfigError(f"layout {layout.name} has {layout.n_joints} joints; the arm has 6")
+        missing = [b.name for b in layout.buses if b.name not in buses.buses]
+        if missing:
+            raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
+        self.scenario = scenario
+        self.layout = layout
+        self.buses = buses
+        self.plant = plant
+        self.sensors = sensors
+        self.recorder = recorder
+        self.period_s = scenario.scenario.period_s
+        self.period_ns = round(self.period_s * 1e9)
+        cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs)
+        self.drives = [EmulatedDrive(cfgs[j]) for j in range(6)]
+        self.joint_bus = [bus for bus, _ in layout.joint_map()]
+        self.hosts = {b.name: DriveHost([self.drives[j] for j in b.joints]) for b in layout.buses}
+        ft_bus = layout.ft_bus()
+        assert ft_bus is not None and ft_bus.ft_sensor is not None
+        self.ft_bus = ft_bus.name
+        self.ft = FtSensorEmulator(ft_bus.ft_sensor)
+        self._rng = sensors.new_rng()
+        # Pre-run samples (brakes on) must not consume the run's noise sequence.
+        self._idle_rng = np.random.default_rng(0)
+        self._sync_seen: set[str] = set()
+        self.k = -1  # control cycle index; -1 until every drive is enabled
+        self.syncs = 0
+        self._y: Any = None
+        self._braked = True
+
+    def _on_sync_all(self) -> None:
+        """One SYNC on every bus: latch, step, sample, send (see the module docstring)."""
+        t0 = time.monotonic_ns()
+        torques = np.array([d.latch() for d in self.drives], dtype=np.int64)
+        enabled = all(d.state == State.OPERATION_ENABLED for d in self.drives)
+        step_ns = 0
+        if self.k < 0:
+            if enabled:
+                self.k = 0
+                self._braked = False
+        elif enabled and not self._braked:
+            s0 = time.monotonic_ns()
+            self._y = self.plant.step(self.sensors.decode_command(torques), self.period_s)
+            step_ns = time.monotonic_ns() - s0
+            self.k += 1
+        else:
+            # A drive left OPERATION ENABLED (quick stop, fault, disable): brakes hold the arm.
+            self._braked = True
+        t_s = max(self.k, 0) * self.period_ns * 1e-9
+        ek = environment_at(self.scenario.environment, t_s)
+        self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
+                                   ek.damping_n_s_m)
+        y: Any = self._y if self._y is not None else self.plant.outputs()
+        self._y = y
+        q = np.asarray(y.q_rad)
+        dq = np.asarray(y.dq_rad_s) if not self._braked else np.zeros(6)
+        w_s = np.asarray(y.wrench_S)
+        rng = self._rng if (self.k >= 0 and not self._braked) else self._idle_rng
+        wire = self.sensors.encode_feedback(q, dq, torques, w_s, rng)
+        out: dict[str, list[can.Message]] = {name: [] for name in self.hosts}
+        for j, d in enumerate(self.drives):
+            out[self.joint_bus[j]] += d.sample(JointSample(int(wire.position_counts[j]),
+                                                           int(wire.velocity_counts_s[j]), None))
+        out[self.ft_bus] += self.ft.sample([int(c) for c in wire.ft_counts])
+        for name, frames in out.items():
+            self.buses.send_all(name, frames)
+        if self.recorder is not None:
+            now_wall = time.time_ns()
+            self.recorder.plant_cycle(PlantCycle(self.k, t0, step_ns), wall_ns=now_wall)
+            if self.k >= 0:
+                mono = time.monotonic_ns()
+                tau = self.sensors.decode_command(torques)
+                self.recorder.joint_state(JointState(mono, now_wall, JOINT_NAMES, tuple(q.tolist()),
+                                                     tuple(dq.tolist()), tuple(tau.tolist())),
+                                          topic="/plant/joint_state")
+                self.recorder.wrench(Wrench(mono, now_wall, "world",
+                                            tuple(np.asarray(y.wrench_W).tolist())),
+                                     topic="/plant/wrench_true")
+
+    def run(self, *, idle_timeout_s: float = 10.0, max_syncs: int | None = None) -> PlantResult:
+        """Serve the bus until every drive is NMT STOPPED after a run, or SYNCs stop."""
+        for name, h in self.hosts.items():
+            self.buses.send_all(name, h.start())
+        last_sync = time.monotonic()
+        reason = "stopped by the master (NMT stop)"
+        while True:
+            item = self.buses.recv(0.1)
+            now = time.monotonic()
+            for name, h in self.hosts.items():
+                hb = h.tick(time.monotonic_ns())
+                if hb:
+                    self.buses.send_all(name, hb)
+            if item is None:
+                if now - last_sync > idle_timeout_s:
+                    if self.k >= 0 or self.syncs > 0:
+                        raise HilTimeoutError(
+                            f"plant: no SYNC for {idle_timeout_s:.1f} s after {self.syncs} SYNCs "
+                            "(controller gone?)")
+                    raise HilTimeoutError(f"plant: no SYNC within {idle_timeout_s:.1f} s of start; "
+                                          "is the controller running on the same buses?")
+                continue
+            bus_name, msg = item
+            bus_host = self.hosts.get(bus_name)
+            if bus_host is None:
+                continue
+            host = bus_host
+            if host.is_sync(msg):
+                if msg.arbitration_id != pdo.SYNC_ID:
+                    # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
+                    self.buses.send_all(bus_name, host.on_frame(msg))
+                self._sync_seen.add(bus_name)
+                last_sync = now
+                if len(self._sync_seen) == len(self.hosts):
+                    self._sync_seen.clear()
+                    self.syncs += 1
+                    self._on_sync_all()
+                    if max_syncs is not None and self.syncs >= max_syncs:
+                        reason = f"max_syncs={max_syncs} reached"
+                        break
+                continue
+            out = host.on_frame(msg)
+            if out:
+                self.buses.send_all(bus_name, out)
+            if bus_name == self.ft_bus:
+                ft_out = self.ft.on_frame(msg)
+                if ft_out:
+                    self.buses.send_all(bus_name, ft_out)
+            if (msg.arbitration_id == pdo.NMT_ID and self.k >= 0
+                    and all(d.nmt_state == pdo.HB_STOPPED for d in self.drives)):
+                break
+        return PlantResult(cycles=max(self.k, 0), syncs=self.syncs, reason=reason,
+                           t_s=max(self.k, 0) * self.period_s)
+
+
+def plant_summary(result: PlantResult) -> Mapping[str, object]:
+    return {"cycles": result.cycles, "syncs": result.syncs, "reason": result.reason,
+            "t_s": result.t_s}

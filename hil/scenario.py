@@ -1,0 +1,473 @@
+"""Typed scenarios: the paper's Section 4 runs as TOML files, and the controller's config schema.
+
+A scenario fixes everything a closed-loop run depends on: the environment (surface
+position over time, its normal and the side the material is on, stiffness schedule,
+damping), the start pose, the desired force and reference depth, the controller gains
+(`ControllerConfig`, which `controller/` imports: `hil` owns the schema), the sensor and
+drive models, and the plant/model mismatch. Every field carries its unit in its name.
+`load_scenario(path, overrides)` reads a TOML file, applies `--set a.b=v` overrides
+(values parsed as TOML, so lists and strings work) and checks every key and type: an
+unknown key, a wrong type or an impossible value raises `ConfigError` naming the field
+and the fix. Shipped scenarios live in `hil/scenarios/*.toml` (`shipped_scenarios()`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from hil.errors import ConfigError
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+CONTROLLER_KINDS = ("ic", "avic", "iftc")
+
+def _six(value: float) -> tuple[float, ...]:
+    return (value,) * 6
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and options of the paper's controllers (all three laws read this one schema).
+
+    Outer loop (eq. 14, per task axis; rotational axes use the same numbers):
+    `m_d_kg` M_d, `b_d_ns_m` B_d, `k_d_n_m` K_d. Inner loop (eqs. 19-22): `k_p` K_p
+    [m^(1-a1)/s^2], `k_b` K_b [(m/s)^(1-a2)/s], `alpha1` (alpha2 = 2 a1/(a1+1)).
+    """
+
+    task: Literal["3d", "6d"] = "3d"
+    m_d_kg: tuple[float, ...] = _six(1.0)
+    b_d_ns_m: tuple[float, ...] = _six(30.0)
+    k_d_n_m: tuple[float, ...] = _six(10.0)
+    k_p: tuple[float, ...] = _six(500.0)
+    k_b: tuple[float, ...] = _six(20.0)
+    # 0.5 limit-cycles at 1 ms (control-notes); 0.7 is quiet.
+    alpha1: float = 0.7
+    use_sat: bool = True  # eq. 16 Sat() around both Sig terms
+    # "pos2": (q_k - 2q_{k-1} + q_{k-2})/L^2 (default, stable to Mbar/M ~ 2);
+    # "eq24": the paper's (q_{k-1} - 2q_{k-2} + q_{k-3})/L^2 (stable only below ~0.8);
+    # "vel1": (dq_k - dq_{k-1})/L from the drives' velocity.
+    accel_estimate: Literal["pos2", "eq24", "vel1"] = "pos2"
+    # Constant diagonal M-bar: explicit diagonal [kg m^2], or scale * diag M(q) at the first sample.
+    mbar_diag_kgm2: tuple[float, ...] = ()
+    mbar_scale: float = 0.5
+    # Both contact terms of eqs. 19 + 22 (+J^T F_e now, -(J^T F_e)_{t-L}); False = pure TDE.
+    contact_terms: bool = True
+    # Null-space joint damping of the 3-D task, qdd_null = -k dq [1/s].
+    nullspace_damping_1_s: float = 20.0
+    # World task axes (x y z rx ry rz) under force control: K_d = 0 and the force error drives X_c.
+    force_axes: tuple[bool, ...] = (False, True, False, False, False, False)
+    # AVIC adaptation rate [1]: stable iff sigma / L < B_d / M_d (with an ideal inner loop).
+    sigma: float = 0.01
+    # Derived by the scenario loader from [task] and [environment] (not settable in [controller]):
+    f_d_w: tuple[float, ...] = (0.0, -10.0, 0.0, 0.0, 0.0, 0.0)  # desired F_e, world [N, N.m]
+    # X_d along each force axis: offset + rate t + amp sin(omega t); other axes hold X(0).
+    ref_offset_m: float = -0.140
+    ref_rate_m_s: float = 0.0
+    ref_amp_m: float = 0.0
+    ref_omega_rad_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("m_d_kg", "b_d_ns_m", "k_d_n_m", "k_p", "k_b", "f_d_w"):
+            _check_len(f"controller.{name}", getattr(self, name), 6)
+        _check_len("controller.force_axes", self.force_axes, 6)
+        for name in ("m_d_kg", "b_d_ns_m", "k_p", "k_b"):
+            if any(not (v > 0.0 and math.isfinite(v)) for v in getattr(self, name)):
+                raise ConfigError(f"controller.{name} = {getattr(self, name)}: every entry must be > 0")
+        if any(not (v >= 0.0 and math.isfinite(v)) for v in self.k_d_n_m):
+            raise ConfigError(f"controller.k_d_n_m = {self.k_d_n_m}: every entry must be >= 0")
+        if not 0.0 < self.alpha1 <= 1.0:
+            raise ConfigError(f"controller.alpha1 = {self.alpha1}: must be in (0, 1] (the paper: 0 < alpha1 < 1)")
+        if self.mbar_diag_kgm2:
+            _check_len("controller.mbar_diag_kgm2", self.mbar_diag_kgm2, 6)
+            if any(v <= 0.0 for v in self.mbar_diag_kgm2):
+                raise ConfigError("controller.mbar_diag_kgm2: entries must be > 0 (or [] for mbar_scale)")
+        if not self.mbar_scale > 0.0:
+            raise ConfigError(f"controller.mbar_scale = {self.mbar_scale}: must be > 0 (0.5 is the default)")
+        if self.nullspace_damping_1_s < 0.0:
+            raise ConfigError("controller.nullspace_damping_1_s must be >= 0")
+        if self.sigma < 0.0:
+            raise ConfigError(f"controller.sigma = {self.sigma}: must be >= 0 (negative is always unstable)")
+
+    @property
+    def alpha2(self) -> float:
+        return 2.0 * self.alpha1 / (self.alpha1 + 1.0)
+
+
+@dataclass(frozen=True)
+class ScenarioInfo:
+    name: str = "unnamed"
+    description: str = ""
+    duration_s: float = 8.0
+    period_s: float = 0.001
+
+    def __post_init__(self) -> None:
+        if not (self.period_s > 0.0 and self.duration_s > 0.0):
+            raise ConfigError("scenario.period_s and scenario.duration_s must be > 0")
+        if self.duration_s < self.period_s:
+            raise ConfigError("scenario.duration_s must be at least one period_s")
+
+
+@dataclass(frozen=True)
+class StartConfig:
+    q_rad: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    dq_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _check_len("start.q_rad", self.q_rad, 6)
+        _check_len("start.dq_rad_s", self.dq_rad_s, 6)
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    """x_e(t) = surface_pos_m + surface_rate_m_s t + surface_amp_m sin(surface_omega_rad_s t)."""
+
+    normal: tuple[float, ...] = (0.0, 1.0, 0.0)  # unit, world
+    material_side: int = -1  # material fills {p: side (n.p - x_e) > 0}; -1 = below y = x_e
+    surface_pos_m: float = -0.130
+    surface_rate_m_s: float = 0.0
+    surface_amp_m: float = 0.0
+    surface_omega_rad_s: float = 0.0
+    damping_n_s_m: float = 2.0
+    # Piecewise-constant K_e: stiffness_n_m[i] holds from stiffness_switch_s[i-1] (exclusive).
+    stiffness_n_m: tuple[float, ...] = (1000.0,)
+    stiffness_switch_s: tuple[float, ...] = ()
+    no_pull: bool = True  # clamp F >= 0: a surface cannot pull (control-notes 7)
+
+    def __post_init__(self) -> None:
+        _check_len("environment.normal", self.normal, 3)
+        if abs(math.sqrt(sum(v * v for v in self.normal)) - 1.0) > 1e-9:
+            raise ConfigError(f"environment.normal = {self.normal}: must be a unit vector")
+        if self.material_side not in (-1, 1):
+            raise ConfigError(f"environment.material_side = {self.material_side}: must be +1 or -1")
+        if len(self.stiffness_n_m) != len(self.stiffness_switch_s) + 1:
+            raise ConfigError(
+                "environment.stiffness_n_m needs exactly one more entry than stiffness_switch_s "
+                f"(got {len(self.stiffness_n_m)} and {len(self.stiffness_switch_s)})")
+        if any(k < 0.0 for k in self.stiffness_n_m) or self.damping_n_s_m < 0.0:
+            raise ConfigError("environment.stiffness_n_m and damping_n_s_m must be >= 0")
+        if list(self.stiffness_switch_s) != sorted(self.stiffness_switch_s):
+            raise ConfigError("environment.stiffness_switch_s must be increasing")
+
+    def surface(self, t_s: float) -> tuple[float, float]:
+        """x_e(t) [m] and its rate [m/s]."""
+        w = self.surface_omega_rad_s
+        pos = self.surface_pos_m + self.surface_rate_m_s * t_s + self.surface_amp_m * math.sin(w * t_s)
+        vel = self.surface_rate_m_s + self.surface_amp_m * w * math.cos(w * t_s)
+        return pos, vel
+
+    def stiffness(self, t_s: float) -> float:
+        """K_e(t): the paper's 4.1 switches at 2 < t, so a switch time belongs to the earlier value."""
+        i = 0
+        while i < len(self.stiffness_switch_s) and t_s > self.stiffness_switch_s[i] + 1e-12:
+            i += 1
+        return self.stiffness_n_m[i]
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    desired_force_n: float = 10.0  # |F_d| pressing into the material along the normal
+    # X_d along the normal: this far inside the (moving) surface; IC's force follows from it.
+    ref_depth_m: float = 0.010
+
+    def __post_init__(self) -> None:
+        if self.desired_force_n < 0.0:
+            raise ConfigError("task.desired_force_n must be >= 0 (it is a magnitude along the normal)")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Plant-side parameters (the truth); the controller's model is separate (model mismatch)."""
+
+    payload_mass_kg: float = 0.0
+    friction_scale: float = 0.0  # x the URDF joint friction (viscous + Coulomb); 0 = none
+    gravity_m_s2: float = 9.81
+    h_internal_s: float = 1e-4
+    integrator: int = 0  # 0 RK4, 1 semi-implicit Euler
+
+    def __post_init__(self) -> None:
+        if self.payload_mass_kg < 0.0 or self.friction_scale < 0.0:
+            raise ConfigError("plant.payload_mass_kg and plant.friction_scale must be >= 0")
+        if not self.h_internal_s > 0.0:
+            raise ConfigError("plant.h_internal_s must be > 0")
+        if self.integrator not in (0, 1):
+            raise ConfigError("plant.integrator must be 0 (RK4) or 1 (semi-implicit Euler)")
+
+
+@dataclass(frozen=True)
+class ControllerModelConfig:
+    payload_mass_kg: float = 0.0  # the payload the controller's model believes in
+
+    def __post_init__(self) -> None:
+        if self.payload_mass_kg < 0.0:
+            raise ConfigError("controller_model.payload_mass_kg must be >= 0")
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    ideal: bool = False
+    counts_per_rev: int = 131072  # 17 bit
+    side: Literal["motor", "joint"] = "motor"  # motor side multiplies resolution by |gear ratio|
+
+    def __post_init__(self) -> None:
+        if self.counts_per_rev <= 0:
+            raise ConfigError("sensors.encoder.counts_per_rev must be > 0")
+
+
+@dataclass(frozen=True)
+class TorqueConfig:
+    """CiA 402 torque: INT16 per-mille of rated torque (0x6076), clamped at 0x6072."""
+
+    ideal: bool = False
+    rated_nm: tuple[float, ...] = ()  # [] = the URDF effort limit of each joint
+    max_permille: tuple[int, ...] = ()  # [] = 1000 (max torque = rated)
+
+    def __post_init__(self) -> None:
+        if self.rated_nm:
+            _check_len("sensors.torque.rated_nm", self.rated_nm, 6)
+            if any(v <= 0.0 for v in self.rated_nm):
+                raise ConfigError("sensors.torque.rated_nm entries must be > 0")
+        if self.max_permille:
+            _check_len("sensors.torque.max_permille", self.max_permille, 6)
+            if any(not 0 < v <= 32767 for v in self.max_permille):
+                raise ConfigError("sensors.torque.max_permille entries must be in 1..32767 (INT16)")
+
+
+@dataclass(frozen=True)
+class FtConfig:
+    """A 6-axis F/T sensor with int16 counts (ATI-style counts per N / per N.m)."""
+
+    ideal: bool = False
+    counts_per_n: float = 100.0  # 0.01 N resolution, +-327 N range
+    counts_per_nm: float = 1000.0  # 1 mN.m resolution, +-32.7 N.m range
+    noise_force_n: float = 0.05  # Gaussian std per force axis
+    noise_torque_nm: float = 0.002
+    bias: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # N, N.m, added before quantization
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        _check_len("sensors.ft.bias", self.bias, 6)
+        if not (self.counts_per_n > 0.0 and self.counts_per_nm > 0.0):
+            raise ConfigError("sensors.ft.counts_per_n and counts_per_nm must be > 0")
+        if self.noise_force_n < 0.0 or self.noise_torque_nm < 0.0:
+            raise ConfigError("sensors.ft noise std must be >= 0")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    torque: TorqueConfig = field(default_factory=TorqueConfig)
+    ft: FtConfig = field(default_factory=FtConfig)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    controllers: tuple[str, ...] = CONTROLLER_KINDS
+
+    def __post_init__(self) -> None:
+        bad = [c for c in self.controllers if c not in CONTROLLER_KINDS]
+        if bad or not self.controllers:
+            raise ConfigError(f"run.controllers = {list(self.controllers)}: choose from {list(CONTROLLER_KINDS)}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    scenario: ScenarioInfo = field(default_factory=ScenarioInfo)
+    start: StartConfig = field(default_factory=StartConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    controller_model: ControllerModelConfig = field(default_factory=ControllerModelConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.scenario.duration_s / self.scenario.period_s)
+
+    def events_s(self) -> tuple[float, ...]:
+        """Times after which force settling is measured: the start and every stiffness switch."""
+        return (0.0, *self.environment.stiffness_switch_s)
+
+
+# Fields of ControllerConfig the loader computes; a TOML file sets them through [task]/[environment].
+_DERIVED = ("f_d_w", "ref_offset_m", "ref_rate_m_s", "ref_amp_m", "ref_omega_rad_s")
+
+
+def _check_len(name: str, value: Sequence[Any], n: int) -> None:
+    if len(value) != n:
+        raise ConfigError(f"{name} has {len(value)} entries, needs {n}")
+
+
+def _convert(path: str, value: Any, tp: Any, default: Any) -> Any:
+    """Check `value` (from TOML) against the annotation `tp`; return it in the field's type."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{path} must be a table, got {type(value).__name__} {value!r}")
+        return _build(tp, value, path)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{path} = {value!r}: choose one of {list(choices)}")
+        return value
+    if origin is tuple:
+        item_tp = typing.get_args(tp)[0]
+        if isinstance(value, int | float) and not isinstance(value, bool) and item_tp is float:
+            n = len(default) if default else 6
+            value = [value] * n  # a scalar gain means "the same on every axis"
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path} must be a list of {item_tp.__name__}, got {value!r}")
+        return tuple(_convert(f"{path}[{i}]", v, item_tp, None) for i, v in enumerate(value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path} must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported schema type {tp}")
+
+
+def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        full = f"{path}.{key}" if path else key
+        if key not in fields:
+            raise ConfigError(f"unknown key {full!r}; valid keys here: {sorted(fields)}")
+        if cls is ControllerConfig and key in _DERIVED:
+            raise ConfigError(f"{full} is derived: set [task] desired_force_n / ref_depth_m and "
+                              "[environment] surface_* instead")
+        f = fields[key]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        kwargs[key] = _convert(full, value, hints[key], default)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{path or 'scenario'}: {exc}") from exc
+
+
+def _set_dotted(data: dict[str, Any], dotted: str, raw: str) -> None:
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word: take it as a string (e.g. task=6d)
+    parts = dotted.split(".")
+    node = data
+    for p in parts[:-1]:
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {dotted}: {p!r} is a value, not a table")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def parse_overrides(items: Sequence[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: write it as section.key=value, e.g. controller.alpha1=0.8")
+        out.append((key.strip(), value.strip()))
+    return out
+
+
+def _derive(sc: Scenario) -> Scenario:
+    env, task = sc.environment, sc.task
+    into = [env.material_side * n for n in env.normal]  # direction into the material
+    f_d = tuple([task.desired_force_n * v for v in into] + [0.0, 0.0, 0.0])
+    cc = dataclasses.replace(
+        sc.controller,
+        f_d_w=f_d,
+        ref_offset_m=env.surface_pos_m + env.material_side * task.ref_depth_m,
+        ref_rate_m_s=env.surface_rate_m_s,
+        ref_amp_m=env.surface_amp_m,
+        ref_omega_rad_s=env.surface_omega_rad_s,
+    )
+    axes = [i for i, a in enumerate(cc.force_axes) if a]
+    if sum(abs(v) > 1e-12 for v in env.normal) != 1 or not axes:
+        raise ConfigError("environment.normal must be a world axis and controller.force_axes must "
+                          "select it (the reference X_d is built per world axis)")
+    return dataclasses.replace(sc, controller=cc)
+
+
+def scenario_from_dict(data: Mapping[str, Any], overrides: Sequence[tuple[str, str]] = ()) -> Scenario:
+    merged: dict[str, Any] = _deepcopy(data)
+    for key, value in overrides:
+        _set_dotted(merged, key, value)
+    sc = _build(Scenario, merged, "")
+    return _derive(sc)
+
+
+def _deepcopy(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _deepcopy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
+
+
+def load_scenario(path_or_name: str | Path, overrides: Sequence[tuple[str, str]] = ()) -> Scenario:
+    """Load a scenario by file path or by shipped name (`plane_4_1`, `slope_4_2`, `sinusoid_4_3`)."""
+    path = Path(path_or_name)
+    if not path.is_file():
+        candidate = SCENARIO_DIR / f"{path_or_name}.toml"
+        if not candidate.is_file():
+            raise ConfigError(f"scenario {path_or_name!r}: no such file and no shipped scenario of that "
+                              f"name; shipped: {shipped_scenarios()}")
+        path = candidate
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        return scenario_from_dict(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{path.name}: {exc}") from exc
+
+
+def shipped_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+__all__ = [
+    "CONTROLLER_KINDS", "ControllerConfig", "ControllerModelConfig", "EncoderConfig",
+    "EnvironmentConfig", "FtConfig", "PlantConfig", "RunConfig", "Scenario", "ScenarioInfo",
+    "SensorConfig", "StartConfig", "TaskConfig", "TorqueConfig", "load_scenario",
+    "parse_overrides", "plant_parameters", "scenario_from_dict", "shipped_scenarios",
+]
+
+
+def plant_parameters(sc: Scenario, viscous_nm_s_rad: Sequence[float],
+                     coulomb_nm: Sequence[float]) -> dict[str, float | int | bool]:
+    """FMU parameters (contracts.md §1) of a scenario; friction = friction_scale x the URDF's."""
+    env, pl = sc.environment, sc.plant
+    params: dict[str, float | int | bool] = {
+        "env_normal_x": env.normal[0], "env_normal_y": env.normal[1], "env_normal_z": env.normal[2],
+        "env_material_side": env.material_side, "env_no_pull": env.no_pull,
+        "payload_mass": pl.payload_mass_kg, "gravity": pl.gravity_m_s2,
+        "h_internal": pl.h_internal_s, "integrator": pl.integrator,
+    }
+    for i in range(6):
+        params[f"friction_viscous_{i + 1}"] = pl.friction_scale * float(viscous_nm_s_rad[i])
+        params[f"friction_coulomb_{i + 1}"] = pl.friction_scale * float(coulomb_nm[i])
+        params[f"q0_{i + 1}"] = sc.start.q_rad[i]
+        params[f"dq0_{i + 1}"] = sc.start.dq_rad_s[i]
+    return params

@@ -1,0 +1,8 @@
+"""Transports: every layer above sees one python-can Bus API, whatever carries the frames.
+
+`bus.open_bus(BusSpec)` opens any python-can interface through python-can's own
+configuration (socketcan, pcan, kvaser, gs_usb, virtual, ...), plus `zenoh`
+(`zenoh_bus.ZenohBus`, registered as the `can.interface` entry point `zenoh`).
+`zenoh_config` builds loopback-only Zenoh configs; `bridge.CanBridge` forwards frames
+between two buses.
+"""

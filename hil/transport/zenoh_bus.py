@@ -1,0 +1,479 @@
+"""CAN frames over Zenoh, packaged as a python-can interface (`can.Bus(interface="zenoh")`).
+
+One Zenoh key expression per bus: `<key_prefix>/<channel>`, default `hil/can/<channel>`.
+Every ZenohBus publishes its frames there and subscribes to it, so any number of buses on the
+same channel behave like nodes on one CAN bus: everyone sees every frame but its own.
+
+Wire format (little-endian), one Zenoh sample per CAN frame, 28-byte header + data:
+
+    u8  version (1)      u8 flags (bit0 extended, 1 RTR, 2 error frame, 3 FD, 4 BRS, 5 ESI)
+    u8  dlc (bytes)      u8 data length (0 for RTR)
+    u32 arbitration id   u64 sender id (random per ZenohBus instance)
+    u32 sequence number (per sender, wraps; gaps are counted as lost frames)
+    i64 sender timestamp, integer ns since the Unix epoch
+    data
+
+A sender may also put several frames in one sample (`send_batch`, used for the frames a
+node sends back to back in one control cycle): u8 version (2), u8 reserved, u16 count, then
+`count` version-1 frames as above, each self-delimiting by its data length. They arrive
+as separate frames, in order; one sample instead of N saves N-1 puts and callback wake-ups.
+
+Received samples are validated (size, version, flags, python-can's own `Message` checks,
+CAN FD lengths); a malformed one is counted (`stats().rx_malformed`) and logged, never raised.
+
+Timestamps. The sender's timestamp is the message's own `msg.timestamp` when the application
+set one (> 0), otherwise the wall-clock time of `send()`; it travels with the frame and
+arrives as `ZenohMessage.sender_timestamp_ns`. The receiver sets `msg.timestamp` as python-can
+interfaces do: float seconds on the `time.time()` clock, taken when the Zenoh sample reached
+this process (like a SocketCAN software receive timestamp). `preserve_timestamps=True`
+puts the sender's timestamp into `msg.timestamp` instead (as python-can's virtual bus does).
+
+Receiving never polls: a Zenoh callback decodes into a `queue.SimpleQueue` and
+`_recv_internal` blocks on it with the timeout (polling would cost the GIL's 5 ms switch
+interval per frame). `send()` uses a reliable, blocking-congestion publisher, so frames from
+one sender arrive complete and in order; its `timeout` is not enforceable through Zenoh's
+put and is ignored (put blocks only while Zenoh's transmit queue is full).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import struct
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import zenoh
+from can.bus import CanProtocol
+
+from hil.errors import ConfigError, FrameError
+from hil.transport import zenoh_config as zc
+
+log = logging.getLogger(__name__)
+
+WIRE_VERSION = 1
+HEADER = struct.Struct("<BBBBIQIq")
+HEADER_SIZE = HEADER.size  # 28
+FLAG_EXTENDED = 0x01
+FLAG_RTR = 0x02
+FLAG_ERROR = 0x04
+FLAG_FD = 0x08
+FLAG_BRS = 0x10
+FLAG_ESI = 0x20
+_KNOWN_FLAGS = FLAG_EXTENDED | FLAG_RTR | FLAG_ERROR | FLAG_FD | FLAG_BRS | FLAG_ESI
+FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
+DEFAULT_KEY_PREFIX = "hil/can"
+DEFAULT_RX_QUEUE_SIZE = 65536
+# Options python-can's config loading may hand every interface; they describe the physical
+# bus (used by the bus-load model) and have no effect on a Zenoh transport.
+_PHYSICAL_OPTIONS = frozenset(("bitrate", "data_bitrate", "timing", "sjw", "tseg1", "tseg2",
+                               "sample_point", "f_clock"))
+
+
+class ZenohMessage(can.Message):
+    """A received frame plus what travelled with it: sender id, its sequence number and
+    the sender's timestamp in integer ns (`msg.timestamp` is the receive time)."""
+
+    __slots__ = ("sender_id", "sender_timestamp_ns", "seq")
+
+    sender_id: int
+    sender_timestamp_ns: int
+    seq: int
+
+
+@dataclass(frozen=True)
+class ZenohBusStats:
+    tx_frames: int
+    rx_frames: int  # delivered to the receive queue
+    rx_malformed: int  # payload failed validation (dropped, logged)
+    rx_own_dropped: int  # our own frames seen again (shared session, routing loop)
+    rx_fd_dropped: int  # CAN FD frames seen by a bus opened with fd=False
+    rx_queue_full: int  # dropped because the receive queue was full
+    rx_lost: int  # sequence-number gaps: frames another sender sent that never arrived
+
+
+def encode_frame(msg: can.Message, sender_id: int, seq: int, timestamp_ns: int) -> bytes:
+    """Pack one frame (validates it first: an invalid frame raises `hil.errors.FrameError`)."""
+    validate_message(msg)
+    flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
+             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
+             | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
+    data = b"" if msg.is_remote_frame else bytes(msg.data)
+    return HEADER.pack(WIRE_VERSION, flags, msg.dlc, len(data), msg.arbitration_id,
+                       sender_id, seq & 0xFFFFFFFF, timestamp_ns) + data
+
+
+BATCH_VERSION = 2
+BATCH_HEADER = struct.Struct("<BBH")
+
+
+def encode_batch(frames: list[bytes]) -> bytes:
+    """Several encoded version-1 frames as one batch sample."""
+    if not 0 < len(frames) <= 0xFFFF:
+        raise FrameError(f"a batch holds 1..65535 frames, got {len(frames)}")
+    return BATCH_HEADER.pack(BATCH_VERSION, 0, len(frames)) + b"".join(frames)
+
+
+def split_batch(payload: bytes) -> list[bytes]:
+    """The version-1 frame payloads of a batch sample; raises `FrameError` when malformed."""
+    if len(payload) < BATCH_HEADER.size:
+        raise FrameError(f"zenoh CAN batch of {len(payload)} bytes is shorter than its header")
+    _v, _r, count = BATCH_HEADER.unpack_from(payload)
+    out = []
+    off = BATCH_HEADER.size
+    for i in range(count):
+        if off + HEADER_SIZE > len(payload):
+            raise FrameError(f"zenoh CAN batch: frame {i} of {count} cut at byte {off}")
+        data_len = payload[off + 3]
+        end = off + HEADER_SIZE + data_len
+        if end > len(payload):
+            raise FrameError(f"zenoh CAN batch: frame {i} of {count} runs past the end")
+        out.append(payload[off:end])
+        off = end
+    if off != len(payload):
+        raise FrameError(f"zenoh CAN batch: {len(payload) - off} bytes after the last frame")
+    return out
+
+
+def decode_frame(payload: bytes) -> ZenohMessage:
+    """Unpack and validate one frame; raises `FrameError` (a ValueError) when malformed.
+    `timestamp` is left at 0: the receiver sets it."""
+    if len(payload) < HEADER_SIZE:
+        raise FrameError(f"zenoh CAN frame of {len(payload)} bytes is shorter than the "
+                         f"{HEADER_SIZE}-byte header")
+    version, flags, dlc, data_len, can_id, sender_id, seq, ts_ns = HEADER.unpack_from(payload)
+    if version != WIRE_VERSION:
+        raise FrameError(f"zenoh CAN frame version {version}, this build speaks {WIRE_VERSION}")
+    if flags & ~_KNOWN_FLAGS:
+        raise FrameError(f"zenoh CAN frame has unknown flag bits 0x{flags & ~_KNOWN_FLAGS:02x}")
+    if len(payload) != HEADER_SIZE + data_len:
+        raise FrameError(f"zenoh CAN frame says {data_len} data bytes but carries "
+                         f"{len(payload) - HEADER_SIZE}")
+    is_fd = bool(flags & FLAG_FD)
+    if is_fd and dlc not in FD_LENGTHS:
+        raise FrameError(f"CAN FD frame length {dlc} is not a valid FD length")
+    try:
+        msg = ZenohMessage(
+            arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
+            is_remote_frame=bool(flags & FLAG_RTR), is_error_frame=bool(flags & FLAG_ERROR),
+            is_fd=is_fd, bitrate_switch=bool(flags & FLAG_BRS),
+            error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc,
+            data=payload[HEADER_SIZE:], is_rx=True, check=True)
+    except (ValueError, TypeError) as exc:
+        raise FrameError(f"zenoh CAN frame is not a valid CAN frame: {exc}") from exc
+    msg.sender_id = sender_id
+    msg.sender_timestamp_ns = ts_ns
+    msg.seq = seq
+    return msg
+
+
+def validate_message(msg: can.Message) -> None:
+    """python-can's consistency rules plus CAN FD lengths; raises `FrameError`."""
+    try:
+        can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                    is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                    is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                    error_state_indicator=msg.error_state_indicator, dlc=msg.dlc,
+                    data=None if msg.is_remote_frame else msg.data, check=True)
+    except (ValueError, TypeError) as exc:
+        raise FrameError(f"cannot send CAN frame 0x{msg.arbitration_id:x}: {exc}") from exc
+    if msg.is_fd and msg.dlc not in FD_LENGTHS:
+        raise FrameError(f"cannot send CAN FD frame 0x{msg.arbitration_id:x}: length {msg.dlc} "
+                         f"is not one of {sorted(FD_LENGTHS)}")
+
+
+class ZenohBus(can.BusABC):
+    """A python-can bus whose frames travel over Zenoh (see the module docstring).
+
+    :param channel: bus name; the key expression is `<key_prefix>/<channel>`.
+    :param listen, connect: Zenoh endpoints (list or comma-separated string). With neither
+        (and no `zenoh_config` or `session`), the first bus on the host listens on
+        tcp/127.0.0.1:7447 and later ones connect to it (`zenoh_config.default_endpoints`).
+    :param mode: "peer" (default), "client" or "router".
+    :param zenoh_config: path of a user Zenoh config file (json5): routers, TLS, access
+        control. Our defaults are then not applied, except multicast scouting off unless
+        the file enables it.
+    :param allow_remote: accept non-loopback endpoints (bridging to another host).
+    :param session: an open `zenoh.Session` to share (it is not closed by `shutdown()`).
+    :param receive_own_messages: also receive this bus's own frames (is_rx=False), as
+        python-can's SocketCAN does; default False.
+    :param preserve_timestamps: deliver the sender's timestamp as `msg.timestamp`.
+    :param fd: accept CAN FD frames (python-can's convention: default False; an FD frame is
+        then refused on send and dropped on receive).
+    :param rx_queue_size: receive queue bound; frames beyond it are dropped and counted.
+    :param express: Zenoh express (no batching). Off: measured 10x lower throughput, no
+        latency gain.
+    """
+
+    def __init__(
+        self,
+        channel: Any = "bus0",
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        listen: str | Iterable[str] | None = None,
+        connect: str | Iterable[str] | None = None,
+        mode: str | None = None,
+        zenoh_config: str | Path | None = None,
+        allow_remote: bool = False,
+        session: zenoh.Session | None = None,
+        key_prefix: str = DEFAULT_KEY_PREFIX,
+        receive_own_messages: bool = False,
+        preserve_timestamps: bool = False,
+        fd: bool = False,
+        rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
+        express: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        self._closed = True  # until fully open, so shutdown() after a failed init is safe
+        self._filters = can_filters or None  # read by _on_sample, which may run before super().__init__
+        unknown = sorted(set(kwargs) - _PHYSICAL_OPTIONS)
+        if unknown:
+            log.warning("ZenohBus %s ignores options it does not know: %s", channel, unknown)
+        self.bitrate = kwargs.get("bitrate")
+        self.data_bitrate = kwargs.get("data_bitrate")
+        if channel is None or str(channel) == "":
+            raise ConfigError("ZenohBus needs a channel name (it becomes the key expression)")
+        self.channel_name = str(channel)
+        self.key_expr = f"{key_prefix.rstrip('/')}/{self.channel_name}"
+        try:
+            zenoh.KeyExpr(self.key_expr)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"ZenohBus channel {channel!r}: {self.key_expr!r} is not a valid "
+                              f"Zenoh key expression ({exc})") from exc
+        if any(c in self.key_expr for c in "*$?#"):
+            raise ConfigError(f"ZenohBus channel {channel!r} must be a plain key, no wildcards")
+        if rx_queue_size <= 0:
+            raise ConfigError(f"ZenohBus rx_queue_size must be > 0, got {rx_queue_size}")
+
+        self.receive_own_messages = bool(receive_own_messages)
+        self.preserve_timestamps = bool(preserve_timestamps)
+        self.fd = bool(fd)
+        self._can_protocol = CanProtocol.CAN_FD if self.fd else CanProtocol.CAN_20
+        self._rx_queue_size = int(rx_queue_size)
+        self._queue: queue.SimpleQueue[ZenohMessage | None] = queue.SimpleQueue()
+        self.sender_id = int.from_bytes(os.urandom(8), "little") or 1
+        self._seq = 0
+        self._tx_lock = threading.Lock()
+        self._last_seq: dict[int, int] = {}
+        self._matching = threading.Event()
+        self._tx_frames = 0
+        self._rx_frames = 0
+        self._rx_malformed = 0
+        self._rx_own = 0
+        self._rx_fd_dropped = 0
+        self._rx_full = 0
+        self._rx_lost = 0
+
+        self._owns_session = session is None
+        if session is None:
+            if listen is None and connect is None and zenoh_config is None:
+                eps = zc.default_endpoints()
+                listen, connect = eps.listen, eps.connect
+            cfg = zc.zenoh_config(mode=mode, listen=listen, connect=connect,
+                                  config_file=zenoh_config, allow_remote=allow_remote)
+            self._endpoints = f"listen={zc.config_summary(cfg)['listen']} connect={zc.config_summary(cfg)['connect']}"
+            try:
+                session = zenoh.open(cfg)
+            except zenoh.ZError as exc:
+                raise can.CanInitializationError(
+                    f"ZenohBus {self.channel_name}: could not open the Zenoh session "
+                    f"({self._endpoints}): {exc}. Is the port in use or the peer's "
+                    "address wrong?") from exc
+        else:
+            self._endpoints = "shared session"
+        self._session = session
+        try:
+            # REMOTE: our own subscriber never receives our frames when we own the session;
+            # with a shared session other buses on it must see them, so ANY + sender-id drop.
+            self._publisher = session.declare_publisher(
+                self.key_expr,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                express=express,
+                allowed_destination=zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY,
+            )
+            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
+            self._subscriber = session.declare_subscriber(self.key_expr, self._on_sample)
+        except zenoh.ZError as exc:
+            if self._owns_session:
+                session.close()
+            raise can.CanInitializationError(
+                f"ZenohBus {self.channel_name}: could not declare {self.key_expr}: {exc}") from exc
+        self.channel_info = f"Zenoh CAN bus {self.key_expr} ({self._endpoints})"
+        self._closed = False
+        super().__init__(channel=self.channel_name, can_filters=can_filters, **kwargs)
+
+    # -- receive path (Zenoh's thread) -------------------------------------------------
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            self._matching.set()
+        else:
+            self._matching.clear()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        arrival_s = time.time()
+        payload = sample.payload.to_bytes()
+        if payload[:1] == b"\x02":
+            try:
+                parts = split_batch(payload)
+            except FrameError as exc:
+                self._rx_malformed += 1
+                log.warning("ZenohBus %s: dropped malformed batch (%d bytes): %s",
+                            self.key_expr, len(payload), exc)
+                return
+            for part in parts:
+                self._on_payload(part, arrival_s)
+            return
+        self._on_payload(payload, arrival_s)
+
+    def _on_payload(self, payload: bytes, arrival_s: float) -> None:
+        try:
+            msg = decode_frame(payload)
+        except ValueError as exc:
+            self._rx_malformed += 1
+            n = self._rx_malformed
+            if n <= 10 or n % 1000 == 0:
+                log.warning("ZenohBus %s: dropped malformed frame #%d (%d bytes): %s",
+                            self.key_expr, n, len(payload), exc)
+            return
+        if msg.sender_id == self.sender_id:
+            self._rx_own += 1
+            return
+        last = self._last_seq.get(msg.sender_id)
+        if last is not None:
+            self._rx_lost += (msg.seq - last - 1) & 0xFFFFFFFF
+        self._last_seq[msg.sender_id] = msg.seq
+        if msg.is_fd and not self.fd:
+            self._rx_fd_dropped += 1
+            return
+        if self._filters is not None and not self._matches_filters(msg):
+            return  # pre-filtered here so a filtered-out frame never wakes the reader
+        msg.timestamp = msg.sender_timestamp_ns / 1e9 if self.preserve_timestamps else arrival_s
+        msg.channel = self.channel_name
+        self._enqueue(msg)
+
+    def _enqueue(self, msg: ZenohMessage) -> None:
+        if self._queue.qsize() >= self._rx_queue_size:
+            self._rx_full += 1
+            if self._rx_full <= 10 or self._rx_full % 1000 == 0:
+                log.warning("ZenohBus %s: receive queue full (%d), dropped frame #%d",
+                            self.key_expr, self._rx_queue_size, self._rx_full)
+            return
+        self._rx_frames += 1
+        self._queue.put(msg)
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        # Filtering happens in _on_sample with BusABC's own matcher (self._filters is set by
+        # set_filters before this hook); recv() re-checks, so frames queued under older
+        # filters are still judged by the current ones.
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError(f"ZenohBus {self.key_expr} is shut down")
+        try:
+            if timeout is not None and timeout <= 0:
+                msg = self._queue.get_nowait()
+            else:
+                msg = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None, False
+        if msg is None:  # shutdown() woke us; let any other blocked reader wake too
+            self._queue.put(None)
+            return None, False
+        return msg, False
+
+    # -- transmit path -------------------------------------------------------------------
+    def send_batch(self, msgs: list[can.Message]) -> None:
+        """Send frames back to back as one Zenoh sample (they arrive as separate frames)."""
+        if len(msgs) == 1:
+            self.send(msgs[0])
+            return
+        if not msgs:
+            return
+        if self._closed:
+            raise can.CanOperationError(f"ZenohBus {self.key_expr} is shut down")
+        now_ns = time.time_ns()
+        with self._tx_lock:
+            parts = []
+            seq = self._seq
+            for msg in msgs:
+                if msg.is_fd and not self.fd:
+                    raise can.CanOperationError(
+                        f"ZenohBus {self.key_expr} was opened with fd=False; cannot send CAN FD "
+                        f"frame 0x{msg.arbitration_id:x}")
+                ts_ns = int(msg.timestamp * 1e9) if msg.timestamp > 0 else now_ns
+                parts.append(encode_frame(msg, self.sender_id, seq, ts_ns))
+                seq = (seq + 1) & 0xFFFFFFFF
+            try:
+                self._publisher.put(encode_batch(parts))
+            except zenoh.ZError as exc:
+                raise can.CanOperationError(f"ZenohBus {self.key_expr}: put failed: {exc}") from exc
+            self._seq = seq
+            self._tx_frames += len(msgs)
+        if self.receive_own_messages:
+            for part in parts:
+                own = decode_frame(part)
+                own.is_rx = False
+                own.timestamp = now_ns / 1e9
+                own.channel = self.channel_name
+                self._enqueue(own)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._closed:
+            raise can.CanOperationError(f"ZenohBus {self.key_expr} is shut down")
+        if msg.is_fd and not self.fd:
+            raise can.CanOperationError(
+                f"ZenohBus {self.key_expr} was opened with fd=False; cannot send CAN FD frame "
+                f"0x{msg.arbitration_id:x} (open the bus with fd=True)")
+        now_s = time.time()
+        ts_ns = int(msg.timestamp * 1e9) if msg.timestamp > 0 else int(now_s * 1e9)
+        with self._tx_lock:  # sequence numbers and put order must agree
+            payload = encode_frame(msg, self.sender_id, self._seq, ts_ns)
+            try:
+                self._publisher.put(payload)
+            except zenoh.ZError as exc:
+                raise can.CanOperationError(f"ZenohBus {self.key_expr}: put failed: {exc}") from exc
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            self._tx_frames += 1
+        if self.receive_own_messages:
+            own = decode_frame(payload)
+            own.is_rx = False
+            own.timestamp = ts_ns / 1e9 if self.preserve_timestamps else now_s
+            own.channel = self.channel_name
+            self._enqueue(own)
+
+    # -- housekeeping ----------------------------------------------------------------------
+    def wait_for_peer(self, timeout_s: float) -> bool:
+        """Block until another bus subscribes to this channel (Zenoh matching status), so
+        frames sent next are not lost to discovery. True when matched within timeout_s."""
+        return self._matching.wait(timeout_s)
+
+    def stats(self) -> ZenohBusStats:
+        return ZenohBusStats(self._tx_frames, self._rx_frames, self._rx_malformed, self._rx_own,
+                             self._rx_fd_dropped, self._rx_full, self._rx_lost)
+
+    @property
+    def malformed_count(self) -> int:
+        return self._rx_malformed
+
+    def shutdown(self) -> None:
+        if self._closed:
+            super().shutdown()
+            return
+        self._closed = True
+        super().shutdown()
+        for entity in (self._subscriber, self._matching_listener, self._publisher):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("ZenohBus %s: undeclare failed during shutdown: %s", self.key_expr, exc)
+        if self._owns_session:
+            self._session.close()
+        self._queue.put(None)

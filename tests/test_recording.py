@@ -1,0 +1,223 @@
+"""Recorder + reader: schemas validate, standard readers open the file, truncation and
+corruption are reported at the right byte offset, overflow is counted and recorded."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import can
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from hil.errors import ConfigError, TruncatedRecordingError
+from hil.recording import (
+    ControllerCycle,
+    JointState,
+    PlantCycle,
+    Recorder,
+    TaskState,
+    Wrench,
+    collect_provenance,
+    open_recording,
+    recover,
+)
+from hil.recording import schemas as S
+
+T0_WALL = 1_700_000_000_000_000_000
+
+
+def sample_frames() -> list[can.Message]:
+    return [
+        can.Message(arbitration_id=0x080, is_extended_id=False, data=b""),  # SYNC
+        can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(8))),
+        can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\xff\x00\x7f"),
+        can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=4),
+        can.Message(arbitration_id=0x222, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                    error_state_indicator=True, data=bytes(range(64))),
+        can.Message(arbitration_id=0x333, is_extended_id=False, is_fd=True, data=bytes(range(12))),
+        can.Message(is_error_frame=True, arbitration_id=0, is_extended_id=False, data=b""),
+    ]
+
+
+def write_full(path: Path) -> list[can.Message]:
+    frames = sample_frames()
+    with Recorder(path, metadata={"scenario": {"name": "4.1"}, **collect_provenance()},
+                  attachments=[("arm.dbc", "text/x-dbc", b"VERSION \"1\"\n")]) as rec:
+        rx = rec.frame_channel("can0", "rx", "controller")
+        tx = rec.frame_channel("can1", "tx", "controller")
+        for i, m in enumerate(frames):
+            rec.frame(rx if i % 2 == 0 else tx, m, 1000 + i, T0_WALL + i * 1000,
+                      hw_ns=T0_WALL + i * 1000 - 5 if i == 1 else None)
+        rec.controller_cycle(ControllerCycle(7, 100, 110, 40, 150, False, 0, 1, 2), wall_ns=T0_WALL)
+        rec.plant_cycle(PlantCycle(7, 105, 9000), wall_ns=T0_WALL)
+        rec.joint_state(JointState(1, T0_WALL, ("j1", "j2"), (0.1, 0.2), (0.0, -1.5), (3.0, 4.0)))
+        rec.wrench(Wrench(1, T0_WALL, "sensor", (1.0, 2.0, -3.5, 0.1, 0.2, 0.3)))
+        rec.task_state(TaskState(1, T0_WALL, 7, (0.0,) * 6, (0.1,) * 6, (0.2,) * 6, (0.0, 0.0, 10.0, 0, 0, 0),
+                                 {"tde": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)}))
+        rec.event("safe_stop", "watchdog", level="error", process="controller")
+    return frames
+
+
+def frame_equal(a: can.Message, b: can.Message) -> bool:
+    return (a.arbitration_id == b.arbitration_id and a.is_extended_id == b.is_extended_id
+            and a.is_remote_frame == b.is_remote_frame and a.is_error_frame == b.is_error_frame
+            and a.is_fd == b.is_fd and a.bitrate_switch == b.bitrate_switch
+            and a.error_state_indicator == b.error_state_indicator and a.dlc == b.dlc
+            and bytes(a.data) == bytes(b.data))
+
+
+def test_every_record_validates_against_its_schema_and_mcap_reader_opens_it(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_full(path)
+    n = 0
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema"
+            assert channel.message_encoding == "json"
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            n += 1
+        # 7 frames + ctrl + plant + joints + wrench + task + event + foxglove log + final stats
+        assert n == 15 == summary.statistics.message_count
+        md = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert md["scenario"] == {"name": "4.1"} and "revision" in md["git"]
+        assert md["versions"]["mcap"]
+        att = list(reader.iter_attachments())
+        assert [(a.name, a.data) for a in att] == [("arm.dbc", b"VERSION \"1\"\n")]
+    # The schemas themselves are valid JSON Schema.
+    for sch in S.SCHEMAS.values():
+        jsonschema.Draft202012Validator.check_schema(sch)
+
+
+def test_typed_iteration_gives_back_what_was_recorded(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    frames = write_full(path)
+    rec = open_recording(path, strict=True)
+    assert rec.report.complete and rec.report.messages_recovered == 15
+    got = list(rec.iter_frames())
+    assert len(got) == len(frames)
+    for i, (fr, m) in enumerate(zip(got, frames, strict=True)):
+        assert frame_equal(fr.msg, m)
+        assert fr.mono_ns == 1000 + i and fr.wall_ns == T0_WALL + i * 1000 == fr.log_time_ns
+        assert fr.bus == ("can0" if i % 2 == 0 else "can1") and fr.msg.channel == fr.bus
+        assert fr.direction == ("rx" if i % 2 == 0 else "tx") and fr.msg.is_rx == (i % 2 == 0)
+        assert fr.hw_ns == (T0_WALL + 995 if i == 1 else None)
+    assert [f.msg.arbitration_id for f in rec.iter_frames(bus="can1", direction="tx")] == [0x181, 0x601, 0x333]
+    assert list(rec.controller_cycles()) == [ControllerCycle(7, 100, 110, 40, 150, False, 0, 1, 2)]
+    assert list(rec.plant_cycles()) == [PlantCycle(7, 105, 9000)]
+    (js,) = rec.iter_records(S.JOINT_STATE)
+    assert js == JointState(1, T0_WALL, ("j1", "j2"), (0.1, 0.2), (0.0, -1.5), (3.0, 4.0))
+    (w,) = rec.iter_records(S.WRENCH)
+    assert w.wrench == (1.0, 2.0, -3.5, 0.1, 0.2, 0.3)
+    (ts,) = rec.iter_records(S.TASK_STATE)
+    assert ts.internals == {"tde": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)} and ts.F_d[2] == 10.0
+    (ev,) = rec.events()
+    assert (ev.kind, ev.level, ev.message) == ("safe_stop", "error", "watchdog")
+    st = rec.recorder_stats()[-1]
+    assert (st.enqueued, st.written, st.dropped) == (13, 13, 0)  # 7 frames + 6 records; the event also goes to /log
+    assert set(rec.topics()) >= {"/can/can0/rx/controller", "/can/can1/tx/controller", "/log"}
+
+
+def test_encode_frame_matches_json_dumps() -> None:
+    m = sample_frames()[4]
+    fast = S.encode_frame(S.frame_prefix("b", "rx", "p"), m.arbitration_id, m.is_extended_id, m.is_fd,
+                          m.bitrate_switch, m.error_state_indicator, m.is_error_frame,
+                          m.is_remote_frame, m.dlc, m.data, 5, 6, 7)
+    assert json.loads(fast) == {"bus": "b", "direction": "rx", "process": "p", "can_id": 0x222,
+                                "is_extended": False, "is_fd": True, "brs": True, "esi": True,
+                                "is_error": False, "is_remote": False, "dlc": 64,
+                                "data": list(range(64)), "mono_ns": 5, "wall_ns": 6, "hw_ns": 7}
+
+
+def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
+    path = tmp_path / "ovf.mcap"
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01")
+    rec = Recorder(path, queue_max=10)
+    ch = rec.frame_channel("can0", "rx", "controller")
+    # Hold the writer off by holding the GIL-free part: enqueue far faster than it drains.
+    accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(5000))
+    rec.close()
+    assert rec.dropped == 5000 - accepted > 0
+    r = open_recording(path, strict=True)
+    assert len(list(r.iter_frames())) == accepted
+    ovf = [e for e in r.events() if e.kind == "queue_overflow"]
+    assert sum(e.count for e in ovf) == rec.dropped
+    assert r.recorder_stats()[-1].dropped == rec.dropped
+
+
+def test_bad_options_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="chunk_size"):
+        Recorder(tmp_path / "x.mcap", chunk_size=10)
+    with Recorder(tmp_path / "y.mcap") as rec, pytest.raises(ConfigError, match="direction"):
+        rec.frame_channel("can0", "up", "p")
+
+
+def _many(path: Path, n: int, chunk_size: int = 4096) -> None:
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+    with Recorder(path, chunk_size=chunk_size, queue_max=n + 10) as rec:
+        ch = rec.frame_channel("can0", "rx", "controller")
+        for i in range(n):
+            rec.frame(ch, msg, i, T0_WALL + i)
+
+
+def test_truncated_file_names_the_offset_and_keeps_the_readable_part(tmp_path: Path) -> None:
+    full = tmp_path / "full.mcap"
+    _many(full, 3000)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(TruncatedRecordingError, match=r"byte \d+") as ei:
+        open_recording(cut, strict=True)
+    offset = ei.value.readable_until  # type: ignore[attr-defined]
+    assert 0 < offset <= len(data) // 2
+    rec = open_recording(cut)
+    assert not rec.finished and rec.report.readable_until == offset
+    frames = list(rec.iter_frames())
+    # Every frame of every complete chunk, in order, nothing invented.
+    assert 0 < len(frames) == rec.report.messages_recovered < 3000
+    assert [f.mono_ns for f in frames] == list(range(len(frames)))
+    # The cut lies inside the first record the scanner could not read.
+    assert "past the end of the file" in rec.report.damage[0].reason
+    fixed = tmp_path / "fixed.mcap"
+    recover(cut, fixed)
+    again = open_recording(fixed, strict=True)
+    assert again.finished and [f.mono_ns for f in again.iter_frames()] == list(range(len(frames)))
+    with open(fixed, "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == len(frames)
+
+
+def test_corrupted_chunk_is_skipped_and_named(tmp_path: Path) -> None:
+    full = tmp_path / "full.mcap"
+    _many(full, 3000)
+    rec = open_recording(full, verify=True)
+    assert rec.report.complete
+    # Corrupt one byte in the middle of the data section (inside some chunk's payload).
+    data = bytearray(full.read_bytes())
+    pos = len(data) // 3
+    data[pos] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(TruncatedRecordingError, match="damaged record at byte"):
+        open_recording(bad, strict=True, verify=True)
+    r = open_recording(bad, verify=True)
+    (dmg,) = r.report.damage
+    assert dmg.offset < pos and ("crc" in dmg.reason.lower() or "lz4" in dmg.reason.lower()
+                                 or "Error" in dmg.reason)
+    got = [f.mono_ns for f in r.iter_frames()]
+    lost = 3000 - len(got)
+    assert 0 < lost < 400  # one 4 KiB chunk of ~100 B records
+    assert got == sorted(got) and set(got) <= set(range(3000))
+
+
+def test_not_an_mcap_file(tmp_path: Path) -> None:
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello world, not mcap")
+    from hil.errors import RecordingError
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        open_recording(p)
+    assert not os.path.exists(tmp_path / "nothing")

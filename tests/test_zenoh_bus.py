@@ -1,0 +1,204 @@
+"""ZenohBus specifics: wire encoding, malformed payloads, sender ids, timestamps, FD policy,
+the python-can entry point."""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.errors import ConfigError, FrameError
+from hil.transport import zenoh_bus as zb
+from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint, zenoh_config
+
+FD_LEN = sorted(zb.FD_LENGTHS)
+
+
+@st.composite
+def messages(draw: st.DrawFn) -> can.Message:
+    ext = draw(st.booleans())
+    can_id = draw(st.integers(0, 0x1FFFFFFF if ext else 0x7FF))
+    kind = draw(st.sampled_from(["classical", "rtr", "fd", "error"]))
+    if kind == "rtr":
+        return can.Message(arbitration_id=can_id, is_extended_id=ext, is_remote_frame=True,
+                           dlc=draw(st.integers(0, 8)))
+    if kind == "fd":
+        n = draw(st.sampled_from(FD_LEN))
+        return can.Message(arbitration_id=can_id, is_extended_id=ext, is_fd=True,
+                           bitrate_switch=draw(st.booleans()),
+                           error_state_indicator=draw(st.booleans()),
+                           data=draw(st.binary(min_size=n, max_size=n)))
+    data = draw(st.binary(min_size=0, max_size=8))
+    return can.Message(arbitration_id=can_id, is_extended_id=ext, is_error_frame=kind == "error",
+                       data=data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(messages(), st.integers(1, 2**64 - 1), st.integers(0, 2**32 - 1), st.integers(0, 2**62))
+def test_encode_decode_round_trip(msg: can.Message, sender: int, seq: int, ts_ns: int) -> None:
+    payload = zb.encode_frame(msg, sender, seq, ts_ns)
+    assert payload[0] == zb.WIRE_VERSION
+    assert len(payload) == zb.HEADER_SIZE + (0 if msg.is_remote_frame else len(msg.data))
+    got = zb.decode_frame(payload)
+    assert got.equals(msg, timestamp_delta=None, check_channel=False, check_direction=False)
+    assert (got.sender_id, got.seq, got.sender_timestamp_ns) == (sender, seq, ts_ns)
+
+
+def test_header_layout_is_28_bytes_little_endian() -> None:
+    msg = can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, is_fd=True,
+                      bitrate_switch=True, data=bytes(12))
+    p = zb.encode_frame(msg, sender_id=0x0102030405060708, seq=7, timestamp_ns=123_456_789)
+    assert zb.HEADER_SIZE == 28
+    assert p[:4] == bytes([1, zb.FLAG_EXTENDED | zb.FLAG_FD | zb.FLAG_BRS, 12, 12])
+    assert struct.unpack_from("<IQIq", p, 4) == (0x1ABCDEF, 0x0102030405060708, 7, 123_456_789)
+
+
+@pytest.mark.parametrize("payload, why", [
+    (b"", "shorter"),
+    (bytes(27), "shorter"),
+    (bytes([2]) + bytes(27), "version"),
+    (bytes([1, 0x80]) + bytes(26), "flag"),
+    (bytes([1, 0, 2, 2]) + bytes(24) + b"\x01", "carries"),  # says 2 bytes, carries 1
+    (bytes([1, zb.FLAG_FD, 13, 13]) + bytes(24) + bytes(13), "FD length"),
+    (bytes([1, 0, 9, 9]) + bytes(24) + bytes(9), "not a valid CAN frame"),  # 9 bytes classical
+    (bytes([1, 0, 0, 0]) + struct.pack("<I", 0x800) + bytes(20), "not a valid CAN frame"),
+    (bytes([1, zb.FLAG_RTR | zb.FLAG_FD, 0, 0]) + bytes(24), "not a valid CAN frame"),
+])
+def test_decode_rejects_malformed(payload: bytes, why: str) -> None:
+    with pytest.raises(FrameError, match=why):
+        zb.decode_frame(payload)
+
+
+def test_send_validates() -> None:
+    with pytest.raises(FrameError, match="FD"):
+        zb.encode_frame(can.Message(arbitration_id=1, is_fd=True, data=bytes(13),
+                                    is_extended_id=False), 1, 0, 0)
+    with pytest.raises(FrameError, match="2\\^11"):
+        zb.encode_frame(can.Message(arbitration_id=0x800, is_extended_id=False), 1, 0, 0)
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[zb.ZenohBus, zb.ZenohBus, int]]:
+    port = free_tcp_port()
+    a = zb.ZenohBus("zt", listen=[tcp_endpoint(port)], fd=True)
+    b = zb.ZenohBus("zt", connect=[tcp_endpoint(port)], fd=False)
+    assert a.wait_for_peer(5) and b.wait_for_peer(5)
+    yield a, b, port
+    a.shutdown()
+    b.shutdown()
+
+
+@pytest.mark.zenoh
+def test_malformed_payload_counted_not_raised(pair: tuple[zb.ZenohBus, zb.ZenohBus, int]) -> None:
+    a, _b, port = pair
+    raw = zenoh.open(zenoh_config(connect=[tcp_endpoint(port)]))
+    try:
+        pub = raw.declare_publisher("hil/can/zt")
+        deadline = time.monotonic() + 5
+        # the .pyi says bool, zenoh 1.10 returns a MatchingStatus: accept both
+        while not getattr(pub.matching_status, "matching", pub.matching_status) \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for junk in (b"", b"\x01garbage", bytes([9]) + bytes(40)):
+            pub.put(junk)
+        pub.put(zb.encode_frame(can.Message(arbitration_id=5, is_extended_id=False, data=b"ok"),
+                                sender_id=42, seq=0, timestamp_ns=1))
+        got = a.recv(2.0)
+        assert got is not None and bytes(got.data) == b"ok"  # the bus survives and goes on
+        assert a.malformed_count == 3 and a.stats().rx_malformed == 3
+    finally:
+        raw.close()
+
+
+@pytest.mark.zenoh
+def test_sender_timestamp_travels_and_receiver_stamps(pair: tuple[zb.ZenohBus, zb.ZenohBus, int]) -> None:
+    a, b, _ = pair
+    app_ts = 1_700_000_000.25  # an application timestamp in the past
+    t0 = time.time()
+    b.send(can.Message(timestamp=app_ts, arbitration_id=7, is_extended_id=False, data=b"t"))
+    got = a.recv(2.0)
+    assert isinstance(got, zb.ZenohMessage)
+    assert got.sender_timestamp_ns == int(app_ts * 1e9)
+    assert t0 <= got.timestamp <= time.time()  # receive time, time.time() clock
+    assert got.sender_id == b.sender_id != a.sender_id
+    # no application timestamp: the send time travels
+    t1 = time.time_ns()
+    b.send(can.Message(arbitration_id=8, is_extended_id=False, data=b"u"))
+    got = a.recv(2.0)
+    assert isinstance(got, zb.ZenohMessage) and t1 <= got.sender_timestamp_ns <= time.time_ns()
+
+
+@pytest.mark.zenoh
+def test_preserve_timestamps() -> None:
+    port = free_tcp_port()
+    with zb.ZenohBus("pt", listen=[tcp_endpoint(port)], preserve_timestamps=True) as a, \
+            zb.ZenohBus("pt", connect=[tcp_endpoint(port)]) as b:
+        assert a.wait_for_peer(5) and b.wait_for_peer(5)
+        b.send(can.Message(timestamp=12.5, arbitration_id=1, is_extended_id=False))
+        got = a.recv(2.0)
+        assert got is not None and got.timestamp == 12.5
+
+
+@pytest.mark.zenoh
+def test_fd_policy_and_sequence_counters(pair: tuple[zb.ZenohBus, zb.ZenohBus, int]) -> None:
+    a, b, _ = pair  # a fd=True, b fd=False
+    with pytest.raises(can.CanOperationError, match="fd=False"):
+        b.send(can.Message(arbitration_id=1, is_fd=True, data=bytes(12), is_extended_id=False))
+    a.send(can.Message(arbitration_id=2, is_fd=True, data=bytes(12), is_extended_id=False))
+    a.send(can.Message(arbitration_id=3, data=b"c", is_extended_id=False))
+    got = b.recv(2.0)
+    assert got is not None and got.arbitration_id == 3  # the FD frame was dropped, counted
+    s = b.stats()
+    assert (s.rx_fd_dropped, s.rx_frames, s.rx_lost) == (1, 1, 0)
+    assert a.stats().tx_frames == 2 and b.stats().tx_frames == 0
+
+
+@pytest.mark.zenoh
+def test_shared_session_buses_see_each_other_not_themselves() -> None:
+    session = zenoh.open(zenoh_config())
+    try:
+        a = zb.ZenohBus("shared", session=session)
+        b = zb.ZenohBus("shared", session=session)
+        a.send(can.Message(arbitration_id=0x11, is_extended_id=False, data=b"s"))
+        got = b.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x11
+        assert a.recv(0.2) is None
+        assert a.stats().rx_own_dropped == 1
+        a.shutdown()
+        b.shutdown()
+        assert not session.is_closed()  # a shared session belongs to its caller
+    finally:
+        session.close()
+
+
+@pytest.mark.zenoh
+def test_entry_point_and_python_can_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    port = free_tcp_port()
+    # python-can's CAN_CONFIG env var carries interface options (here Zenoh endpoints)
+    monkeypatch.setenv("CAN_CONFIG", f'{{"listen": "{tcp_endpoint(port)}"}}')
+    monkeypatch.setenv("CAN_INTERFACE", "zenoh")
+    with can.Bus(channel="ep") as bus:
+        assert isinstance(bus, zb.ZenohBus)
+        assert bus.key_expr == "hil/can/ep"
+        assert f"127.0.0.1:{port}" in bus.channel_info
+
+
+def test_bad_channel_and_endpoint() -> None:
+    with pytest.raises(ConfigError, match="wildcards"):
+        zb.ZenohBus("a/*", listen=[])
+    with pytest.raises(ConfigError, match="not on loopback"):
+        zb.ZenohBus("ok", connect=["tcp/10.0.0.1:7447"])
+
+
+@pytest.mark.zenoh
+def test_port_in_use_is_a_clear_init_error() -> None:
+    port = free_tcp_port()
+    with zb.ZenohBus("p", listen=[tcp_endpoint(port)]), \
+            pytest.raises(can.CanInitializationError, match="could not open"):
+        zb.ZenohBus("p", listen=[tcp_endpoint(port)])
