@@ -29,6 +29,7 @@ BENCHMARKS: dict[str, str] = {
     "controller": "bench_controller.py",
     "transport": "bench_transport.py",
     "rt": "bench_rt.py",
+    "hil": "bench_hil.py",
     "recording": "bench_recording.py",
 }
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -94,7 +94,8 @@ class ControllerNode:
                  recorder: Recorder | None = None, mode: Mode = "lockstep",
                  rt: RtConfig | None = None, feedback_timeout_s: float = 5.0,
                  watchdog_cycles: int = 3, boot_timeout_s: float = 30.0,
-                 eds_path: Path = EDS_PATH, record_internals: bool = True) -> None:
+                 eds_path: Path = EDS_PATH, record_internals: bool = True,
+                 progress: Callable[[int, int], None] | None = None) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -118,6 +119,7 @@ class ControllerNode:
         self.boot_timeout_s = boot_timeout_s
         self.eds_path = eds_path
         self.record_internals = record_internals
+        self.progress = progress
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
                       velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
@@ -324,6 +326,7 @@ class ControllerNode:
         loop = FixedPeriodLoop(replace(self.rt, period_ns=self.period_ns, pacing=pacing))
         cmd = self.sensors.zero_torque_wire()
         missing_cycles = 0
+        progress_every = max(1, n_cycles // 50)
         consecutive_missing = 0
         overruns = 0
         t_start = time.perf_counter()
@@ -377,6 +380,8 @@ class ControllerNode:
                     overruns, 0 if fb_ns is not None else 1, 0))
                 for c in self.cycles:
                     self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+                if self.progress is not None and (k + 1) % progress_every == 0:
+                    self.progress(k + 1, n_cycles)
             # The last command goes out too, so the plant steps n_cycles times like the closed loop.
             self._send_cycle(cmd)
             self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))

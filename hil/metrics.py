@@ -76,7 +76,9 @@ def compute_metrics(trace: Trace, *, scenario: str, controller: str, events_s: S
     f = contact_force_n(trace, normal, side)
     pen = trace.penetration_m
     band = max(band_rel * desired_force_n, band_abs_n)
-    bounds = [*events_s, float(t[-1]) + trace.period_s]
+    t_end = float(t[-1]) + trace.period_s
+    # Events at or after the end of a (shortened) run have no samples: no segment for them.
+    bounds = [*(e for e in events_s if e < t_end - 1e-12), t_end]
     segs = []
     for a, b in itertools.pairwise(bounds):
         sel = (t >= a - 1e-12) & (t < b - 1e-12)

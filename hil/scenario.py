@@ -243,7 +243,7 @@ class FtConfig:
     """A 6-axis F/T sensor with int16 counts (ATI-style counts per N / per N.m)."""
 
     ideal: bool = False
-    counts_per_n: float = 100.0  # 0.01 N resolution, +-327 N range
+    counts_per_n: float = 50.0  # 0.02 N resolution, +-655 N range (= the layouts' ATI ft_sensor scaling)
     counts_per_nm: float = 1000.0  # 1 mN.m resolution, +-32.7 N.m range
     noise_force_n: float = 0.05  # Gaussian std per force axis
     noise_torque_nm: float = 0.002

@@ -7,10 +7,15 @@ of its inputs), so the suite also runs on a clean checkout; CI builds it once be
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
-from hil.model import ArmModel, load_arm
+if TYPE_CHECKING:
+    from hil.model import ArmModel
+
+# Imports are inside the fixtures: pinocchio takes seconds to import inside the vcan VM,
+# and most vcan tests never need it.
 
 
 @pytest.fixture(scope="session")
@@ -22,4 +27,6 @@ def arm_fmu_path() -> Path:
 
 @pytest.fixture(scope="session")
 def arm() -> ArmModel:
+    from hil.model import load_arm
+
     return load_arm()

@@ -97,6 +97,15 @@ def _assert_same(sent: can.Message, got: can.Message) -> None:
         assert bytes(got.data) == bytes(sent.data)
 
 
+def _assert_rx(bus: can.BusABC, got: can.Message, expected: bool = True) -> None:
+    """python-can's SocketCAN marks every frame that came from a socket on this host as not
+    received (MSG_DONTROUTE), and on vcan every frame does: is_rx only means "from another
+    host" there, so only the other interfaces are held to it."""
+    if type(bus).__name__ == "SocketcanBus":
+        return
+    assert got.is_rx is expected
+
+
 class TestBackToBack:
     def test_classical_all_dlcs_both_directions(self, make_pair: PairFactory) -> None:
         a, b = make_pair()
@@ -107,7 +116,7 @@ class TestBackToBack:
                 src.send(sent)
                 got = _recv(dst)
                 _assert_same(sent, got)
-                assert got.is_rx
+                _assert_rx(dst, got)
 
     def test_extended_ids(self, make_pair: PairFactory) -> None:
         a, b = make_pair()
@@ -196,14 +205,16 @@ class TestBackToBack:
         # default off: a never sees its own frame; b does see it from a
         a.send(can.Message(arbitration_id=0x301, is_extended_id=False, data=b"a"))
         got_b = _recv(b)
-        assert got_b.arbitration_id == 0x301 and got_b.is_rx
+        assert got_b.arbitration_id == 0x301
+        _assert_rx(b, got_b)
         assert a.recv(0.2) is None
         # on: b gets its own frame back, marked is_rx False; a gets it as received
         b.send(can.Message(arbitration_id=0x302, is_extended_id=False, data=b"b"))
         own = _recv(b)
-        assert own.arbitration_id == 0x302 and not own.is_rx
+        assert own.arbitration_id == 0x302 and not own.is_rx  # own frames: never rx
         got_a = _recv(a)
-        assert got_a.arbitration_id == 0x302 and got_a.is_rx
+        assert got_a.arbitration_id == 0x302
+        _assert_rx(a, got_a)
         assert b.recv(0.2) is None
 
     def test_timeout_returns_none_in_bounded_time(self, make_pair: PairFactory) -> None:

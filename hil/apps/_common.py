@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import os
+import sys
 from pathlib import Path
 
 from hil.buses import TRANSPORTS, TransportConfig, parse_channel_map
@@ -25,6 +26,7 @@ from hil.scenario import Scenario, load_scenario, parse_overrides
 from hil.sensors import SensorSuite
 
 DEFAULT_LAYOUT = "canfd_1bus"
+GIL_SWITCH_INTERVAL_S = 50e-6
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,6 +48,13 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
     p.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+def tune_interpreter() -> None:
+    """Hand the GIL over quickly: a frame arrives on a transport thread (Zenoh callback,
+    bus reader) and the loop thread waits for the GIL; with CPython's default 5 ms switch
+    interval that wait dominated the round trip."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
 def setup_logging(verbose: bool) -> None:
@@ -98,6 +107,7 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     md = collect_provenance(fmu_path=fmu_path)
     md["scenario"] = {"name": sc.scenario.name, "json": json.dumps(dataclasses.asdict(sc))}
     md["run"] = {"process": process, "layout": layout.name, "transport": args.transport,
+                 "controller": str(getattr(args, "controller", "")), "mode": str(getattr(args, "mode", "")),
                  "overrides": json.dumps(args.overrides), "period_ns": str(round(sc.scenario.period_s * 1e9))}
     attachments = [attachment_from_file(EDS_PATH, "text/plain")]
     dbc = EDS_PATH.parent / f"{layout.name}.dbc"

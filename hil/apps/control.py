@@ -22,11 +22,13 @@ from hil.apps._common import (
     sensors_of,
     setup_logging,
     transport_of,
+    tune_interpreter,
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
 from hil.controller_node import ControllerNode, result_summary
 from hil.errors import HilError, SafetyStop
+from hil.procstats import RssSampler
 from hil.rt import RtConfig, apply_process_rt
 
 
@@ -47,10 +49,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
 
 
+def _progress(done: int, total: int) -> None:
+    # One line per step: `hil run` reads the last one from our log to draw its progress bar.
+    print(f"progress {done}/{total}", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     from controller import make_controller
 
     setup_logging(args.verbose)
+    tune_interpreter()
     pin_cpu(args.cpu)
     sc = scenario_of(args)
     layout = layout_of(args, sc)
@@ -78,10 +86,17 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = ControllerNode(sc, layout, buses, controller, sensors, recorder=rec, mode=args.mode,
                               rt=rt, feedback_timeout_s=args.feedback_timeout,
-                              watchdog_cycles=args.watchdog_cycles)
-        result = node.run(sc.n_steps)
+                              watchdog_cycles=args.watchdog_cycles, progress=_progress)
+        rss = RssSampler(interval_s=0.5).start()
+        try:
+            result = node.run(sc.n_steps)
+        finally:
+            rss.stop()
+        mem = rss.growth(warmup_s=1.0)
         summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
-                       layout=layout.name, transport=args.transport)
+                       layout=layout.name, transport=args.transport,
+                       controller_peak_rss_mib=round(mem.peak_rss_kib / 1024, 1),
+                       controller_rss_growth_kib_min=round(mem.growth_kib_per_min, 1))
         print("control: " + ", ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
         if args.summary_json:
             with open(args.summary_json, "w") as f:

@@ -7,6 +7,7 @@ stops it (NMT stop) or SYNCs stop. Exit code 0 on a clean stop, 1 on a fault or 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -22,12 +23,14 @@ from hil.apps._common import (
     sensors_of,
     setup_logging,
     transport_of,
+    tune_interpreter,
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
 from hil.errors import HilError
 from hil.model import ArmModel
 from hil.plant_node import PlantNode
+from hil.procstats import RssSampler
 from hil.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -41,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up when no SYNC arrives for this long, s (default 20)")
     parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
                         help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
+    parser.add_argument("--summary-json", default=None, help="write the plant's run summary as JSON here")
 
 
 def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
@@ -60,6 +64,7 @@ def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
+    tune_interpreter()
     pin_cpu(args.cpu)
     sc = scenario_of(args)
     layout = layout_of(args, sc)
@@ -74,9 +79,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
                          rpdo_timeout_syncs=args.rpdo_timeout_syncs)
-        result = node.run(idle_timeout_s=args.idle_timeout)
+        rss = RssSampler(interval_s=0.5).start()
+        try:
+            result = node.run(idle_timeout_s=args.idle_timeout)
+        finally:
+            rss.stop()
+        mem = rss.growth(warmup_s=1.0)
         print(f"plant: {result.cycles} cycles, {result.syncs} SYNCs, t = {result.t_s:.3f} s; "
-              f"{result.reason}", file=sys.stderr)
+              f"{result.reason}; {mem.summary()}", file=sys.stderr)
+        if args.summary_json:
+            Path(args.summary_json).write_text(json.dumps({
+                "plant_cycles": result.cycles, "plant_peak_rss_mib": round(mem.peak_rss_kib / 1024, 1),
+                "plant_rss_growth_kib_min": round(mem.growth_kib_per_min, 1)}))
     except HilError as exc:
         if rec is not None:
             rec.event("plant_error", str(exc), level="error", process="plant")

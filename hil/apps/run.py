@@ -22,6 +22,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from hil.apps._common import add_run_arguments, setup_logging
 from hil.errors import ConfigError, HilError
@@ -49,7 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "them unpinned (default 0,0: one CPU, the cheapest hand-over here)")
     parser.add_argument("--timeout", type=float, default=None,
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
-    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0)
+    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
+                        help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
+    parser.add_argument("--watchdog-cycles", type=int, default=3,
+                        help="real-time: safe stop after this many cycles of missing feedback (default 3)")
+    parser.add_argument("--fmu", type=Path, default=None, help="plant FMU (default: the project's, built if needed)")
+    parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
 
 
 def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> list[str]:
@@ -90,7 +96,34 @@ def _tail(path: Path, n: int = 12) -> str:
     return "\n".join(lines[-n:])
 
 
-def run_processes(args: argparse.Namespace) -> RunOutcome:
+def _draw_progress(log_path: Path, t_start: float) -> None:
+    """Progress bar on stderr from the controller's last `progress k/N` line."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 400))
+            tail = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return
+    done = total = 0
+    for line in reversed(tail):
+        if line.startswith("progress "):
+            try:
+                a, b = line.split()[1].split("/")
+                done, total = int(a), int(b)
+            except ValueError:
+                continue
+            break
+    el = time.monotonic() - t_start
+    if total:
+        fill = 30 * done // total
+        sys.stderr.write(f"\rcontrol cycles [{'#' * fill}{'.' * (30 - fill)}] {done}/{total} {el:5.1f} s")
+    else:
+        sys.stderr.write(f"\rstarting plant and controller ... {el:5.1f} s")
+    sys.stderr.flush()
+
+
+def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunOutcome:
     from hil.scenario import load_scenario, parse_overrides
     from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
 
@@ -103,11 +136,15 @@ def run_processes(args: argparse.Namespace) -> RunOutcome:
     key_prefix = args.key_prefix if args.key_prefix != "hil/can" else f"hil/can/run{os.getpid()}"
     common = _common_argv(args, endpoint, key_prefix)
     cpu_p, cpu_c = _cpus(args.cpus)
-    plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs)]
+    plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs),
+                  "--summary-json", str(out / "plant_summary.json")]
+    if args.fmu is not None:
+        plant_argv += ["--fmu", str(args.fmu)]
     ctrl_argv = ["control", *common, "--controller", args.controller, "--mode", args.mode,
                  "--summary-json", str(out / "summary.json")]
     if args.fifo is not None:
         ctrl_argv += ["--fifo", str(args.fifo)]
+    ctrl_argv += ["--watchdog-cycles", str(args.watchdog_cycles)]
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
@@ -117,13 +154,15 @@ def run_processes(args: argparse.Namespace) -> RunOutcome:
         ctrl_argv += ["--cpu", str(cpu_c)]
     timeout = args.timeout if args.timeout is not None else 120.0 + 40.0 * sc.scenario.duration_s
     (out / "summary.json").unlink(missing_ok=True)
+    (out / "plant_summary.json").unlink(missing_ok=True)
     exe = [sys.executable, "-m", "hil.cli"]
     logs = {name: out / f"{name}.log" for name in ("plant", "controller")}
     with open(logs["plant"], "w") as plog, open(logs["controller"], "w") as clog:
         plant = subprocess.Popen([*exe, *plant_argv], stdout=plog, stderr=subprocess.STDOUT)
         ctrl = subprocess.Popen([*exe, *ctrl_argv], stdout=clog, stderr=subprocess.STDOUT)
         procs = {"plant": plant, "controller": ctrl}
-        t_end = time.monotonic() + timeout
+        t_start = time.monotonic()
+        t_end = t_start + timeout
         failed: str | None = None
         while True:
             rc_p, rc_c = plant.poll(), ctrl.poll()
@@ -148,11 +187,18 @@ def run_processes(args: argparse.Namespace) -> RunOutcome:
                     except subprocess.TimeoutExpired:
                         p.kill()
                 break
-            time.sleep(0.05)
+            if show_progress:
+                _draw_progress(logs["controller"], t_start)
+            time.sleep(0.1)
+    if show_progress:
+        _draw_progress(logs["controller"], t_start)
+        sys.stderr.write("\n")
     rc_p, rc_c = plant.wait(), ctrl.wait()
     summary: dict[str, object] = {}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
+    if (out / "plant_summary.json").is_file():
+        summary.update(json.loads((out / "plant_summary.json").read_text()))
     if failed == "timeout":
         return RunOutcome(124, summary, out, f"run exceeded {timeout:.0f} s and was stopped\n"
                           f"--- controller ---\n{_tail(logs['controller'])}\n--- plant ---\n{_tail(logs['plant'])}")
@@ -189,7 +235,7 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     out.mkdir(parents=True, exist_ok=True)
     tc = transport_of(args)
     tc = type(tc)(kind="virtual", virtual_prefix=f"run{time.monotonic_ns()}")
-    plant = make_fmu_plant(sc, arm, None)
+    plant = make_fmu_plant(sc, arm, args.fmu)
     rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
     rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
     pbus = BusSet(open_layout_buses(layout, tc, "plant")[0], recorder=rec_p, process="plant")
@@ -223,27 +269,29 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
             if r is not None:
                 r.close()
     if errors:
-        who, exc = next(iter(errors.items()))
-        return RunOutcome(1, summary, out, f"{who} failed: {type(exc).__name__}: {exc}")
+        who, err = next(iter(errors.items()))
+        return RunOutcome(1, summary, out, f"{who} failed: {type(err).__name__}: {err}")
     return RunOutcome(0, summary, out, "ok")
 
 
-def execute(args: argparse.Namespace) -> RunOutcome:
-    return run_in_process(args) if args.transport == "virtual" else run_processes(args)
+def execute(args: argparse.Namespace, show_progress: bool = False) -> RunOutcome:
+    if args.transport == "virtual":
+        return run_in_process(args)
+    return run_processes(args, show_progress=show_progress)
 
 
-def print_summary(outcome: RunOutcome, stream: object = sys.stdout) -> None:
+def print_summary(outcome: RunOutcome, stream: TextIO | None = None) -> None:
     s = outcome.summary
     rows: Sequence[tuple[str, object]] = [(k, s[k]) for k in s]
     width = max((len(k) for k, _ in rows), default=0)
     for k, v in rows:
-        print(f"  {k:<{width}}  {v}", file=stream)  # type: ignore[arg-type]
-    print(f"  {'recordings':<{width}}  {outcome.out_dir}", file=stream)  # type: ignore[arg-type]
+        print(f"  {k:<{width}}  {v}", file=stream or sys.stdout)
+    print(f"  {'recordings':<{width}}  {outcome.out_dir}", file=stream or sys.stdout)
 
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
-    outcome = execute(args)
+    outcome = execute(args, show_progress=sys.stderr.isatty() or args.progress)
     if outcome.returncode != 0:
         print(f"hil run: {outcome.message}", file=sys.stderr)
         return outcome.returncode

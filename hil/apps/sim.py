@@ -57,7 +57,8 @@ class _Progress:
 
     def __call__(self, done: int) -> None:
         pct = done * 100 // self.total
-        if pct == self.last:
+        # Not a terminal (a log, CI): no per-percent redraws, one line at 25 % steps.
+        if pct == self.last or (not sys.stderr.isatty() and pct % 25 and done < self.total):
             return
         self.last = pct
         fill = done * self.width // self.total

@@ -8,7 +8,10 @@ torque mode: the "ramp" of a torque-mode drive is modelled as instantaneous, so 
 option code means torque off at once; codes 0..4 then complete to SWITCH ON DISABLED
 (transition 12) at the next drive cycle, codes 5..8 stay in QUICK STOP ACTIVE, from where
 enable operation returns to OPERATION ENABLED (transition 16). A fault enters FAULT
-REACTION ACTIVE (13, torque off) and completes to FAULT (14) at the next cycle.
+REACTION ACTIVE (13, torque off) and completes to FAULT (14) at the next cycle. FAULT is
+left only by the standard's procedure, a rising edge of controlword bit 7 (transition 15);
+while the drive still sees the fault's cause (`reset_inhibited`), the edge is consumed and
+the drive stays in FAULT, as real drives refuse to reset an active fault.
 """
 
 from __future__ import annotations
@@ -146,15 +149,19 @@ class Cia402StateMachine:
         self.state = State.SWITCH_ON_DISABLED
         return 1
 
-    def apply_controlword(self, cw: int) -> int | None:
-        """Apply one controlword; returns the transition number (3+4 returns 4)."""
+    def apply_controlword(self, cw: int, *, reset_inhibited: bool = False) -> int | None:
+        """Apply one controlword; returns the transition number (3+4 returns 4).
+
+        `reset_inhibited`: the fault's cause is still present, so a fault-reset edge is
+        consumed without leaving FAULT (the master must send a new edge once it is gone).
+        """
         cmd = decode_controlword(cw, self.last_cw)
         self.last_cw = cw & 0xFFFF
         s = self.state
         if s in (State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE):
             return None  # automatic states: the controlword is ignored
         if s == State.FAULT:
-            if cmd == Command.FAULT_RESET:
+            if cmd == Command.FAULT_RESET and not reset_inhibited:
                 self.state = State.SWITCH_ON_DISABLED
                 return 15
             return None

@@ -18,6 +18,23 @@ The drive holds no physics. The plant process, per SYNC k (canonical cycle, cont
 `on_sync(sample)` does both for a plant that already knows the sampled state. No method
 touches a bus: every method returns the frames to send, so N drives on one or several
 buses live in one process and time is whatever the caller says (`tick(now_ns)`).
+
+Communication-fault reactions, as a real drive reacts (every one: EMCY, CiA 402 fault
+reaction = torque off at once, then FAULT; leaving FAULT only by the CiA 402 fault reset,
+a rising edge of controlword bit 7, and only once the cause is gone):
+
+- RPDO timeout (`rpdo_timeout_syncs` SYNCs in OPERATION ENABLED without an RPDO): 0x8250.
+- SYNC timeout (`sync_timeout_ms` without a SYNC in OPERATION ENABLED, armed by the first
+  SYNC): 0x8100 "communication, generic" with vendor byte 0 = 0x01. CiA 301 has no SYNC
+  timeout code; 0x8240 means "unexpected SYNC data length" and is what `check_sync` sends
+  for a SYNC of the wrong length (the frame is then not treated as a SYNC).
+- Master heartbeat lost (0x1016:1 consumer: master node id and time; armed by the first
+  heartbeat received, CiA 301): 0x8130; a reset is refused until heartbeats return.
+
+The time of these checks is the caller's clock: `tick(now_ns)` runs them, and SYNCs and
+heartbeats are stamped with the `now_ns` passed to `latch` / `on_frame` or, when omitted,
+the last `tick` (the plant ticks right after each `recv`, so that is the arrival time).
+`next_deadline_ns()` tells the caller when the next check (or heartbeat) is due.
 """
 
 from __future__ import annotations
@@ -29,6 +46,7 @@ from typing import Any
 
 import can
 import canopen
+from canopen.objectdictionary import UNSIGNED8, UNSIGNED32, ODArray, ODVariable
 from canopen.sdo import SdoAbortedError
 
 from hil.errors import ConfigError, FrameError
@@ -42,6 +60,19 @@ MODE_CST = 10
 DEVICE_TYPE = 0x00020192  # CiA 402, servo drive
 SUPPORTED_MODES = (0, MODE_CST)  # 0 = no mode assigned (power-on value)
 _ABORT_VALUE_RANGE = 0x06090030
+
+# EMCY codes of the communication-fault reactions (see the module docstring).
+EMCY_RPDO_TIMEOUT = pdo.EMCY_RPDO_TIMEOUT  # 0x8250
+EMCY_HEARTBEAT_LOST = pdo.EMCY_HEARTBEAT  # 0x8130
+EMCY_SYNC_LENGTH = pdo.EMCY_SYNC_LENGTH  # 0x8240
+EMCY_SYNC_TIMEOUT = 0x8100  # communication generic; vendor byte 0 says which
+VENDOR_SYNC_TIMEOUT = b"\x01"
+ERR_REG_GENERIC = 0x01
+
+
+def consumer_heartbeat_entry(master_node_id: int, time_ms: int) -> int:
+    """0x1016:n value: node id in bits 16..23, time in ms in bits 0..15 (CiA 301)."""
+    return ((master_node_id & 0xFF) << 16) | (time_ms & 0xFFFF)
 
 
 @dataclass(frozen=True)
@@ -64,6 +95,9 @@ class DriveConfig:
     fd_slots: int = 0  # number of slots in the broadcast command frame
     fd_command_id: int = pdo.FD_COMMAND_ID
     rpdo_timeout_syncs: int = 0  # >0: fault with EMCY 0x8250 after this many SYNCs without RPDO
+    sync_timeout_ms: int = 0  # >0: fault with EMCY 0x8100 when no SYNC for this long (tick clock)
+    master_node_id: int = 0  # 0x1016:1 node id of the heartbeat to consume (0 = none)
+    master_heartbeat_ms: int = 0  # 0x1016:1 consumer time; 0 = not monitored
 
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 127:
@@ -74,6 +108,21 @@ class DriveConfig:
             raise ConfigError(f"drive {self.node_id}: rated_torque_mnm must be > 0")
         if self.encoder_increments <= 0 or self.encoder_revolutions <= 0:
             raise ConfigError(f"drive {self.node_id}: encoder resolution must be > 0")
+        if self.rpdo_timeout_syncs < 0 or self.sync_timeout_ms < 0:
+            raise ConfigError(
+                f"drive {self.node_id}: rpdo_timeout_syncs and sync_timeout_ms must be >= 0 "
+                "(0 switches the check off)"
+            )
+        if not 0 <= self.master_node_id <= 127 or self.master_node_id == self.node_id:
+            raise ConfigError(
+                f"drive {self.node_id}: master_node_id {self.master_node_id} must be 1..127 "
+                "and not the drive's own id (0 = no heartbeat consumer)"
+            )
+        if not 0 <= self.master_heartbeat_ms <= 0xFFFF:
+            raise ConfigError(
+                f"drive {self.node_id}: master_heartbeat_ms {self.master_heartbeat_ms} "
+                "outside 0..65535 (0x1016 holds 16 bits of ms)"
+            )
         if self.fd_slot is not None and not 0 <= self.fd_slot < self.fd_slots:
             raise ConfigError(
                 f"drive {self.node_id}: fd_slot {self.fd_slot} outside 0..{self.fd_slots - 1}"
@@ -122,6 +171,7 @@ class EmulatedDrive:
         # LocalNode registers NmtSlave.on_write (0x1017 -> a wall-clock send_periodic
         # thread); the heartbeat here is produced by tick() instead.
         self._node._write_callbacks.clear()
+        _add_consumer_heartbeat_object(self._node.object_dictionary)
         self._node.sdo.network = self._net  # type: ignore[assignment]
         self._node.add_read_callback(self._on_sdo_read)
         self._node.add_write_callback(self._on_sdo_write)
@@ -148,6 +198,7 @@ class EmulatedDrive:
         self._store(0x6076, 0, c.rated_torque_mnm)
         self._store(0x608F, 1, c.encoder_increments)
         self._store(0x608F, 2, c.encoder_revolutions)
+        self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
         self.mode = 0
         self.max_torque_permille = c.max_torque_permille
         self.rated_torque_mnm = c.rated_torque_mnm
@@ -165,6 +216,22 @@ class EmulatedDrive:
         self._torque_actual = 0
         self._queued: list[can.Message] = []
         self._next_heartbeat_ns: int | None = None
+        self._reset_comm_monitoring()
+        self.fault_log: list[tuple[int | None, int]] = []  # (now_ns, EMCY code) per fault
+        self.sync_counter_gaps = 0  # SYNC counter jumps seen (lost or spoofed SYNCs)
+        self.bad_syncs = 0  # SYNCs refused for their length (EMCY 0x8240)
+
+    def _reset_comm_monitoring(self) -> None:
+        """NMT reset (node or communication): consumer and SYNC monitoring wait to be armed."""
+        c = self.config
+        self.master_node_id = c.master_node_id
+        self.master_heartbeat_ms = c.master_heartbeat_ms
+        self._now_ns: int | None = None
+        self._master_hb_last_ns: int | None = None
+        self.master_heartbeat_lost = False
+        self._last_sync_ns: int | None = None
+        self.sync_lost = False
+        self._last_sync_counter: int | None = None
 
     def _store(self, index: int, subindex: int, value: int) -> None:
         obj = self._node._find_object(index, subindex)
@@ -185,6 +252,8 @@ class EmulatedDrive:
             return self.error_code
         if index == 0x1001:
             return self.error_register
+        if index == 0x1016 and subindex == 1:
+            return consumer_heartbeat_entry(self.master_node_id, self.master_heartbeat_ms)
         if index == 0x6040:
             return self._pending_cw
         if index == 0x6071:
@@ -206,6 +275,13 @@ class EmulatedDrive:
         elif index == 0x1017:
             self.heartbeat_ms = value
             self._next_heartbeat_ns = None
+        elif index == 0x1016 and subindex == 1:
+            node, ms = (value >> 16) & 0xFF, value & 0xFFFF
+            if node > 127 or node == self.node_id:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            self.master_node_id, self.master_heartbeat_ms = node, ms
+            self._master_hb_last_ns = None  # re-armed by the next heartbeat (CiA 301)
+            self.master_heartbeat_lost = False
         elif index == 0x605A:
             self.sm.quick_stop_option = value
         elif index == 0x6040:
@@ -223,7 +299,12 @@ class EmulatedDrive:
         return [pdo.encode_heartbeat(self.node_id, pdo.HB_BOOTUP)]
 
     def tick(self, now_ns: int) -> list[can.Message]:
-        """Heartbeat producer: one frame each 0x1017 ms, on the caller's clock."""
+        """The drive's clock: communication checks, then the heartbeat producer (0x1017 ms).
+
+        Returns the frames to send: EMCY of a fault detected now, queued frames, heartbeat.
+        """
+        self._now_ns = now_ns
+        self._check_timeouts(now_ns)
         out = self._flush()
         if self.heartbeat_ms <= 0 or self.nmt_state == pdo.HB_BOOTUP:
             return out
@@ -236,6 +317,74 @@ class EmulatedDrive:
             missed = (now_ns - self._next_heartbeat_ns) // period_ns
             self._next_heartbeat_ns += (missed + 1) * period_ns
         return out
+
+    def _check_timeouts(self, now_ns: int) -> None:
+        if self.nmt_state == pdo.HB_BOOTUP:
+            return
+        ms = self.master_heartbeat_ms
+        last = self._master_hb_last_ns
+        if (ms > 0 and self.master_node_id and last is not None
+                and not self.master_heartbeat_lost and now_ns - last > ms * 1_000_000):
+            self.master_heartbeat_lost = True
+            log.warning("drive %d: master %d heartbeat missing for %.1f ms (limit %d ms)",
+                        self.node_id, self.master_node_id, (now_ns - last) / 1e6, ms)
+            if self.sm.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                self._queued.append(self._emcy(EMCY_HEARTBEAT_LOST))
+            else:
+                self._queued.extend(self.fault(EMCY_HEARTBEAT_LOST))
+        t_sync = self.config.sync_timeout_ms
+        if (t_sync > 0 and self._last_sync_ns is not None and not self.sync_lost
+                and self.nmt_state == pdo.HB_OPERATIONAL
+                and now_ns - self._last_sync_ns > t_sync * 1_000_000):
+            self.sync_lost = True
+            if self.sm.torque_enabled:
+                log.warning("drive %d: no SYNC for %.1f ms (limit %d ms)", self.node_id,
+                            (now_ns - self._last_sync_ns) / 1e6, t_sync)
+                self._queued.extend(self.fault(EMCY_SYNC_TIMEOUT, VENDOR_SYNC_TIMEOUT))
+
+    def next_deadline_ns(self) -> int | None:
+        """When `tick` must run next so a timeout is seen on time (None: nothing pending)."""
+        cands = []
+        if self.heartbeat_ms > 0 and self._next_heartbeat_ns is not None:
+            cands.append(self._next_heartbeat_ns)
+        if (self.master_heartbeat_ms > 0 and self._master_hb_last_ns is not None
+                and not self.master_heartbeat_lost):
+            cands.append(self._master_hb_last_ns + self.master_heartbeat_ms * 1_000_000 + 1)
+        t_sync = self.config.sync_timeout_ms
+        if t_sync > 0 and self._last_sync_ns is not None and not self.sync_lost:
+            cands.append(self._last_sync_ns + t_sync * 1_000_000 + 1)
+        return min(cands) if cands else None
+
+    def _on_heartbeat(self, msg: can.Message, now_ns: int | None) -> None:
+        if (msg.arbitration_id != pdo.HEARTBEAT_BASE + self.master_node_id
+                or self.master_node_id == 0 or len(msg.data) != 1):
+            return
+        t = now_ns if now_ns is not None else self._now_ns
+        if t is None:
+            return  # no clock yet: the first tick arms nothing without a time
+        self._master_hb_last_ns = t
+        self.master_heartbeat_lost = False
+
+    def check_sync(self, msg: can.Message, now_ns: int | None = None) -> tuple[bool, list[can.Message]]:
+        """Validate a SYNC 0x080 frame before `latch`: (is a valid SYNC, frames to send).
+
+        A SYNC of the wrong length is not a SYNC (EMCY 0x8240 in OPERATIONAL, CiA 301); a
+        counter that does not follow the last one counts in `sync_counter_gaps` (a lost,
+        repeated or spoofed SYNC) without a fault, as CiA 301 leaves that to the device.
+        """
+        try:
+            counter = pdo.decode_sync(msg)
+        except FrameError:
+            self.bad_syncs += 1
+            if self.nmt_state == pdo.HB_OPERATIONAL:
+                return False, [self._emcy(EMCY_SYNC_LENGTH)]
+            return False, []
+        if counter is not None:
+            last = self._last_sync_counter
+            if last is not None and counter != last % 240 + 1:
+                self.sync_counter_gaps += 1
+            self._last_sync_counter = counter
+        return True, []
 
     def _on_nmt(self, msg: can.Message) -> list[can.Message]:
         cmd, target = pdo.decode_nmt(msg)
@@ -253,6 +402,7 @@ class EmulatedDrive:
             self._node.sdo._buffer = None
             self.nmt_state = pdo.HB_PRE_OPERATIONAL
             self._next_heartbeat_ns = None
+            self._reset_comm_monitoring()
             return [pdo.encode_heartbeat(self.node_id, pdo.HB_BOOTUP)]
         if self.nmt_state != pdo.HB_OPERATIONAL and self.sm.torque_enabled:
             # Leaving OPERATIONAL stops PDOs: a real drive treats that as a comm fault.
@@ -261,8 +411,9 @@ class EmulatedDrive:
 
     # --- frames in ----------------------------------------------------------------------
 
-    def on_frame(self, msg: can.Message) -> list[can.Message]:
-        """Handle one received frame (NMT, SDO, RPDO, FD command); returns frames to send.
+    def on_frame(self, msg: can.Message, now_ns: int | None = None) -> list[can.Message]:
+        """Handle one received frame (NMT, SDO, RPDO, FD command, the master's heartbeat);
+        returns frames to send. `now_ns`: arrival time (default: the last `tick`).
 
         SYNC (and the FD command frame's SYNC role) is *not* acted on here: the plant
         calls `latch()` / `sample()` so that it controls the order with the physics step.
@@ -276,6 +427,9 @@ class EmulatedDrive:
             if can_id == pdo.NMT_ID:
                 return self._on_nmt(msg)
             if self.nmt_state == pdo.HB_BOOTUP:
+                return []
+            if can_id & 0x780 == pdo.HEARTBEAT_BASE:
+                self._on_heartbeat(msg, now_ns)
                 return []
             if can_id == self._sdo_rx_id:
                 if self.nmt_state == pdo.HB_STOPPED or len(msg.data) != 8:
@@ -306,18 +460,24 @@ class EmulatedDrive:
 
     # --- SYNC: latch and sample ---------------------------------------------------------
 
-    def latch(self) -> int:
+    def latch(self, now_ns: int | None = None) -> int:
         """SYNC: apply the last received RPDO; returns the torque applied, per-mille of 0x6076.
 
         Zero unless NMT operational, CiA 402 OPERATION ENABLED and mode CST (0x6061 = 10);
-        clamped at +-0x6072.
+        clamped at +-0x6072. `now_ns`: the SYNC's arrival (default: the last `tick`), which
+        arms and feeds the SYNC timeout.
         """
+        t = now_ns if now_ns is not None else self._now_ns
+        if t is not None:
+            self._last_sync_ns = t
+            self.sync_lost = False
         if self.nmt_state != pdo.HB_OPERATIONAL:
             self._applied_torque = 0
             return 0
         prev = self.sm.state
         self.sm.cycle()  # complete fault reaction / quick stop entered at an earlier SYNC
-        self.sm.apply_controlword(self._pending_cw)
+        # A fault reset is refused while its cause persists (master heartbeat still missing).
+        self.sm.apply_controlword(self._pending_cw, reset_inhibited=self.master_heartbeat_lost)
         if prev == State.FAULT and self.sm.state == State.SWITCH_ON_DISABLED:
             self.error_code = 0
             self.error_register = 0
@@ -376,16 +536,18 @@ class EmulatedDrive:
 
     # --- faults, status -----------------------------------------------------------------
 
-    def fault(self, error_code: int) -> list[can.Message]:
+    def fault(self, error_code: int, vendor: bytes = b"") -> list[can.Message]:
         """Enter FAULT REACTION ACTIVE (torque off) and produce the EMCY frame."""
         self.sm.fault()
         self.error_code = error_code
-        self.error_register |= 0x01  # generic error
+        # Bit 0 only (generic): the master reads the cause from the EMCY code / 0x603F.
+        self.error_register |= ERR_REG_GENERIC
         self._applied_torque = 0
-        return [self._emcy(error_code)]
+        self.fault_log.append((self._now_ns, error_code))
+        return [self._emcy(error_code, vendor)]
 
-    def _emcy(self, code: int) -> can.Message:
-        return pdo.encode_emcy(self.node_id, code, self.error_register)
+    def _emcy(self, code: int, vendor: bytes = b"") -> can.Message:
+        return pdo.encode_emcy(self.node_id, code, self.error_register, vendor)
 
     def _flush(self) -> list[can.Message]:
         out, self._queued = self._queued, []
@@ -424,14 +586,51 @@ class DriveHost:
     def start(self) -> list[can.Message]:
         return [m for d in self.drives for m in d.start()]
 
-    def on_frame(self, msg: can.Message) -> list[can.Message]:
-        if msg.arbitration_id in self._broadcast_ids:
-            return [m for d in self.drives for m in d.on_frame(msg)]
-        d = self._by_id.get(msg.arbitration_id)
-        return d.on_frame(msg) if d is not None else []
+    def on_frame(self, msg: can.Message, now_ns: int | None = None) -> list[can.Message]:
+        can_id = msg.arbitration_id
+        if can_id in self._broadcast_ids or can_id & 0x780 == pdo.HEARTBEAT_BASE:
+            # Heartbeats go to every drive: each knows (0x1016, SDO-writable) whom it consumes.
+            return [m for d in self.drives for m in d.on_frame(msg, now_ns)]
+        d = self._by_id.get(can_id)
+        return d.on_frame(msg, now_ns) if d is not None else []
+
+    def check_sync(self, msg: can.Message, now_ns: int | None = None) -> tuple[bool, list[can.Message]]:
+        """Every drive's `check_sync` for a SYNC 0x080 (the FD command frame is checked by
+        `on_frame`): (valid SYNC for all drives, EMCY frames to send)."""
+        if msg.arbitration_id != pdo.SYNC_ID:
+            return True, []
+        ok, out = True, []
+        for d in self.drives:
+            valid, frames = d.check_sync(msg, now_ns)
+            ok = ok and valid
+            out += frames
+        return ok, out
+
+    def next_deadline_ns(self) -> int | None:
+        """Earliest `next_deadline_ns` of the drives (when the caller must `tick` next)."""
+        ds = [t for t in (d.next_deadline_ns() for d in self.drives) if t is not None]
+        return min(ds) if ds else None
 
     def is_sync(self, msg: can.Message) -> bool:
         return msg.arbitration_id in self.sync_ids and not msg.is_extended_id
 
     def tick(self, now_ns: int) -> list[can.Message]:
         return [m for d in self.drives for m in d.tick(now_ns)]
+
+
+def _add_consumer_heartbeat_object(od: Any) -> None:
+    """0x1016 consumer heartbeat time (one entry), added to the drive's own dictionary.
+
+    The shipped EDS predates the heartbeat consumer; adding the object here keeps the
+    master's EDS unchanged while SDO reads and writes of 0x1016:1 work on the drive.
+    """
+    if 0x1016 in od:
+        return
+    arr = ODArray("Consumer heartbeat time", 0x1016)
+    count = ODVariable("Highest sub-index supported", 0x1016, 0)
+    count.data_type, count.access_type, count.default = UNSIGNED8, "ro", 1
+    entry = ODVariable("Consumer heartbeat time 1", 0x1016, 1)
+    entry.data_type, entry.access_type, entry.default = UNSIGNED32, "rw", 0
+    arr.add_member(count)
+    arr.add_member(entry)
+    od.add_object(arr)

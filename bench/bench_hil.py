@@ -1,0 +1,119 @@
+"""Benchmark: the two-process HIL per transport, lock-step and real time.
+
+For each transport it runs `hil run` (plant + controller processes, recording on, as a
+user runs it) and reads the controller's MCAP back:
+- round trip SYNC -> all feedback (the controller's send until its last TPDO / F/T frame),
+  median, p99, p99.9;
+- lock-step speed: simulated seconds per wall second (issue goal >= 3x over Zenoh);
+- real-time mode at 1 kHz: wake-up jitter (median, p99, p99.9), overruns and cycles with
+  missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root;
+- peak RSS and RSS growth of each process.
+Baselines in the same run: the in-process closed loop (no bus at all) for speed, and the
+in-process `virtual` bus (both nodes as threads) for the transport cost.
+
+    python bench/bench_hil.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
+
+
+def _run(out: Path, *argv: str) -> tuple[dict[str, object], Path]:
+    from hil.apps import run as run_app
+    from hil.errors import HilError
+
+    p = argparse.ArgumentParser()
+    run_app.add_arguments(p)
+    args = p.parse_args(["plane_4_1", "--out", str(out), *argv])
+    outcome = run_app.execute(args)
+    if outcome.returncode != 0:
+        raise HilError(f"hil run {' '.join(argv)} failed: {outcome.message}")
+    return outcome.summary, outcome.out_dir / "controller.mcap"
+
+
+def _cycle_stats(mcap: Path) -> tuple[LatencyStats, LatencyStats]:
+    from hil.recording.reader import open_recording
+
+    cycles = list(open_recording(mcap).controller_cycles())
+    rtt = np.array([c.feedback_complete_ns - c.actual_wake_ns for c in cycles[1:]
+                    if c.feedback_complete_ns is not None])
+    jitter = np.array([c.actual_wake_ns - c.scheduled_wake_ns for c in cycles[1:]])
+    return LatencyStats.from_ns(rtt), LatencyStats.from_ns(jitter)
+
+
+def run(quick: bool = False) -> BenchReport:
+    from hil.apps.sim import run_one
+    from hil.scenario import load_scenario
+
+    dur_ls = 1.0 if quick else 4.0
+    dur_rt = 5.0 if quick else 60.0
+    rows: list[BenchRow] = []
+    notes: list[str] = []
+    table = ["| run | speed [sim s / wall s] | RTT median [us] | RTT p99 [us] | RTT p99.9 [us] | "
+             "peak RSS ctrl / plant [MiB] | RSS growth ctrl / plant [KiB/min] |", "|---|---|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
+        sc = load_scenario("plane_4_1", [("scenario.duration_s", str(dur_ls))])
+        t0 = time.perf_counter()
+        run_one(sc, "iftc")
+        ref_speed = dur_ls / (time.perf_counter() - t0)
+        table.append(f"| in-process closed loop (no bus) | {ref_speed:.2f} | | | | | |")
+        speeds: dict[str, float] = {}
+        for name, argv in (
+            ("virtual (threads, one process)", ("--transport", "virtual")),
+            ("zenoh, both processes on CPU 0", ("--transport", "zenoh", "--cpus", "0,0")),
+            ("zenoh, unpinned", ("--transport", "zenoh", "--cpus", "none")),
+        ):
+            s, mcap = _run(Path(tmp) / f"ls{len(speeds)}", "--set", f"scenario.duration_s={dur_ls}", *argv)
+            rtt, _ = _cycle_stats(mcap)
+            speed = float(s["speed_x_real_time"])  # type: ignore[arg-type]
+            speeds[name] = speed
+            table.append(f"| lock-step, {name} | {speed:.2f} | {rtt.median_us:.0f} | {rtt.p99_us:.0f} | "
+                         f"{rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
+                         f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
+                         f"{s.get('plant_rss_growth_kib_min', '')} |")
+        best = speeds["zenoh, both processes on CPU 0"]
+        rows.append(BenchRow("lock-step over Zenoh (CPU 0), sim s per wall s", best, "x real time",
+                             baseline=ref_speed, baseline_name="in-process closed loop", goal=">= 3",
+                             met=best >= 3.0))
+        s, mcap = _run(Path(tmp) / "rt", "--set", f"scenario.duration_s={dur_rt}", "--transport", "zenoh",
+                       "--mode", "realtime", "--fifo", "80", "--cpus", "0,0")
+        rtt, jit = _cycle_stats(mcap)
+        cycles = int(s["cycles"])  # type: ignore[arg-type]
+        overruns = int(s["overruns"])  # type: ignore[arg-type]
+        missing = int(s["missing_feedback_cycles"])  # type: ignore[arg-type]
+        rows.append(BenchRow(f"real time 1 kHz over Zenoh, {dur_rt:g} s: wake-up jitter p99", jit.p99_us, "us",
+                             goal="< 100", met=jit.p99_us < 100.0))
+        rows.append(BenchRow("real time 1 kHz: overruns", 100.0 * overruns / max(cycles, 1), "% of cycles",
+                             goal="< 0.1", met=overruns / max(cycles, 1) < 0.001))
+        rows.append(BenchRow("real time 1 kHz: cycles with missing feedback", 100.0 * missing / max(cycles, 1),
+                             "% of cycles"))
+        table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, CPU 0, {dur_rt:g} s | 1.00 | {rtt.median_us:.0f} | "
+                     f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
+                     f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
+                     f"{s.get('plant_rss_growth_kib_min', '')} |")
+        notes.append(f"real-time jitter: median {jit.median_us:.1f} us, p99 {jit.p99_us:.1f} us, "
+                     f"p99.9 {jit.p999_us:.1f} us, max {jit.max_us:.0f} us over {cycles} cycles; "
+                     f"{overruns} overruns, {missing} cycles with missing feedback")
+    notes.append("lock-step runs record both processes to MCAP (as users run them); socketcan/vcan "
+                 "numbers come from bench/bench_vm.py inside the VM")
+    return BenchReport("Two-process HIL: lock-step speed, round trip, real-time jitter", tuple(rows),
+                       tuple(notes), ("\n".join(table),))
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true")
+    print(run(ap.parse_args().quick).to_markdown())

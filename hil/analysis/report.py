@@ -1,0 +1,296 @@
+"""One report of a recording: what `hil report` prints, writes as JSON and shows as HTML.
+
+`build_report(path)` reads the recording leniently (a truncated or damaged file gives
+what is readable, and the report says where it breaks), then computes the controller's
+timing, the plant's timing (its own file, or `plant_path`, if present), the bus load of
+every bus from the frames, and the control metrics from the controller's signals. A
+section that cannot be computed (a plant-only file has no control cycles, a recording
+without internals has no F_e_W) carries the reason instead of failing the whole report.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.analysis.busload import BusLoadStats, bus_loads
+from hil.analysis.context import RunInfo, run_info
+from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
+from hil.analysis.stats import Distribution
+from hil.analysis.timing import ControllerTiming, PlantTiming, controller_timing, plant_timing
+from hil.closed_loop import Trace
+from hil.errors import HilError
+from hil.metrics import RunMetrics
+from hil.model import load_arm
+from hil.recording import schemas as S
+from hil.recording.reader import ReadReport, open_recording
+from hil.sensors import SensorSuite
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Report:
+    path: str
+    read: ReadReport
+    info: RunInfo
+    controller: ControllerTiming | None
+    plant_path: str | None
+    plant_read: ReadReport | None
+    plant: PlantTiming | None
+    buses: tuple[BusLoadStats, ...]
+    metrics: RunMetrics | None
+    metrics_note: str  # why metrics are missing, or what they are computed from
+    events: tuple[S.Event, ...]
+    dropped_records: int  # recorder queue overflow, from the last RecorderStats
+    notes: tuple[str, ...]
+    elapsed_s: float
+    trace: Trace | None = field(default=None, repr=False)
+
+    @property
+    def truncated(self) -> bool:
+        return not self.read.complete
+
+
+def _plant_sibling(path: Path) -> Path | None:
+    if path.name == "controller.mcap":
+        p = path.with_name("plant.mcap")
+        if p.is_file():
+            return p
+    return None
+
+
+def build_report(path: str | Path, *, plant_path: str | Path | None = None, find_plant: bool = True,
+                 controller: str | None = None, progress: Progress | None = None) -> Report:
+    t_start = time.perf_counter()
+    say = progress or (lambda _msg: None)
+    path = Path(path)
+    say(f"reading {path}")
+    rec = open_recording(path)
+    info = run_info(rec)
+    notes: list[str] = []
+    if not rec.report.complete:
+        notes.append(f"recording is incomplete: {rec.report.describe()}; the report covers the "
+                     "readable part")
+    period = info.period_ns
+    if period is None:
+        period = 1_000_000
+        notes.append("no period in the metadata: assuming 1 ms")
+    say("timing")
+    cycles = list(rec.controller_cycles())
+    ct = controller_timing(cycles, period) if cycles else None
+    pt: PlantTiming | None = None
+    pcycles = list(rec.plant_cycles())
+    plant_read: ReadReport | None = None
+    pp = Path(plant_path) if plant_path is not None else (_plant_sibling(path) if find_plant else None)
+    if pp is not None and not pcycles:
+        say(f"reading {pp}")
+        prec = open_recording(pp)
+        plant_read = prec.report
+        pcycles = list(prec.plant_cycles())
+        if not prec.report.complete:
+            notes.append(f"plant recording is incomplete: {prec.report.describe()}")
+    if pcycles:
+        pt = plant_timing(pcycles)
+    say("bus load")
+    window = (cycles[0].actual_wake_ns, cycles[-1].actual_wake_ns) if len(cycles) > 1 else None
+    loads = tuple(bus_loads(rec, info.layout, period, window))
+    if info.layout is None:
+        notes.append(f"layout {info.layout_name or '(none)'} unknown here: bus time not computed, "
+                     "frame counts only")
+    say("control metrics")
+    metrics: RunMetrics | None = None
+    trace: Trace | None = None
+    kind = controller or info.controller or "?"
+    if info.scenario is None:
+        m_note = "no scenario in the metadata: no control metrics"
+    elif not cycles:
+        m_note = f"not a controller recording (process {info.process or '?'}): no control metrics"
+    else:
+        try:
+            sig = read_control_signals(rec)
+            sensors = SensorSuite.from_config(info.scenario.sensors, load_arm())
+            trace = trace_from_signals(sig, info.scenario, sensors)
+            metrics = control_metrics(trace, info.scenario, kind)
+            m_note = ("from the controller's own signals: measured force (F/T sensor, world axes "
+                      "F_e_W), tool point X against the scenario's surface")
+        except HilError as exc:
+            m_note = f"control metrics not computed: {exc}"
+    events = tuple(rec.events())
+    stats = rec.recorder_stats()
+    dropped = stats[-1].dropped if stats else 0
+    if dropped:
+        notes.append(f"the recorder dropped {dropped} records (queue overflow): gaps are real losses")
+    if ct is not None and ct.gaps:
+        notes.append(f"{len(ct.gaps)} gap(s) in the cycle records, first after cycle {ct.gaps[0][0]} "
+                     f"({ct.gaps[0][1]} missing)")
+    return Report(str(path), rec.report, info, ct, str(pp) if pp is not None and pt else None,
+                  plant_read, pt, loads, metrics, m_note, events, dropped, tuple(notes),
+                  time.perf_counter() - t_start, trace)
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def _table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
+    w = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
+    fmt = "  ".join(f"{{:{'<' if i == 0 else '>'}{n}}}" for i, n in enumerate(w))
+    return [fmt.format(*head), *(fmt.format(*r) for r in rows)]
+
+
+TIMING_HEAD = ("[us]", "n", "median", "p99", "p99.9", "max")
+BUS_HEAD = ("bus", "frames/cycle", "layout", "time/cycle [us]", "layout [us]", "load", "max load")
+
+
+def timing_rows(r: Report) -> list[tuple[str, ...]]:
+    rows: list[tuple[str, ...]] = []
+    if r.controller is not None:
+        rows += [d.row() for d in r.controller.distributions()]
+    if r.plant is not None:
+        rows += [r.plant.sync_interval.row(), r.plant.fmu_step.row()]
+    return rows
+
+
+def bus_rows(r: Report) -> list[tuple[str, ...]]:
+    def us(v: float | None) -> str:
+        return "-" if v is None else f"{v / 1e3:.1f}"
+
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f} %"
+
+    return [(b.bus, f"{b.frames_per_cycle_median:g} ({b.frames_per_cycle_min}-{b.frames_per_cycle_max})",
+             "-" if b.layout_frames_per_cycle is None else str(b.layout_frames_per_cycle),
+             us(b.time_per_cycle_median_ns), us(b.layout_cycle_time_ns), pct(b.load_median),
+             pct(b.load_max)) for b in r.buses]
+
+
+def metric_rows(r: Report) -> list[tuple[str, str]]:
+    m = r.metrics
+    if m is None:
+        return []
+
+    def t(v: float | None) -> str:
+        return "never" if v is None else f"{v:.3f} s"
+
+    return [
+        ("force settling per segment", " / ".join(t(s.settle_force_s) for s in m.segments)),
+        ("penetration settling", " / ".join(t(s.settle_pen_s) for s in m.segments)),
+        ("overshoot", f"{m.max_overshoot_mm:.3f} mm"),
+        ("force RMS error", f"{m.force_rms_error_n:.4f} N"),
+        ("force peak error", f"{m.force_peak_error_n:.3f} N"),
+        ("steady-state force error", f"{m.steady_force_error_n:+.4f} N (band +-{m.band_n:.2f} N)"),
+        ("peak |tau| j1..j6", " ".join(f"{v:.1f}" for v in m.peak_tau_nm) + " N.m"),
+        ("saturated", f"{m.saturation_time_s:.3f} s"),
+    ]
+
+
+def text_summary(r: Report) -> str:
+    i = r.info
+    out = [f"recording  {r.path}  ({i.process or 'process ?'}, scenario {i.scenario_name or '?'}, "
+           f"controller {r.metrics.controller if r.metrics else (i.controller or '?')}, layout "
+           f"{i.layout_name or '?'}, transport {i.transport or '?'})"]
+    if r.truncated:
+        out.append(f"TRUNCATED: {r.read.describe()}")
+    if r.controller is not None:
+        c = r.controller
+        out.append(f"cycles {c.n_cycles} ({c.first_cycle}..{c.last_cycle}), mode {c.mode}, period "
+                   f"{c.period_ns / 1e3:.0f} us; overruns {c.overrun_cycles}, cycles without complete "
+                   f"feedback {c.missing_feedback_cycles}, missing frames {c.missing_frames}, late "
+                   f"frames {c.late_frames}, cycle gaps {len(c.gaps)}")
+    rows = timing_rows(r)
+    if rows:
+        out += ["", *_table(TIMING_HEAD, rows)]
+    if r.buses:
+        out += ["", *_table(BUS_HEAD, bus_rows(r))]
+    mr = metric_rows(r)
+    out.append("")
+    if mr:
+        out += _table(("control metric", "value"), [(a, b) for a, b in mr])
+    else:
+        out.append(r.metrics_note)
+    errs = [e for e in r.events if e.level in ("error", "fatal")]
+    if errs:
+        out.append(f"events: {len(r.events)} ({len(errs)} errors), first error: {errs[0].kind}: {errs[0].message}")
+    out += [f"note: {n}" for n in r.notes]
+    return "\n".join(out)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return None  # raw series stay in the plots
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    if isinstance(v, np.integer | np.floating):
+        return v.item()
+    return v
+
+
+def _dist(d: Distribution) -> dict[str, Any]:
+    return _jsonable(asdict(d))  # type: ignore[no-any-return]
+
+
+def report_json(r: Report) -> dict[str, Any]:
+    """Machine-readable summary (no raw series)."""
+    def strip(obj: Any) -> Any:
+        d = asdict(obj)
+        return _jsonable({k: v for k, v in d.items() if not isinstance(v, np.ndarray)})
+
+    i = r.info
+    return {
+        "recording": r.path,
+        "read": {"complete": r.read.complete, "describe": r.read.describe(),
+                 "readable_until": r.read.readable_until, "file_size": r.read.file_size},
+        "run": {"process": i.process, "scenario": i.scenario_name, "layout": i.layout_name,
+                "transport": i.transport, "period_ns": i.period_ns, "controller": i.controller,
+                "overrides": list(i.overrides)},
+        "controller_timing": strip(r.controller) if r.controller else None,
+        "plant_timing": strip(r.plant) if r.plant else None,
+        "buses": [strip(b) for b in r.buses],
+        "metrics": _jsonable(asdict(r.metrics)) if r.metrics else None,
+        "metrics_note": r.metrics_note,
+        "events": [_jsonable(asdict(e)) for e in r.events],
+        "dropped_records": r.dropped_records,
+        "notes": list(r.notes),
+        "elapsed_s": r.elapsed_s,
+    }
+
+
+def write_report(r: Report, out_dir: str | Path, *, plots: bool = True,
+                 progress: Progress | None = None) -> list[Path]:
+    """PNG plots, report.json and report.html into `out_dir`; returns the files written."""
+    from hil.analysis import html, plots as P
+
+    say = progress or (lambda _msg: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    images: list[tuple[str, Path]] = []
+    if plots:
+        say("plots")
+        if r.controller is not None and r.controller.n_cycles:
+            images.append(("Timing histograms", P.timing_histograms(r.controller, out / "timing_hist.png")))
+            images.append(("Timing per cycle", P.timing_series(r.controller, out / "timing_series.png", r.plant)))
+        if any(b.cycle_time_ns.size and b.time_per_cycle_median_ns is not None for b in r.buses):
+            images.append(("Bus time per cycle", P.bus_time(r.buses, out / "bus_time.png")))
+        if r.trace is not None and r.metrics is not None and r.info.scenario is not None:
+            env = r.info.scenario.environment
+            images.append(("Control signals", P.control_signals(
+                r.trace, out / "control.png", normal=env.normal, side=env.material_side,
+                desired_force_n=r.metrics.desired_force_n, band_n=r.metrics.band_n)))
+    js = out / "report.json"
+    js.write_text(json.dumps(report_json(r), indent=1))
+    page = out / "report.html"
+    page.write_text(html.render(r, [(title, p.name) for title, p in images]))
+    return [p for _t, p in images] + [js, page]

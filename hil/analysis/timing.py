@@ -1,0 +1,127 @@
+"""Per-cycle timing of a recording: wake-up jitter, SYNC -> feedback latency, compute time.
+
+From the controller's `/controller/cycle` records (hil.recording.schemas.ControllerCycle):
+- wake error: actual wake-up minus the scheduled one. In real-time mode the schedule is
+  the absolute deadline grid; in lock-step mode it is the end of the previous cycle
+  (hil.rt's unpaced loop), so the error is the loop's own overhead.
+- interval error: time between successive wake-ups minus the period (real-time mode; in
+  lock-step the interval is the whole cycle and its "error" is how far from real time
+  the run was, reported but not a jitter).
+- latency: feedback_complete - actual wake: the controller sends SYNC right after it
+  wakes, so this is SYNC -> last feedback frame received (bus, plant step, transport).
+- compute: the control law's update, from the record.
+The mode is inferred from the schedule: a paced loop's scheduled wake-ups lie on a grid of
+exactly one period. Cycle indices that are absent (a recorder overflow or a truncated
+file) are reported as gaps, never silently joined.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hil.analysis.stats import Distribution, distribution
+from hil.recording.schemas import ControllerCycle, PlantCycle
+
+
+@dataclass(frozen=True)
+class ControllerTiming:
+    n_cycles: int
+    first_cycle: int
+    last_cycle: int
+    mode: str  # "realtime" | "lockstep" | "unknown"
+    period_ns: int
+    wake_error: Distribution
+    interval_error: Distribution
+    latency: Distribution
+    compute: Distribution
+    overrun_cycles: int  # records with overrun = true
+    overrun_count: int  # the loop's own counter in the last record
+    missing_feedback_cycles: int  # feedback_complete null: feedback never complete
+    missing_frames: int
+    late_frames: int
+    gaps: tuple[tuple[int, int], ...]  # (last cycle before the gap, cycles missing)
+    # Raw series for plots and histograms (ns; latency only where feedback completed).
+    cycle: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    wake_error_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    interval_error_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    latency_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    latency_cycle: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    compute_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+
+    def distributions(self) -> list[Distribution]:
+        return [self.wake_error, self.interval_error, self.latency, self.compute]
+
+
+@dataclass(frozen=True)
+class PlantTiming:
+    n_cycles: int
+    sync_interval: Distribution  # between successive SYNC arrivals
+    fmu_step: Distribution
+    sync_interval_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    fmu_step_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _gaps(idx: np.ndarray) -> tuple[tuple[int, int], ...]:
+    if idx.size < 2:
+        return ()
+    d = np.diff(idx)
+    where = np.nonzero(d != 1)[0]
+    return tuple((int(idx[i]), int(d[i] - 1)) for i in where)
+
+
+def infer_mode(scheduled_ns: np.ndarray, period_ns: int) -> str:
+    if scheduled_ns.size < 3:
+        return "unknown"
+    d = np.diff(scheduled_ns)
+    # Paced: deadlines differ by whole periods (a skipped slot is several); unpaced: the
+    # previous cycle's end, which is never an exact multiple for long.
+    on_grid = np.mean((d % period_ns) == 0)
+    return "realtime" if on_grid > 0.99 else "lockstep"
+
+
+def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int) -> ControllerTiming:
+    recs: Sequence[ControllerCycle] = sorted(cycles, key=lambda c: c.cycle)
+    idx = np.array([c.cycle for c in recs], dtype=np.int64)
+    sched = np.array([c.scheduled_wake_ns for c in recs], dtype=np.int64)
+    woke = np.array([c.actual_wake_ns for c in recs], dtype=np.int64)
+    comp = np.array([c.compute_ns for c in recs], dtype=np.int64)
+    fb_ok = np.array([c.feedback_complete_ns is not None for c in recs], dtype=bool)
+    fb = np.array([c.feedback_complete_ns or 0 for c in recs], dtype=np.int64)
+    wake_err = woke - sched
+    # Successive wake-ups only across consecutive cycle indices (a gap is not an interval).
+    consecutive = np.diff(idx) == 1 if idx.size > 1 else np.zeros(0, bool)
+    interval_err = (np.diff(woke) - period_ns)[consecutive] if idx.size > 1 else np.zeros(0, np.int64)
+    # Cycle 0 has no SYNC of its own (its feedback is the enable sequence's): skip it.
+    lat_sel = fb_ok & (idx > 0)
+    latency = (fb - woke)[lat_sel]
+    return ControllerTiming(
+        n_cycles=int(idx.size),
+        first_cycle=int(idx[0]) if idx.size else 0,
+        last_cycle=int(idx[-1]) if idx.size else -1,
+        mode=infer_mode(sched, period_ns),
+        period_ns=period_ns,
+        wake_error=distribution("wake-up error vs schedule", wake_err),
+        interval_error=distribution("wake-up interval - period", interval_err),
+        latency=distribution("SYNC -> feedback complete", latency),
+        compute=distribution("compute (control law)", comp),
+        overrun_cycles=int(sum(c.overrun for c in recs)),
+        overrun_count=int(recs[-1].overrun_count) if recs else 0,
+        missing_feedback_cycles=int((~fb_ok).sum()),
+        missing_frames=int(sum(c.missing_frames for c in recs)),
+        late_frames=int(sum(c.late_frames for c in recs)),
+        gaps=_gaps(idx),
+        cycle=idx, wake_error_ns=wake_err, interval_error_ns=interval_err,
+        latency_ns=latency, latency_cycle=idx[lat_sel], compute_ns=comp,
+    )
+
+
+def plant_timing(cycles: Iterable[PlantCycle]) -> PlantTiming:
+    recs = sorted(cycles, key=lambda c: c.cycle)
+    arr = np.array([c.sync_arrival_ns for c in recs], dtype=np.int64)
+    step = np.array([c.fmu_step_ns for c in recs], dtype=np.int64)
+    interval = np.diff(arr) if arr.size > 1 else np.zeros(0, np.int64)
+    return PlantTiming(len(recs), distribution("SYNC arrival interval", interval),
+                       distribution("FMU step", step), interval, step)

@@ -1,0 +1,114 @@
+"""`hil demo`: the README's main job. Scenario 4.1 (plane, stiffness switching) with IFTC,
+plant and controller as two processes over Zenoh on loopback, lock-step, recorded to MCAP.
+
+After the run it checks the HIL against the in-process closed loop (the same scenario and
+seeds must give the same wire values, bit for bit), prints the control metrics and writes
+the paper-style plots and the recording's report. Everything lands in `--out`
+(default out/demo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.errors import HilError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="plane_4_1", help="scenario (default plane_4_1)")
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
+    parser.add_argument("--duration", type=float, default=None,
+                        help="simulated seconds (default: the scenario's, 8 s for plane_4_1)")
+    parser.add_argument("--transport", default="zenoh", choices=("zenoh", "virtual", "socketcan"),
+                        help="default zenoh on loopback")
+    parser.add_argument("--layout", default="canfd_1bus")
+    parser.add_argument("--out", type=Path, default=Path("out/demo"))
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+
+def _run_args(args: argparse.Namespace) -> argparse.Namespace:
+    from hil.apps import run as run_app
+
+    p = argparse.ArgumentParser()
+    run_app.add_arguments(p)
+    argv = [args.scenario, "--controller", args.controller, "--transport", args.transport,
+            "--layout", args.layout, "--out", str(args.out), "--progress"]
+    for o in args.overrides:
+        argv += ["--set", o]
+    if args.duration is not None:
+        argv += ["--set", f"scenario.duration_s={args.duration}"]
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.apps import run as run_app
+    from hil.apps.sim import metrics_of, run_one
+    from hil.fieldbus.layout import load_layout
+    from hil.metrics import markdown_table
+    from hil.model import load_arm
+    from hil.plots import plot_scenario
+    from hil.recording.reader import open_recording
+    from hil.scenario import load_scenario, parse_overrides
+    from hil.sensors import SensorSuite
+    from hil.wirelog import control_view, wire_cycles
+
+    rargs = _run_args(args)
+    sc = load_scenario(rargs.scenario, parse_overrides(rargs.overrides))
+    print(f"hil demo: {sc.scenario.name} ({sc.scenario.duration_s:g} s at {sc.scenario.period_s * 1e3:g} ms), "
+          f"{args.controller.upper()}, plant and controller processes over {args.transport}, "
+          f"layout {args.layout}, lock-step", file=sys.stderr)
+    outcome = run_app.execute(rargs, show_progress=True)
+    if outcome.returncode != 0:
+        print(f"hil demo: the HIL run failed: {outcome.message}", file=sys.stderr)
+        return outcome.returncode
+    print("\n## HIL run", flush=True)
+    run_app.print_summary(outcome)
+
+    print("\nreference: the same scenario in the in-process closed loop ...", file=sys.stderr)
+    t0 = time.perf_counter()
+    trace = run_one(sc, args.controller, progress=True)
+    ref_s = time.perf_counter() - t0
+    layout = load_layout(args.layout, check=False)
+    try:
+        cv = control_view(wire_cycles(open_recording(outcome.out_dir / "controller.mcap"), layout,
+                                      "controller"))
+    except HilError as exc:
+        print(f"hil demo: cannot read the recording back: {exc}", file=sys.stderr)
+        return 1
+    sensors = SensorSuite.from_config(sc.sensors, load_arm())
+    n = min(cv.n_cycles, trace.tau_cmd_wire.shape[0])
+    same_cmd = cv.n_cycles == trace.tau_cmd_wire.shape[0] and np.array_equal(cv.cmd_torque_permille,
+                                                                             trace.tau_cmd_wire)
+    same_q = np.array_equal(cv.position_counts[:n], sensors.encoder.encode_position(trace.q_rad[:n]))
+    print("\n## Determinism: HIL (two processes, bus) vs in-process closed loop")
+    print(f"  cycles compared           {n}")
+    print(f"  torque commands (0x6071)  {'identical, bit for bit' if same_cmd else 'DIFFER'}")
+    print(f"  joint positions (0x6064)  {'identical, bit for bit' if same_q else 'DIFFER'}")
+    print(f"  closed loop wall time     {ref_s:.2f} s")
+
+    row = metrics_of(sc, args.controller, trace)
+    print("\n## Control metrics (" + sc.scenario.name + ", " + args.controller.upper() + ")\n")
+    print(markdown_table([row]))
+    pngs = plot_scenario(outcome.out_dir, sc.scenario.name, {args.controller: trace},
+                         normal=sc.environment.normal, side=sc.environment.material_side,
+                         desired_force_n=sc.task.desired_force_n)
+    report_note = ""
+    try:
+        import importlib
+
+        report_app = importlib.import_module("hil.apps.report")
+
+        rp = argparse.ArgumentParser()
+        report_app.add_arguments(rp)
+        rc = report_app.run(rp.parse_args([str(outcome.out_dir / "controller.mcap"), "--out",
+                                           str(outcome.out_dir / "report")]))
+        report_note = f"; report: {outcome.out_dir / 'report'}" if rc == 0 else "; report failed"
+    except ImportError:
+        report_note = ""
+    print(f"\nwrote {len(pngs)} plot(s) and the MCAP recordings to {outcome.out_dir}{report_note}")
+    return 0 if (same_cmd and same_q) else 1
