@@ -49,13 +49,18 @@ class RecordedBus(can.BusABC):
         self.channel_info = f"recorded:{getattr(inner, 'channel_info', name)}"
         super().__init__(channel=name)
 
+    # A sent frame is stamped BEFORE it goes out: the reply can be received (and stamped by
+    # a reader thread) before send() returns, and the recording's time order must keep the
+    # cause first.
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        now_m, now_w = time.monotonic_ns(), time.time_ns()
         self.inner.send(msg, timeout)
-        self._recorder.frame(self._tx, msg, time.monotonic_ns(), time.time_ns())
+        self._recorder.frame(self._tx, msg, now_m, now_w)
 
     def send_batch(self, msgs: list[can.Message]) -> None:
-        send_batch(self.inner, msgs)
         now_m, now_w = time.monotonic_ns(), time.time_ns()
+        send_batch(self.inner, msgs)
         for m in msgs:
             self._recorder.frame(self._tx, m, now_m, now_w)
 

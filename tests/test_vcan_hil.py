@@ -200,30 +200,48 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
 
 # ----------------------------------------------------------------------------- parsing
 
-_LOG_LINE = re.compile(r"^\((?P<ts>[0-9.]+)\)\s+(?P<chan>\S+)\s+(?P<frame>\S+)(?:\s+[RT])?$")
+_LOG_LINE = re.compile(r"^\((?P<ts>[0-9.]+)\)\s+(?P<chan>\S+)\s+(?P<frame>\S+)(?:\s+(?P<dir>[RT]))?$")
 
 
-def log_frames(path: Path) -> dict[str, list[str]]:
-    """candump -L log -> {channel: ['ID#DATA' / 'ID##FDATA', ...]} in file order."""
-    out: dict[str, list[str]] = {}
+def log_lines(path: Path) -> dict[str, list[tuple[str, str]]]:
+    """candump -L log -> {channel: [(frame token, 'R' / 'T' / ''), ...]} in file order."""
+    out: dict[str, list[tuple[str, str]]] = {}
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
             continue
         m = _LOG_LINE.match(line.strip())
         assert m, f"{path}:{n}: not a candump -L line: {line!r}"
-        out.setdefault(m["chan"], []).append(m["frame"])
+        out.setdefault(m["chan"], []).append((m["frame"], m["dir"] or ""))
     return out
 
 
+def log_frames(path: Path) -> dict[str, list[str]]:
+    """candump -L log -> {channel: ['ID#DATA' / 'ID##FDATA', ...]} in file order."""
+    return {ch: [tok for tok, _ in lines] for ch, lines in log_lines(path).items()}
+
+
 def parse_frame(token: str) -> can.Message:
-    """'ID#DATA' or 'ID##FDATA' (candump -L) -> Message (id, FD flags, data)."""
+    """'ID#DATA', 'ID#R' or 'ID##FDATA' (candump -L) -> Message (id, FD flags, data).
+
+    F is the FD flags nibble: 1 = BRS, 2 = ESI, 4 = FDF. Kernels since 6.x set CANFD_FDF on
+    every CAN FD frame, so candump 2020.11 writes `##5` where python-can's writer (and
+    `hil export`) writes `##1`: the same frame, FD with bit-rate switch.
+    """
     ident, _, rest = token.partition("#")
     fd = rest.startswith("#")
     flags = int(rest[1], 16) if fd else 0
-    data = bytes.fromhex(rest[2:] if fd else rest)
+    remote = not fd and rest[:1] in ("R", "r")
+    data = b"" if remote else bytes.fromhex(rest[2:] if fd else rest)
     return can.Message(arbitration_id=int(ident, 16), is_extended_id=len(ident) == 8, is_fd=fd,
-                       bitrate_switch=bool(flags & 1), error_state_indicator=bool(flags & 2),
-                       data=data, check=False)
+                       is_remote_frame=remote, bitrate_switch=bool(flags & 1),
+                       error_state_indicator=bool(flags & 2), data=data, check=False)
+
+
+def frame_key(token: str) -> tuple[int, bool, bool, bool, bool, bool, bytes]:
+    """What identifies a frame on the wire: ID, ID format, RTR, FD, BRS, ESI, data."""
+    m = parse_frame(token)
+    return (m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.is_fd, m.bitrate_switch,
+            m.error_state_indicator, bytes(m.data))
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -316,7 +334,8 @@ def test_canfd_frames_with_brs_on_vcan(fd_run: HilRun) -> None:
     assert len(ft) >= 2 * n and not any(m.is_fd for m in ft)
     # candump (the kernel's view) saw FD frames with BRS, i.e. the flags crossed the socket.
     tokens = log_frames(fd_run.candump)["vcan0"]  # type: ignore[arg-type]
-    assert sum(t.startswith("110##1") for t in tokens) == len(cmd)
+    dumped = [parse_frame(t) for t in tokens if t.startswith("110##")]
+    assert len(dumped) == len(cmd) and all(m.bitrate_switch and len(m.data) == 24 for m in dumped)
 
 
 def test_classical_3bus_over_vcan_equals_zenoh(classical_run: HilRun,
@@ -337,28 +356,80 @@ def test_classical_3bus_over_vcan_equals_zenoh(classical_run: HilRun,
                                                            if i not in nodes} & ids, iface
 
 
-def _export(run: HilRun, process: str) -> dict[str, list[str]]:
+def _export(run: HilRun, process: str) -> dict[str, list[tuple[str, str]]]:
     dst = run.out / f"{process}_export.log"
     proc = subprocess.run(_hil("export", str(run.out / f"{process}.mcap"), "--to", str(dst)),
                           capture_output=True, text=True, timeout=TOOL_TIMEOUT_S * 3)
     assert proc.returncode == 0, proc.stderr
-    return log_frames(dst)
+    return log_lines(dst)
 
 
 @pytest.mark.parametrize("which", ["fd", "classical"])
 def test_candump_log_equals_mcap_export(which: str, request: pytest.FixtureRequest) -> None:
+    from hil.recording.reader import open_recording
+
     run: HilRun = request.getfixturevalue("fd_run" if which == "fd" else "classical_run")
     dumped = log_frames(run.candump)  # type: ignore[arg-type]
     for process in ("controller", "plant"):
         exported = _export(run, process)
         assert set(exported) == set(run.channels), (process, set(exported))
         for bus, iface in run.channels.items():
-            a, b = dumped[iface], exported[bus]
-            first = next((i for i, (x, y) in enumerate(zip(a, b, strict=False)) if x != y), None)
-            assert a == b, (f"{process} {bus}: candump {len(a)} frames, export {len(b)}; first "
-                            f"difference at {first}: {a[first - 3:first + 3] if first else ''} vs "
-                            f"{b[first - 3:first + 3] if first else ''}")
-            assert len(a) > 3 * _n_cycles()
+            a = [frame_key(t) for t in dumped[iface]]
+            b = [frame_key(t) for t, _ in exported[bus]]
+            where = f"{process} {bus}"
+            # Which process sent a frame follows from its ID (CANopen: the master sends
+            # NMT, SYNC, RPDOs, SDO requests; the drives TPDOs, heartbeats, SDO answers).
+            tx_ids = {k[0] for k, (_, d) in zip(b, exported[bus], strict=True) if d == "T"}
+            rx_ids = {k[0] for k, (_, d) in zip(b, exported[bus], strict=True) if d == "R"}
+            assert tx_ids and rx_ids and not tx_ids & rx_ids, (where, tx_ids & rx_ids)
+            # A process cannot record what crossed the bus before it opened its socket: the
+            # plant misses the first NMT resets the master sends while it is starting. Those,
+            # and only those, are left out: frames of the other side before its first frame.
+            first_own = next(i for i, k in enumerate(a) if k[0] in tx_ids)
+            missing = len(a) - len(b)
+            assert 0 <= missing <= first_own, (where, len(a), len(b), first_own)
+            assert all(k[0] in rx_ids for k in a[:missing]), (where, a[:missing])
+            a = a[missing:]
+            assert len(a) > 3 * _n_cycles(), (where, len(a))
+            assert sorted(a) == sorted(b), f"{where}: candump and MCAP hold different frames"
+            # Each side's frames: exactly candump's order.
+            for ids in (tx_ids, rx_ids):
+                a_dir = [k for k in a if k[0] in ids]
+                b_dir = [k for k in b if k[0] in ids]
+                first = next((i for i, (x, y) in enumerate(zip(a_dir, b_dir, strict=True))
+                              if x != y), None)
+                assert first is None, (f"{where}: frame {first} of one direction differs: "
+                                       f"{a_dir[first]} vs {b_dir[first]}")
+            # Merged order: the export sorts by application wall time, stamped after send()
+            # returns and when a frame is read, so a frame of the other side crossing the bus
+            # in that window lands on the other side of it (docs/vcan_tests.md). The kernel's
+            # order is in the MCAP too: every received frame carries SocketCAN's receive
+            # stamp, the same skb time candump prints. Frame for frame, to the microsecond
+            # (float seconds in python-can: +-1 us).
+            ts = _candump_times_us(run.candump, iface)[missing:]  # type: ignore[arg-type]
+            rec = open_recording(run.out / f"{process}.mcap")
+            rx = sorted((f for f in rec.iter_frames(bus=bus, direction="rx")),
+                        key=lambda f: f.hw_ns or 0)
+            kernel_rx = [(t, k) for t, k in zip(ts, a, strict=True) if k[0] in rx_ids]
+            assert len(rx) == len(kernel_rx), (where, len(rx), len(kernel_rx))
+            for f, (t_us, k) in zip(rx, kernel_rx, strict=True):
+                assert f.hw_ns is not None and _msg_key(f.msg) == k, (where, f, k)
+                assert abs(f.hw_ns // 1000 - t_us) <= 1, (where, f.hw_ns, t_us, k)
+
+
+def _msg_key(m: can.Message) -> tuple[int, bool, bool, bool, bool, bool, bytes]:
+    return (m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.is_fd, m.bitrate_switch,
+            m.error_state_indicator, bytes(m.data))
+
+
+def _candump_times_us(path: Path, iface: str) -> list[int]:
+    out = []
+    for line in path.read_text().splitlines():
+        m = _LOG_LINE.match(line.strip())
+        if m and m["chan"] == iface:
+            sec, _, frac = m["ts"].partition(".")
+            out.append(int(sec) * 1_000_000 + int(frac.ljust(6, "0")[:6]))
+    return out
 
 
 def _cantools_decode(dbc: Path, log: Path) -> list[tuple[str, dict[str, int]]]:
@@ -373,8 +444,8 @@ def _cantools_decode(dbc: Path, log: Path) -> list[tuple[str, dict[str, int]]]:
         m = re.search(r"::\s+(\w+)\((.*)\)\s*$", line)
         if not m:
             continue  # frames the DBC does not describe (NMT, SDO, heartbeat) stay undecoded
-        sigs = {k.strip(): int(float(v)) for k, v in
-                (kv.split(":", 1) for kv in m[2].split(",") if ":" in kv)}
+        # "name: value unit, ..." (units from the DBC, e.g. "counts", "permille")
+        sigs = {k: int(v) for k, v in re.findall(r"(\w+): (-?\d+)\b", m[2])}
         out.append((m[1], sigs))
     return out
 

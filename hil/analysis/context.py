@@ -34,6 +34,7 @@ class RunInfo:
     transport: str
     period_ns: int | None
     controller: str | None  # the control law kind, if the recording names it
+    mode: str | None  # "lockstep" | "realtime", if the recording says
     overrides: tuple[str, ...]
 
 
@@ -91,5 +92,6 @@ def run_info(rec: Recording, overrides: Sequence[tuple[str, str]] = ()) -> RunIn
         transport=run.get("transport", ""),
         period_ns=period,
         controller=run.get("controller") or None,
+        mode=run.get("mode") or None,
         overrides=ov,
     )

@@ -23,7 +23,6 @@ import numpy as np
 from hil.analysis.busload import BusLoadStats, bus_loads
 from hil.analysis.context import RunInfo, run_info
 from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
-from hil.analysis.stats import Distribution
 from hil.analysis.timing import ControllerTiming, PlantTiming, controller_timing, plant_timing
 from hil.closed_loop import Trace
 from hil.errors import HilError
@@ -87,7 +86,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
         notes.append("no period in the metadata: assuming 1 ms")
     say("timing")
     cycles = list(rec.controller_cycles())
-    ct = controller_timing(cycles, period) if cycles else None
+    ct = controller_timing(cycles, period, info.mode) if cycles else None
     pt: PlantTiming | None = None
     pcycles = list(rec.plant_cycles())
     plant_read: ReadReport | None = None
@@ -102,7 +101,13 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     if pcycles:
         pt = plant_timing(pcycles)
     say("bus load")
-    window = (cycles[0].actual_wake_ns, cycles[-1].actual_wake_ns) if len(cycles) > 1 else None
+    # Control window: from cycle 0's wake-up to the last cycle's feedback (its SYNC goes out
+    # after its wake-up); the enable sequence before and the disable after stay out.
+    window = None
+    if len(cycles) > 1:
+        last = cycles[-1]
+        hi = last.feedback_complete_ns or last.actual_wake_ns + period
+        window = (cycles[0].actual_wake_ns, hi)
     loads = tuple(bus_loads(rec, info.layout, period, window))
     if info.layout is None:
         notes.append(f"layout {info.layout_name or '(none)'} unknown here: bus time not computed, "
@@ -238,10 +243,6 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def _dist(d: Distribution) -> dict[str, Any]:
-    return _jsonable(asdict(d))  # type: ignore[no-any-return]
-
-
 def report_json(r: Report) -> dict[str, Any]:
     """Machine-readable summary (no raw series)."""
     def strip(obj: Any) -> Any:
@@ -271,7 +272,8 @@ def report_json(r: Report) -> dict[str, Any]:
 def write_report(r: Report, out_dir: str | Path, *, plots: bool = True,
                  progress: Progress | None = None) -> list[Path]:
     """PNG plots, report.json and report.html into `out_dir`; returns the files written."""
-    from hil.analysis import html, plots as P
+    from hil.analysis import html
+    from hil.analysis import plots as P
 
     say = progress or (lambda _msg: None)
     out = Path(out_dir)

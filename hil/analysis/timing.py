@@ -82,7 +82,9 @@ def infer_mode(scheduled_ns: np.ndarray, period_ns: int) -> str:
     return "realtime" if on_grid > 0.99 else "lockstep"
 
 
-def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int) -> ControllerTiming:
+def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int,
+                      mode: str | None = None) -> ControllerTiming:
+    """Timing of the cycles; `mode` from the recording's metadata, else inferred."""
     recs: Sequence[ControllerCycle] = sorted(cycles, key=lambda c: c.cycle)
     idx = np.array([c.cycle for c in recs], dtype=np.int64)
     sched = np.array([c.scheduled_wake_ns for c in recs], dtype=np.int64)
@@ -101,7 +103,7 @@ def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int) -> Cont
         n_cycles=int(idx.size),
         first_cycle=int(idx[0]) if idx.size else 0,
         last_cycle=int(idx[-1]) if idx.size else -1,
-        mode=infer_mode(sched, period_ns),
+        mode=mode if mode in ("lockstep", "realtime") else infer_mode(sched, period_ns),
         period_ns=period_ns,
         wake_error=distribution("wake-up error vs schedule", wake_err),
         interval_error=distribution("wake-up interval - period", interval_err),

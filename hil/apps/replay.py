@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from hil.analysis.context import run_info
@@ -76,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
 
-def _progress(args: argparse.Namespace, what: str):  # type: ignore[no-untyped-def]
+def _progress(args: argparse.Namespace, what: str) -> Callable[[int, int], None]:
     def say(done: int, total: int) -> None:
         if not args.quiet:
             print(f"hil replay: {what} {done}/{total}", file=sys.stderr)

@@ -275,9 +275,13 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
 
 
 def execute(args: argparse.Namespace, show_progress: bool = False) -> RunOutcome:
-    if args.transport == "virtual":
-        return run_in_process(args)
-    return run_processes(args, show_progress=show_progress)
+    """Run and supervise; configuration errors come back as an outcome with exit code 2."""
+    try:
+        if args.transport == "virtual":
+            return run_in_process(args)
+        return run_processes(args, show_progress=show_progress)
+    except HilError as exc:
+        return RunOutcome(2, {}, args.out or Path("out"), f"{type(exc).__name__}: {exc}")
 
 
 def print_summary(outcome: RunOutcome, stream: TextIO | None = None) -> None:

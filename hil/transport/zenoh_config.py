@@ -16,6 +16,13 @@ except one: multicast scouting (and gossip) are switched off unless the file set
 explicitly (`scouting/multicast/enabled: true` is honoured, a missing key is not a yes).
 Endpoints passed next to a file replace the file's. Non-loopback endpoints are refused
 unless `allow_remote=True` (the "bridge to a SocketCAN bus on another host" case).
+
+TLS and access control (docs/security.md): `tls_root_ca` (the CA that signs the peers),
+`tls_cert` / `tls_key` (this session's certificate and key, used both to listen and, with
+`mtls=True`, to authenticate when connecting) set `transport/link/tls/*`; endpoints are
+then `tls/127.0.0.1:<port>`. `access_control` is a Zenoh ACL table (`acl_allow_keys`
+builds the usual one: default deny, allow put/subscribe on the CAN keys for the listed
+certificate common names).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import socket
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,6 +138,62 @@ def _get(cfg: zenoh.Config, key: str) -> object:
     return json.loads(cfg.get_json(key))
 
 
+def acl_allow_keys(
+    cert_common_names: Sequence[str],
+    key_exprs: Sequence[str] = ("hil/can/**",),
+    *,
+    messages: Sequence[str] = ("put", "declare_subscriber"),
+) -> dict[str, object]:
+    """A Zenoh 1.x `access_control` table: deny by default, allow `messages` on `key_exprs`
+    both ways for peers whose TLS certificate common name is one of `cert_common_names`."""
+    if not cert_common_names:
+        raise ConfigError("acl_allow_keys needs at least one certificate common name")
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [{"id": "hil_can", "permission": "allow", "flows": ["ingress", "egress"],
+                   "messages": list(messages), "key_exprs": list(key_exprs)}],
+        "subjects": [{"id": "hil_rig", "cert_common_names": list(cert_common_names)}],
+        "policies": [{"id": "hil_rig_can", "rules": ["hil_can"], "subjects": ["hil_rig"]}],
+    }
+
+
+def _existing_file(what: str, path: str | Path) -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"zenoh {what} {p} does not exist (PEM file expected)")
+    return str(p)
+
+
+def _apply_tls(cfg: zenoh.Config, root_ca: str | Path | None, cert: str | Path | None,
+               key: str | Path | None, mtls: bool, verify_name: bool,
+               endpoints: Sequence[str]) -> None:
+    if (cert is None) != (key is None):
+        raise ConfigError("zenoh TLS: give tls_cert and tls_key together (one PEM each)")
+    uses_tls = any(e.startswith("tls/") for e in endpoints)
+    if root_ca is None and cert is None and not mtls:
+        if uses_tls:
+            raise ConfigError("zenoh tls/ endpoint without tls_root_ca: pass the CA that "
+                              "signed the peers' certificates (and tls_cert/tls_key to listen)")
+        return
+    if root_ca is None:
+        raise ConfigError("zenoh TLS: tls_root_ca is required to verify the other side")
+    if mtls and cert is None:
+        raise ConfigError("zenoh mTLS: tls_cert and tls_key are required (the client "
+                          "authenticates with them)")
+    prefix = "transport/link/tls/"
+    _insert(cfg, prefix + "root_ca_certificate", _existing_file("tls_root_ca", root_ca))
+    if cert is not None and key is not None:
+        c, k = _existing_file("tls_cert", cert), _existing_file("tls_key", key)
+        # One identity for both roles: a session may listen and connect.
+        _insert(cfg, prefix + "listen_certificate", c)
+        _insert(cfg, prefix + "listen_private_key", k)
+        _insert(cfg, prefix + "connect_certificate", c)
+        _insert(cfg, prefix + "connect_private_key", k)
+    _insert(cfg, prefix + "enable_mtls", bool(mtls))
+    _insert(cfg, prefix + "verify_name_on_connect", bool(verify_name))
+
+
 def zenoh_config(
     *,
     mode: str | None = None,
@@ -138,12 +201,21 @@ def zenoh_config(
     connect: str | Iterable[str] | None = None,
     config_file: str | Path | None = None,
     allow_remote: bool = False,
+    tls_root_ca: str | Path | None = None,
+    tls_cert: str | Path | None = None,
+    tls_key: str | Path | None = None,
+    mtls: bool = False,
+    tls_verify_name: bool = True,
+    access_control: Mapping[str, object] | None = None,
 ) -> zenoh.Config:
     """A `zenoh.Config` for one session, loopback-only by default (see the module docstring).
 
     `listen` / `connect`: endpoint lists (or comma-separated strings). `None` leaves the
     file's value (with a file) or sets an empty list (without one: no listener at all, never
     Zenoh's `tcp/[::]:0`). `mode`: peer (default), client or router.
+    `tls_*`, `mtls`, `access_control`: see the module docstring and docs/security.md;
+    `tls_verify_name` checks the listener's certificate names the host it was reached at
+    (127.0.0.1 / localhost in the certificate's subjectAltName).
     """
     if mode is not None and mode not in MODES:
         raise ConfigError(f"zenoh mode {mode!r} is not one of {MODES}")
@@ -178,7 +250,27 @@ def zenoh_config(
         _insert(cfg, "listen/endpoints", list(listen_t))
     if connect_t is not None:
         _insert(cfg, "connect/endpoints", list(connect_t))
+    # With a file, its own transport/link/tls section may hold the TLS settings.
+    tls_eps = () if config_file is not None else (*(listen_t or ()), *(connect_t or ()))
+    _apply_tls(cfg, tls_root_ca, tls_cert, tls_key, mtls, tls_verify_name, tls_eps)
+    if access_control is not None:
+        _insert(cfg, "access_control", dict(access_control))
     return cfg
+
+
+def security_summary(cfg: zenoh.Config) -> dict[str, object]:
+    """TLS and ACL settings read back from a config (logs, tests)."""
+    tls = _get(cfg, "transport/link/tls")
+    acl = _get(cfg, "access_control")
+    tls_d = tls if isinstance(tls, dict) else {}
+    acl_d = acl if isinstance(acl, dict) else {}
+    return {
+        "root_ca": tls_d.get("root_ca_certificate"),
+        "cert": tls_d.get("listen_certificate"),
+        "mtls": tls_d.get("enable_mtls"),
+        "acl": acl_d.get("enabled"),
+        "acl_default": acl_d.get("default_permission"),
+    }
 
 
 def config_summary(cfg: zenoh.Config) -> dict[str, object]:

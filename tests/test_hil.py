@@ -1,0 +1,107 @@
+"""The two-process HIL against the in-process closed loop: bit for bit, per transport.
+
+`hil run` in lock-step mode must reproduce `hil.closed_loop` exactly: the same torque
+commands (0x6071 per-mille) and the same joint positions (0x6064 counts) on the wire, cycle
+for cycle, read back from the controller's and the plant's MCAP recordings. The virtual
+transport runs both nodes as threads of this process; Zenoh runs them as two processes on
+loopback. (socketcan/vcan: tests/test_vcan_hil.py, inside the VM.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.apps import run as run_app
+from hil.apps.sim import run_one
+from hil.closed_loop import Trace
+from hil.fieldbus.layout import load_layout
+from hil.model import load_arm
+from hil.recording.reader import open_recording
+from hil.scenario import load_scenario
+from hil.sensors import SensorSuite
+from hil.wirelog import control_view, wire_cycles
+
+pytestmark = pytest.mark.fmu
+
+DURATION_S = 0.3
+SCENARIO = "plane_4_1"
+
+
+@pytest.fixture(scope="module")
+def reference(arm_fmu_path: Path) -> Trace:
+    sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S))])
+    return run_one(sc, "iftc")
+
+
+def _run(out: Path, *argv: str) -> run_app.RunOutcome:
+    p = argparse.ArgumentParser()
+    run_app.add_arguments(p)
+    args = p.parse_args([SCENARIO, "--set", f"scenario.duration_s={DURATION_S}", "--out", str(out), *argv])
+    return run_app.execute(args)
+
+
+def _assert_same_as_reference(out: Path, ref: Trace, layout: str = "canfd_1bus") -> None:
+    sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S))])
+    counts = SensorSuite.from_config(sc.sensors, load_arm()).encoder.encode_position(ref.q_rad)
+    for process in ("controller", "plant"):
+        cv = control_view(wire_cycles(open_recording(out / f"{process}.mcap"), load_layout(layout), process))
+        assert cv.n_cycles == ref.tau_cmd_wire.shape[0], process
+        diff = np.nonzero(np.any(cv.cmd_torque_permille != ref.tau_cmd_wire, axis=1))[0]
+        assert diff.size == 0, f"{process}: first differing command at cycle {diff[:1]}"
+        np.testing.assert_array_equal(cv.position_counts, counts, err_msg=process)
+        assert np.any(cv.cmd_torque_permille != 0)  # a real run, not zeros on both sides
+
+
+def test_lockstep_virtual_is_bit_exact(reference: Trace, tmp_path: Path) -> None:
+    outcome = _run(tmp_path, "--transport", "virtual")
+    assert outcome.returncode == 0, outcome.message
+    assert outcome.summary["cycles"] == reference.tau_cmd_wire.shape[0]
+    _assert_same_as_reference(tmp_path, reference)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_lockstep_zenoh_two_processes_is_bit_exact(reference: Trace, tmp_path: Path) -> None:
+    outcome = _run(tmp_path, "--transport", "zenoh")
+    assert outcome.returncode == 0, outcome.message
+    assert outcome.summary["transport"] == "zenoh"
+    _assert_same_as_reference(tmp_path, reference)
+    # Both processes report flat memory and their peaks.
+    assert float(outcome.summary["controller_peak_rss_mib"]) > 0  # type: ignore[arg-type]
+    assert float(outcome.summary["plant_peak_rss_mib"]) > 0  # type: ignore[arg-type]
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_three_bus_layout_same_over_virtual_and_zenoh(tmp_path: Path, arm_fmu_path: Path) -> None:
+    """classical_3bus (no velocity TPDO: the controller differentiates positions) is
+    deterministic across transports too."""
+    a = _run(tmp_path / "v", "--transport", "virtual", "--layout", "classical_3bus")
+    b = _run(tmp_path / "z", "--transport", "zenoh", "--layout", "classical_3bus")
+    assert a.returncode == 0 and b.returncode == 0, (a.message, b.message)
+    lay = load_layout("classical_3bus")
+    cva = control_view(wire_cycles(open_recording(tmp_path / "v" / "controller.mcap"), lay, "controller"))
+    cvb = control_view(wire_cycles(open_recording(tmp_path / "z" / "controller.mcap"), lay, "controller"))
+    assert cva.n_cycles == cvb.n_cycles > 0
+    np.testing.assert_array_equal(cva.cmd_torque_permille, cvb.cmd_torque_permille)
+    np.testing.assert_array_equal(cva.position_counts, cvb.position_counts)
+
+
+def test_run_with_missing_fmu_fails_with_a_clear_message(tmp_path: Path) -> None:
+    outcome = _run(tmp_path, "--transport", "virtual", "--fmu", str(tmp_path / "nope.fmu"))
+    assert outcome.returncode != 0
+    assert "nope.fmu" in outcome.message and "build-fmu" in outcome.message
+
+
+def test_cli_refuses_a_bad_override_before_starting(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--set", "scenario.period_s=-1",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "period_s" in r.stderr
+    assert not (tmp_path / "controller.mcap").exists()

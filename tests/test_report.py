@@ -1,0 +1,198 @@
+"""`hil report` and hil.analysis: statistics, timing, bus load, control metrics, truncation.
+
+Fast tests check the pieces against closed-form answers (percentiles of 1..1000, a
+synthetic schedule, frames built from a layout whose bus time the layout module
+computes). The slow test records a 0.3 s Zenoh run and reports on the controller's file
+alone, as for real hardware, then on a truncated copy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from hil.analysis.busload import bus_load
+from hil.analysis.stats import distribution
+from hil.analysis.timing import controller_timing
+from hil.fieldbus.layout import load_layout
+from hil.recording.reader import FrameRecord
+from hil.recording.schemas import ControllerCycle
+
+PERIOD_NS = 1_000_000
+
+
+def test_distribution_closed_form() -> None:
+    d = distribution("x", np.arange(1, 1001) * 1000)  # 1..1000 us in ns
+    assert d.n == 1000
+    assert d.median == pytest.approx(500.5)
+    assert d.p99 == pytest.approx(1 + 0.99 * 999)  # numpy linear interpolation
+    assert d.p999 == pytest.approx(1 + 0.999 * 999)
+    assert d.max == 1000.0 and d.min == 1.0
+
+
+def _cycles(sched: list[int], woke: list[int], fb: list[int | None],
+            idx: list[int] | None = None) -> list[ControllerCycle]:
+    idx = idx or list(range(len(sched)))
+    return [ControllerCycle(k, s, w, 100_000 + k, f, False, 0, 0 if f else 1, 0)
+            for k, s, w, f in zip(idx, sched, woke, fb, strict=True)]
+
+
+def test_controller_timing_realtime_grid_and_gaps() -> None:
+    t0 = 10**12
+    sched = [t0 + k * PERIOD_NS for k in range(6)]
+    woke = [s + 2_000 * k for k, s in enumerate(sched)]  # 0, 2, 4, ... us late
+    fb: list[int | None] = [w + 300_000 for w in woke]
+    fb[3] = None
+    ct = controller_timing(_cycles(sched, woke, fb, [0, 1, 2, 3, 7, 8]), PERIOD_NS)
+    assert ct.mode == "realtime"
+    assert ct.wake_error.max == pytest.approx(10.0)  # us
+    assert ct.gaps == ((3, 3),)  # cycles 4, 5, 6 missing
+    # Intervals only between consecutive indices: (0,1), (1,2), (2,3), (7,8), each 2 us long.
+    assert ct.interval_error.n == 4 and ct.interval_error.median == pytest.approx(2.0)
+    assert ct.missing_feedback_cycles == 1 and ct.missing_frames == 1
+    assert ct.latency.n == 4 and ct.latency.median == pytest.approx(300.0)  # cycle 0 excluded
+
+
+def test_controller_timing_lockstep_inferred() -> None:
+    woke = [10**9 + k * 1_234_567 + (k * 7919) % 1000 for k in range(50)]
+    sched = [w - 500 for w in woke]
+    fb: list[int | None] = [w + 1 for w in woke]
+    ct = controller_timing(_cycles(sched, woke, fb), PERIOD_NS)
+    assert ct.mode == "lockstep"
+
+
+def _frames_of_layout(layout_name: str, n_cycles: int) -> tuple[list[list[FrameRecord]], object]:
+    layout = load_layout(layout_name)
+    per_bus = []
+    for b in layout.buses:
+        out = []
+        t = 5 * 10**9
+        for _ in range(n_cycles):
+            for spec in b.cycle_frames():
+                msg = can.Message(arbitration_id=spec.can_id, data=bytes(spec.length), is_fd=spec.fd,
+                                  bitrate_switch=spec.brs, is_extended_id=spec.extended)
+                direction = "rx" if spec.name.startswith(("TPDO", "FD_TPDO", "FT")) else "tx"
+                out.append(FrameRecord(msg, b.name, direction, "controller", t, t, None, t))
+                t += 1000
+            t += PERIOD_NS
+        per_bus.append(out)
+    return per_bus, layout
+
+
+@pytest.mark.parametrize("layout_name", ["canfd_1bus", "classical_3bus", "classical_3bus_vel"])
+def test_bus_load_from_frames_equals_layout(layout_name: str) -> None:
+    per_bus, layout = _frames_of_layout(layout_name, 20)
+    for frames, b in zip(per_bus, layout.buses, strict=True):  # type: ignore[attr-defined]
+        st = bus_load(frames, b.name, b, PERIOD_NS)
+        assert st.cycles == 18  # first and last (cut) groups dropped without a window
+        assert st.frames_per_cycle_median == len(b.cycle_frames())
+        assert st.time_per_cycle_median_ns == pytest.approx(b.cycle_time_ns())
+        assert st.load_median == pytest.approx(b.cycle_time_ns() / PERIOD_NS)
+    loads = {bl.bus: bl.time_ns for bl in layout.loads()}  # type: ignore[attr-defined]
+    if layout_name == "canfd_1bus":
+        assert loads["can0"] == pytest.approx(747_200.0)  # the layout file's stated figure
+
+
+def test_bus_load_counts_an_echo_once() -> None:
+    per_bus, layout = _frames_of_layout("canfd_1bus", 5)
+    frames = per_bus[0]
+    echoed = frames + [FrameRecord(f.msg, f.bus, "rx", f.process, f.mono_ns + 1, f.wall_ns, None, f.log_time_ns)
+                       for f in frames if f.direction == "tx"]
+    b = layout.buses[0]  # type: ignore[attr-defined]
+    st = bus_load(echoed, b.name, b, PERIOD_NS)
+    assert st.frames_per_cycle_max == len(b.cycle_frames())
+
+
+# ------------------------------------------------------------------------ with a run
+
+DURATION_S = 0.3
+
+
+def record_zenoh_run(out: Path, extra: list[str] | None = None) -> Path:
+    from hil.apps import run as run_app
+
+    p = argparse.ArgumentParser()
+    run_app.add_arguments(p)
+    args = p.parse_args(["plane_4_1", "--set", f"scenario.duration_s={DURATION_S}",
+                         "--set", "sensors.ft.counts_per_n=50", "--out", str(out),
+                         "--timeout", "90", *(extra or [])])
+    outcome = run_app.execute(args)
+    assert outcome.returncode == 0, outcome.message
+    return out
+
+
+@pytest.fixture(scope="module")
+def zenoh_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return record_zenoh_run(tmp_path_factory.mktemp("run_zenoh"))
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
+    from hil.analysis.report import build_report, text_summary, write_report
+
+    src = tmp_path / "controller.mcap"  # alone: no plant.mcap beside it, as from hardware
+    shutil.copy(zenoh_run / "controller.mcap", src)
+    rep = build_report(src)
+    n = round(DURATION_S / 1e-3)
+    assert rep.read.complete and rep.plant is None
+    assert rep.controller is not None and rep.controller.n_cycles == n
+    assert rep.controller.mode == "lockstep" and rep.controller.gaps == ()
+    assert rep.controller.latency.n == n - 1 and rep.controller.latency.median > 0
+    (bl,) = rep.buses
+    layout = load_layout("canfd_1bus")
+    assert bl.bus == "can0"
+    assert bl.frames_per_cycle_median == len(layout.buses[0].cycle_frames()) == 9
+    assert bl.time_per_cycle_median_ns == pytest.approx(layout.loads()[0].time_ns)
+    assert bl.load_median == pytest.approx(0.7472)
+    assert bl.cycles == n - 1  # SYNCs of cycles 1..n-1 start inside the control window
+    assert rep.metrics is not None and len(rep.metrics.segments) == 1
+    assert rep.metrics.desired_force_n == 10.0
+    assert np.isfinite(rep.metrics.force_rms_error_n)
+    text = text_summary(rep)
+    assert "747.2" in text and "74.7 %" in text
+    files = write_report(rep, tmp_path / "rep")
+    names = {f.name for f in files}
+    assert {"report.html", "report.json", "timing_hist.png", "bus_time.png", "control.png"} <= names
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "timing_hist.png" in html and "747.2" in html
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_report_finds_plant_beside_controller(zenoh_run: Path) -> None:
+    from hil.analysis.report import build_report
+
+    rep = build_report(zenoh_run / "controller.mcap")
+    assert rep.plant is not None and rep.plant.n_cycles >= round(DURATION_S / 1e-3)
+    assert rep.plant.fmu_step.median > 0
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_report_truncated_names_the_break(zenoh_run: Path, tmp_path: Path) -> None:
+    from hil.analysis.report import build_report, text_summary
+    from hil.apps import report as report_app
+
+    data = (zenoh_run / "controller.mcap").read_bytes()
+    cut = tmp_path / "controller.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    rep = build_report(cut)
+    assert not rep.read.complete
+    assert rep.read.readable_until is not None and 0 < rep.read.readable_until < len(data) * 0.6
+    text = text_summary(rep)
+    assert "TRUNCATED" in text and f"readable up to byte {rep.read.readable_until}" in text
+    assert rep.controller is not None and 0 < rep.controller.n_cycles < round(DURATION_S / 1e-3)
+    # The CLI works on it too and exits 0 with what is readable.
+    p = argparse.ArgumentParser()
+    report_app.add_arguments(p)
+    assert report_app.run(p.parse_args([str(cut), "--out", str(tmp_path / "rep"), "-q", "--no-plots"])) == 0
+    assert "Truncated" in (tmp_path / "rep" / "report.html").read_text()
