@@ -45,10 +45,11 @@ from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
+from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, TaskState, Wrench
 from hil.rt import FixedPeriodLoop, RtConfig
-from hil.scenario import Scenario
+from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,58 @@ class ControlResult:
         return 0.0 if self.wall_s <= 0 else self.cycles * self.period_s / self.wall_s
 
 
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Per-cycle checks of the controller process; see `hil.scenario.SafetyConfig`."""
+
+    max_contact_force_n: float = 0.0  # 0 = off
+    q_lower_rad: tuple[float, ...] = ()  # () = off
+    q_upper_rad: tuple[float, ...] = ()
+    max_dq_rad_s: tuple[float, ...] = ()  # () = off
+    max_torque_rate_nm_s: float = 0.0  # 0 = off
+    watchdog_cycles: int = 3
+
+    @classmethod
+    def from_config(cls, cfg: SafetyConfig, arm: ArmModel) -> SafetyLimits:
+        dq = (cfg.max_joint_velocity_rad_s,) * 6 if cfg.max_joint_velocity_rad_s > 0 else \
+            tuple(d.velocity_limit_rad_s for d in arm.drives)
+        return cls(
+            max_contact_force_n=cfg.max_contact_force_n,
+            q_lower_rad=tuple(d.lower_rad for d in arm.drives) if cfg.joint_limits else (),
+            q_upper_rad=tuple(d.upper_rad for d in arm.drives) if cfg.joint_limits else (),
+            max_dq_rad_s=dq, max_torque_rate_nm_s=cfg.max_torque_rate_nm_s,
+            watchdog_cycles=cfg.watchdog_cycles)
+
+    def check(self, k: int, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
+              period_s: float) -> str | None:
+        """The first violated limit as a message naming it, or None."""
+        if self.max_contact_force_n > 0:
+            f = float(np.linalg.norm(meas.wrench_S[:3]))
+            if f > self.max_contact_force_n:
+                return (f"cycle {k}: contact force {f:.1f} N exceeds safety.max_contact_force_n = "
+                        f"{self.max_contact_force_n:g} N")
+        if self.q_lower_rad:
+            q = meas.q_rad
+            bad = np.nonzero((q < np.asarray(self.q_lower_rad)) | (q > np.asarray(self.q_upper_rad)))[0]
+            if bad.size:
+                j = int(bad[0])
+                return (f"cycle {k}: joint {j + 1} at {q[j]:.4f} rad is outside its limits "
+                        f"[{self.q_lower_rad[j]:.4f}, {self.q_upper_rad[j]:.4f}] rad")
+        if self.max_dq_rad_s:
+            bad = np.nonzero(np.abs(meas.dq_rad_s) > np.asarray(self.max_dq_rad_s))[0]
+            if bad.size:
+                j = int(bad[0])
+                return (f"cycle {k}: joint {j + 1} velocity {meas.dq_rad_s[j]:.3f} rad/s exceeds "
+                        f"{self.max_dq_rad_s[j]:g} rad/s")
+        if self.max_torque_rate_nm_s > 0 and u_prev is not None:
+            rate = np.abs(u - u_prev) / period_s
+            j = int(np.argmax(rate))
+            if rate[j] > self.max_torque_rate_nm_s:
+                return (f"cycle {k}: joint {j + 1} torque rate {rate[j]:.0f} N.m/s exceeds "
+                        f"safety.max_torque_rate_nm_s = {self.max_torque_rate_nm_s:g}")
+        return None
+
+
 class _BusCycle:
     """Per-bus codec + which layout joints its slots are."""
 
@@ -95,7 +148,8 @@ class ControllerNode:
                  rt: RtConfig | None = None, feedback_timeout_s: float = 5.0,
                  watchdog_cycles: int = 3, boot_timeout_s: float = 30.0,
                  eds_path: Path = EDS_PATH, record_internals: bool = True,
-                 progress: Callable[[int, int], None] | None = None) -> None:
+                 progress: Callable[[int, int], None] | None = None,
+                 safety: SafetyLimits | None = None) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -120,6 +174,7 @@ class ControllerNode:
         self.eds_path = eds_path
         self.record_internals = record_internals
         self.progress = progress
+        self.safety = safety or SafetyLimits(watchdog_cycles=watchdog_cycles)
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
                       velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
@@ -325,6 +380,7 @@ class ControllerNode:
         pacing = self.mode == "realtime"
         loop = FixedPeriodLoop(replace(self.rt, period_ns=self.period_ns, pacing=pacing))
         cmd = self.sensors.zero_torque_wire()
+        u_prev: np.ndarray | None = None
         missing_cycles = 0
         progress_every = max(1, n_cycles // 50)
         consecutive_missing = 0
@@ -352,9 +408,9 @@ class ControllerNode:
                         missing_cycles += 1
                         consecutive_missing += 1
                         fb_ns = None
-                        if consecutive_missing >= self.watchdog_cycles:
+                        if consecutive_missing >= self.safety.watchdog_cycles:
                             raise SafetyStop(f"feedback missing for {consecutive_missing} cycles "
-                                             f"at cycle {k} (watchdog {self.watchdog_cycles})")
+                                             f"at cycle {k} (watchdog {self.safety.watchdog_cycles})")
                     else:
                         consecutive_missing = 0
                         fb_ns = time.monotonic_ns()
@@ -369,6 +425,10 @@ class ControllerNode:
                 u = np.asarray(self.controller.update(meas), dtype=np.float64)
                 if u.shape != (6,) or not np.all(np.isfinite(u)):
                     raise SafetyStop(f"cycle {k}: controller returned {u}")
+                violation = self.safety.check(k, meas, u, u_prev, self.period_s)
+                if violation is not None:
+                    raise SafetyStop(violation)
+                u_prev = u
                 cmd = self.sensors.encode_command(u)
                 compute_ns = time.monotonic_ns() - c0
                 cmd_log[k] = cmd

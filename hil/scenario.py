@@ -276,6 +276,26 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """What the controller process checks every cycle; a violation is a safe stop (quick
+    stop of every drive, recorded reason, exit code 3). 0 switches a numeric check off."""
+
+    max_contact_force_n: float = 200.0  # |F_e| from the F/T sensor, N
+    joint_limits: bool = True  # stop when a joint leaves its URDF position limits
+    max_joint_velocity_rad_s: float = 0.0  # |dq| per joint; 0 = the URDF velocity limit
+    max_torque_rate_nm_s: float = 0.0  # |tau_k - tau_k-1| / period per joint; 0 = off
+    watchdog_cycles: int = 3  # real-time mode: cycles without complete feedback before the stop
+
+    def __post_init__(self) -> None:
+        for name in ("max_contact_force_n", "max_joint_velocity_rad_s", "max_torque_rate_nm_s"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ConfigError(f"safety.{name} = {v}: must be finite and >= 0 (0 = off)")
+        if self.watchdog_cycles < 1:
+            raise ConfigError(f"safety.watchdog_cycles = {self.watchdog_cycles}: must be >= 1")
+
+
+@dataclass(frozen=True)
 class Scenario:
     scenario: ScenarioInfo = field(default_factory=ScenarioInfo)
     start: StartConfig = field(default_factory=StartConfig)
@@ -286,6 +306,7 @@ class Scenario:
     plant: PlantConfig = field(default_factory=PlantConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     @property
     def n_steps(self) -> int:

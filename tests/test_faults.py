@@ -159,7 +159,7 @@ def test_stray_and_error_frames_on_rx_per_cycle() -> None:
 
 def test_tx_sync_opens_cycles_for_rx_injection() -> None:
     """The controller sends the SYNC; its rx side still sees the cycle advance."""
-    bus, inner, events = faulty(FaultRule("stray", direction="rx", stray_ids=(0x123,)))
+    bus, _inner, events = faulty(FaultRule("stray", direction="rx", stray_ids=(0x123,)))
     bus.send(pdo.encode_sync())
     bus.send(pdo.encode_sync())
     got = [bus.recv(0), bus.recv(0), bus.recv(0)]

@@ -10,12 +10,13 @@ counts are set so the whole module stays well under a minute on the 2-vCPU runne
 
 from __future__ import annotations
 
+import contextlib
 import struct
 from collections.abc import Callable
 from typing import Any
 
 import can
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from hil.errors import HilError
@@ -27,7 +28,7 @@ from hil.transport import zenoh_bus as zb
 
 FAST = settings(max_examples=3000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow])
-SLOW = settings(max_examples=400, deadline=None, derandomize=True, database=None,
+SLOW = settings(max_examples=1000, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 _BASES = (0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)
@@ -52,10 +53,8 @@ def frames(draw: st.DrawFn) -> can.Message:
 
 
 def _only_hil_errors(fn: Callable[[], Any]) -> None:
-    try:
+    with contextlib.suppress(HilError):
         fn()
-    except HilError:
-        pass
 
 
 _DECODERS: list[Callable[[can.Message], Any]] = [
@@ -171,13 +170,13 @@ def drive_inputs(draw: st.DrawFn) -> list[Any]:
                   st.sampled_from([0x06, 0x07, 0x0F, 0x02, 0x00, 0x80, 0x8F]) | st.integers(0, 0xFFFF),
                   st.integers(-32768, 32767)),
         st.just(pdo.encode_nmt(pdo.NMT_START, 0)),
-        st.sampled_from(["sync", "tick"]),
+        st.sampled_from(["sync", "tick", "enable", "heartbeat"]),
     )
     return draw(st.lists(item, max_size=60))
 
 
 _DRIVE = EmulatedDrive(DriveConfig(node_id=3, max_torque_permille=800, rpdo_timeout_syncs=2,
-                                   sync_timeout_ms=3, master_node_id=0x7F,
+                                   sync_timeout_ms=8, master_node_id=0x7F,
                                    master_heartbeat_ms=5))
 
 
@@ -191,12 +190,22 @@ def test_drive_never_raises_and_torque_invariants(items: list[Any], sample_pos: 
     now = 0
     for it in items:
         now += 1_000_000
-        if it == "tick":
+        if it == "enable":  # a master's set-up + enable sequence, so fuzzing reaches torque
+            d.mode = 10  # what the master's SDO write of 0x6060 does
+            for m in (pdo.encode_nmt(pdo.NMT_START, 0), pdo.encode_rpdo1(3, 0x06, 0)):
+                host.on_frame(m, now)
+            d.latch(now)
+            host.on_frame(pdo.encode_rpdo1(3, 0x0F, 900), now)
+            d.latch(now)
+        elif it == "heartbeat":
+            host.on_frame(pdo.encode_heartbeat(0x7F, pdo.HB_OPERATIONAL), now)
+        elif it == "tick":
             host.tick(now)
         elif it == "sync":
             host.tick(now)
             torque = d.latch()
             if torque:
+                event("torque applied")
                 assert d.state == State.OPERATION_ENABLED and d.mode == 10
                 assert d.nmt_state == pdo.HB_OPERATIONAL
             assert abs(torque) <= d.max_torque_permille
@@ -209,3 +218,5 @@ def test_drive_never_raises_and_torque_invariants(items: list[Any], sample_pos: 
             ok, _ = host.check_sync(it) if it.arbitration_id == pdo.SYNC_ID else (True, [])
             assert isinstance(ok, bool)
         assert state_from_statusword(d.statusword) == d.state
+    if d.fault_log:
+        event(f"fault 0x{d.fault_log[0][1]:04X}")

@@ -33,10 +33,16 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 import pytest
+
+if TYPE_CHECKING:
+    from hil.closed_loop import Trace
+    from hil.scenario import Scenario
+    from hil.wirelog import ControlView
 
 pytestmark = pytest.mark.vcan
 
@@ -143,12 +149,6 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
             tools.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", *ifaces],
                                           stdout=fh, stderr=subprocess.STDOUT))
             fh.close()
-        if busload:
-            fh = open(busload_out, "wb")  # noqa: SIM115
-            tools.append(subprocess.Popen(["canbusload", *(f"{i}@1000000" for i in ifaces)],
-                                          stdin=subprocess.PIPE, stdout=fh,
-                                          stderr=subprocess.STDOUT))
-            fh.close()
         if capture:
             # Send one sentinel per interface until candump has logged all of them: then it
             # is listening and no frame of the run can be missed.
@@ -161,6 +161,12 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
                 _send_marks(ifaces)
                 time.sleep(0.5)
         if busload:
+            # Started after the sentinels, so it counts the run's frames only.
+            fh = open(busload_out, "wb")  # noqa: SIM115
+            tools.append(subprocess.Popen(["canbusload", *(f"{i}@1000000" for i in ifaces)],
+                                          stdin=subprocess.PIPE, stdout=fh,
+                                          stderr=subprocess.STDOUT))
+            fh.close()
             # canbusload prints a block every second; the first block means it is listening.
             _wait_for(lambda: "@1000000" in busload_out.read_text(errors="replace"),
                       "canbusload's first report", TOOL_TIMEOUT_S)
@@ -266,7 +272,7 @@ def classical_zenoh_run() -> HilRun:
 
 
 @pytest.fixture(scope="module")
-def reference() -> Iterator[object]:
+def reference() -> Iterator[tuple[Scenario, Trace]]:
     """The in-process closed loop on the same FMU (no bus): the bit-exact reference."""
     from hil.apps.sim import run_one
     from hil.scenario import load_scenario, parse_overrides
@@ -278,7 +284,7 @@ def reference() -> Iterator[object]:
         yield sc, run_one(sc, "iftc")
 
 
-def _view(run: HilRun, process: str = "controller") -> object:
+def _view(run: HilRun, process: str = "controller") -> ControlView:
     from hil.fieldbus.layout import load_layout
     from hil.recording.reader import open_recording
     from hil.wirelog import control_view, wire_cycles
@@ -295,26 +301,26 @@ def _n_cycles() -> int:
 
 
 def test_canfd_1bus_over_vcan_is_the_closed_loop_bit_for_bit(fd_run: HilRun,
-                                                               reference: object) -> None:
+                                                               reference: tuple[Scenario, Trace]) -> None:
     from hil.model import load_arm
     from hil.sensors import SensorSuite
 
-    sc, trace = reference  # type: ignore[misc]
+    sc, trace = reference
     n = _n_cycles()
     view = _view(fd_run)
-    assert view.n_cycles == n, view.n_cycles  # type: ignore[attr-defined]
+    assert view.n_cycles == n, view.n_cycles
     tau_ref = np.asarray(trace.tau_cmd_wire)
     q_ref = SensorSuite.from_config(sc.sensors, load_arm()).encoder.encode_position(trace.q_rad)
     assert tau_ref.shape == (n, 6) and q_ref.shape == (n, 6)
-    np.testing.assert_array_equal(view.cmd_torque_permille, tau_ref)  # type: ignore[attr-defined]
-    np.testing.assert_array_equal(view.position_counts, q_ref)  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(view.cmd_torque_permille, tau_ref)
+    np.testing.assert_array_equal(view.position_counts, q_ref)
     # A run that does nothing would also be "equal": the arm must move and push.
     assert np.abs(np.diff(q_ref, axis=0)).sum() > 100
     assert np.count_nonzero(tau_ref) > n
     # The plant's recording shows the same wire values (both ends saw one bus).
     pview = _view(fd_run, "plant")
-    np.testing.assert_array_equal(pview.cmd_torque_permille, tau_ref)  # type: ignore[attr-defined]
-    np.testing.assert_array_equal(pview.position_counts, q_ref)  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(pview.cmd_torque_permille, tau_ref)
+    np.testing.assert_array_equal(pview.position_counts, q_ref)
 
 
 def test_canfd_frames_with_brs_on_vcan(fd_run: HilRun) -> None:
@@ -343,11 +349,11 @@ def test_classical_3bus_over_vcan_equals_zenoh(classical_run: HilRun,
     n = _n_cycles()
     v_can = _view(classical_run)
     v_zen = _view(classical_zenoh_run)
-    assert v_can.n_cycles == v_zen.n_cycles == n  # type: ignore[attr-defined]
+    assert v_can.n_cycles == v_zen.n_cycles == n
     for field in ("cmd_torque_permille", "position_counts", "torque_actual_permille",
                   "ft_counts", "statusword"):
         np.testing.assert_array_equal(getattr(v_can, field), getattr(v_zen, field), err_msg=field)
-    assert np.abs(np.diff(v_can.position_counts, axis=0)).sum() > 100  # type: ignore[attr-defined]
+    assert np.abs(np.diff(v_can.position_counts, axis=0)).sum() > 100
     # Three buses really carried traffic, each its own drives' TPDOs.
     tokens = log_frames(classical_run.candump)  # type: ignore[arg-type]
     for iface, nodes in (("vcan0", (1, 2)), ("vcan1", (3, 4)), ("vcan2", (5, 6))):
@@ -466,7 +472,7 @@ def test_cantools_decode_matches_recorded_signals(fd_run: HilRun) -> None:
         elif groups:
             groups[-1][name] = sigs
     view = _view(fd_run)
-    k0, n = view.first_group, view.n_cycles  # type: ignore[attr-defined]
+    k0, n = view.first_group, view.n_cycles
     pos = np.array([[g[f"FD_TPDO_{j}"][f"position_actual_{j}"] for j in range(1, 7)]
                     for g in groups[k0:k0 + n]])
     cmd = np.array([[g["FD_COMMAND"][f"target_torque_{j}"] for j in range(1, 7)]
@@ -485,7 +491,7 @@ def test_cantools_decode_matches_recorded_signals(fd_run: HilRun) -> None:
     np.testing.assert_array_equal(pos, suite.encoder.encode_position(q))
     scale = np.array([sc.sensors.ft.counts_per_n] * 3 + [sc.sensors.ft.counts_per_nm] * 3)
     np.testing.assert_array_equal(ft, np.rint(w * scale).astype(np.int64))
-    np.testing.assert_array_equal(cmd, view.cmd_torque_permille)  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(cmd, view.cmd_torque_permille)
 
 
 _BUSLOAD_LINE = re.compile(r"^\s*(?P<iface>\w+)@(?P<rate>\d+)\s+(?P<frames>\d+)\s+(?P<bits>\d+)\s+"

@@ -8,6 +8,7 @@ other error; the arm is commanded torque-off in every case.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -26,7 +27,7 @@ from hil.apps._common import (
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
-from hil.controller_node import ControllerNode, result_summary
+from hil.controller_node import ControllerNode, SafetyLimits, result_summary
 from hil.errors import HilError, SafetyStop
 from hil.procstats import RssSampler
 from hil.rt import RtConfig, apply_process_rt
@@ -44,8 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mlockall", action="store_true", help="lock memory (no page faults mid-run)")
     parser.add_argument("--feedback-timeout", type=float, default=5.0,
                         help="lock-step: give up when a cycle's feedback takes longer, s")
-    parser.add_argument("--watchdog-cycles", type=int, default=3,
-                        help="real-time: safe stop after this many cycles of missing feedback")
+    parser.add_argument("--watchdog-cycles", type=int, default=None,
+                        help="real-time: safe stop after this many cycles of missing feedback "
+                             "(default: the scenario's safety.watchdog_cycles, 3)")
     parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
 
 
@@ -75,6 +77,9 @@ def run(args: argparse.Namespace) -> int:
     rec = open_recorder(args.record, sc, layout, args, "controller")
     raw, release = open_layout_buses(layout, transport_of(args), "controller")
     buses = BusSet(raw, recorder=rec, process="controller")
+    safety_cfg = sc.safety
+    if args.watchdog_cycles is not None:
+        safety_cfg = dataclasses.replace(safety_cfg, watchdog_cycles=args.watchdog_cycles)
     rc = 0
 
     def _on_term(_sig: int, _frame: object) -> None:
@@ -86,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = ControllerNode(sc, layout, buses, controller, sensors, recorder=rec, mode=args.mode,
                               rt=rt, feedback_timeout_s=args.feedback_timeout,
-                              watchdog_cycles=args.watchdog_cycles, progress=_progress)
+                              watchdog_cycles=safety_cfg.watchdog_cycles, progress=_progress,
+                              safety=SafetyLimits.from_config(safety_cfg, ctrl_arm))
         rss = RssSampler(interval_s=0.5).start()
         try:
             result = node.run(sc.n_steps)

@@ -52,8 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
     parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
                         help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
-    parser.add_argument("--watchdog-cycles", type=int, default=3,
-                        help="real-time: safe stop after this many cycles of missing feedback (default 3)")
+    parser.add_argument("--watchdog-cycles", type=int, default=None,
+                        help="real-time: safe stop after this many cycles of missing feedback "
+                             "(default: the scenario's safety.watchdog_cycles, 3)")
     parser.add_argument("--fmu", type=Path, default=None, help="plant FMU (default: the project's, built if needed)")
     parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
 
@@ -144,7 +145,8 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
                  "--summary-json", str(out / "summary.json")]
     if args.fifo is not None:
         ctrl_argv += ["--fifo", str(args.fifo)]
-    ctrl_argv += ["--watchdog-cycles", str(args.watchdog_cycles)]
+    if args.watchdog_cycles is not None:
+        ctrl_argv += ["--watchdog-cycles", str(args.watchdog_cycles)]
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
@@ -224,7 +226,7 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     from hil.apps.plant import make_fmu_plant
     from hil.buses import open_layout_buses
     from hil.busset import BusSet
-    from hil.controller_node import ControllerNode, result_summary
+    from hil.controller_node import ControllerNode, SafetyLimits, result_summary
     from hil.plant_node import PlantNode
 
     sc = scenario_of(args)
@@ -254,7 +256,8 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     summary: dict[str, object] = {}
     try:
         ctrl = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
-        node = ControllerNode(sc, layout, cbus, ctrl, sensors, recorder=rec_c, mode=args.mode)
+        node = ControllerNode(sc, layout, cbus, ctrl, sensors, recorder=rec_c, mode=args.mode,
+                              safety=SafetyLimits.from_config(sc.safety, ctrl_arm))
         result = node.run(sc.n_steps)
         summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
                        layout=layout.name, transport="virtual")

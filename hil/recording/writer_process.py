@@ -1,0 +1,361 @@
+"""The recorder's writer PROCESS: JSON encoding and MCAP writing outside the control process.
+
+Why a process (measured on the 2-vCPU VMs, see docs and perf-notes): the JSON + `mcap`
+writer costs ~5 us per record in Python. As a thread of the control process it held the
+GIL most of the time in a lock-step run, and every GIL re-acquisition of the loop thread
+(after the FMU step, a queue wait, a Zenoh put) waited for it: lock-step ran at ~0.7x real
+time with recording, ~1.2x without. In its own process the writer has its own GIL and
+runs on another CPU; the control process only builds tuples and ships them in batches.
+
+Protocol on stdin (the `Recorder` writes it): messages of `u32 length, u8 codec, payload`,
+codec b"M" = `marshal`, b"P" = `pickle` (fallback for values marshal cannot carry). Each
+payload is a tuple whose first element says what it is:
+
+    ("H", config, metadata, attachments)          first message: open the file
+    ("B", enqueued, dropped, high_water, records) a batch of records (tuples, see _write)
+    ("X", enqueued, dropped, high_water)          clean close: final stats, finish the file
+
+Status goes back through a small shared memory block (a memfd whose number is argv[2]):
+`STATUS` = written, durable, flushes, bytes, error length, then the error text. The parent
+reads it without any thread. End of stdin without "X" means the control process died
+(SIGKILL): the writer writes everything it has, ends the chunk so it is on disk, and
+exits WITHOUT finishing the file (it stays truncated, as after any crash; `recover`
+rewrites it into a finished one). A SIGKILL of the control process therefore loses only
+the records it had not yet shipped (at most one batch, far less than a chunk).
+
+Chunks end at `chunk_size` bytes or every `flush_interval_ms` (or `flush_every_n` records),
+so a SIGKILL of the writer itself loses at most the unfinished chunk.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import marshal
+import mmap
+import os
+import pickle
+import select
+import struct
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from mcap.writer import CompressionType, IndexType, Writer
+
+from hil.recording import schemas as S
+
+PROFILE = ""  # no ROS profile: plain JSON channels
+LIBRARY = "hil-iftc recorder"
+
+# Record kinds (first tuple element); small ints compare fastest.
+FRAME, CTRL, PLANT, JOINT, WRENCH, TASK, EVENT, GENERIC, CHANNEL = range(9)
+COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+
+MSG_HEADER = struct.Struct("<IB")  # payload length, codec
+CODEC_MARSHAL = ord("M")
+CODEC_PICKLE = ord("P")
+STATUS = struct.Struct("<qqqqq")  # written, durable, flushes, bytes written, error text length
+STATUS_SIZE = 4096
+_ERROR_OFFSET = STATUS.size
+
+_FLAGS = S.FRAME_FLAGS
+_TEMPLATES = S.FRAME_TEMPLATES
+
+
+def encode_message(obj: Any) -> bytes:
+    """One protocol message; marshal (fast) unless a value needs pickle (e.g. numpy scalars)."""
+    try:
+        body = marshal.dumps(obj)
+        codec = CODEC_MARSHAL
+    except ValueError:
+        body = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        codec = CODEC_PICKLE
+    return MSG_HEADER.pack(len(body), codec) + body
+
+
+def _tight_timer_slack() -> None:
+    """prctl(PR_SET_TIMERSLACK, 1) (Linux; ignored elsewhere)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)
+
+
+class UnbufferedFile:
+    """Write-through file for mcap.Writer: every record it writes goes to the kernel at once.
+
+    A plain `open(..., "wb")` would keep up to 8 KiB in a user-space buffer that a SIGKILL
+    throws away, possibly the tail of the last complete chunk. (Passing a raw FileIO does
+    not help: mcap.Writer wraps any RawIOBase in a BufferedWriter.)
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._fd = os.open(os.fspath(path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+            self._pos += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+class RecordWriter:
+    """Encodes record tuples into MCAP messages (runs in the writer process)."""
+
+    def __init__(self, path: str, config: Mapping[str, Any], metadata: Mapping[str, Mapping[str, str]],
+                 attachments: Sequence[tuple[str, str, bytes]]) -> None:
+        self.config = dict(config)
+        self.path = path
+        self._file = UnbufferedFile(path)
+        self._writer = Writer(self._file, chunk_size=int(config["chunk_size"]),  # type: ignore[arg-type]
+                              compression=COMPRESSION[str(config["compression"])],
+                              index_types=IndexType.ALL)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        now = time.time_ns()
+        for name, entries in metadata.items():
+            self._writer.add_metadata(name, {str(k): str(v) for k, v in entries.items()})
+        for name, media_type, data in attachments:
+            self._writer.add_attachment(create_time=now, log_time=now, name=name,
+                                        media_type=media_type, data=bytes(data))
+        self._schema_ids: dict[str, int] = {}
+        self._topic_ids: dict[str, int] = {}
+        self._frame_ids: dict[int, int] = {}  # FrameChannel.index -> mcap channel id
+        self._frame_prefix: dict[int, bytes] = {}
+        self.written = 0
+        self.flushes = 0
+        self.durable = 0
+        self.enqueued = 0
+        self.dropped = 0
+        self.high_water = 0
+        self.queue_max = int(config["queue_max"])
+        self._dropped_reported = 0
+
+    @property
+    def bytes_written(self) -> int:
+        return self._file.tell()
+
+    def _schema(self, name: str) -> int:
+        sid = self._schema_ids.get(name)
+        if sid is None:
+            sid = self._writer.register_schema(name, "jsonschema", S.schema_bytes(name))
+            self._schema_ids[name] = sid
+        return sid
+
+    def _topic(self, topic: str, schema_name: str) -> int:
+        cid = self._topic_ids.get(topic)
+        if cid is None:
+            cid = self._writer.register_channel(topic, "json", self._schema(schema_name))
+            self._topic_ids[topic] = cid
+        return cid
+
+    def write_records(self, records: Sequence[tuple[Any, ...]]) -> None:
+        w = self._writer
+        add = w.add_message
+        ids = self._frame_ids
+        prefix = self._frame_prefix
+        n = 0
+        for item in records:
+            kind = item[0]
+            if kind == FRAME:
+                _, idx, can_id, bits, dlc, data, mono, wall, hw = item
+                add(ids[idx], wall, _TEMPLATES[len(data)] % (
+                    prefix[idx], can_id, _FLAGS[bits], dlc, *data, mono, wall,
+                    b"null" if hw is None else b"%d" % hw), wall)
+            elif kind == CTRL:
+                c = S.ControllerCycle(*item[1])
+                add(self._topic(S.TOPIC_CONTROLLER_CYCLE, S.CONTROLLER_CYCLE), item[2],
+                    S.encode_dataclass(c), item[2])
+            elif kind == PLANT:
+                p = S.PlantCycle(*item[1])
+                add(self._topic(S.TOPIC_PLANT_CYCLE, S.PLANT_CYCLE), item[2], S.encode_dataclass(p), item[2])
+            elif kind == JOINT:
+                js = S.JointState(*item[2])
+                add(self._topic(item[1], S.JOINT_STATE), js.wall_ns, S.encode_joint_state(js), js.wall_ns)
+            elif kind == WRENCH:
+                wr = S.Wrench(*item[2])
+                add(self._topic(item[1], S.WRENCH), wr.wall_ns, S.encode_wrench(wr), wr.wall_ns)
+            elif kind == TASK:
+                ts = S.TaskState(*item[2])
+                add(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
+            elif kind == EVENT:
+                self._event(S.Event(*item[1]))
+            elif kind == GENERIC:
+                _, topic, schema_name, data, t = item
+                add(self._topic(topic, schema_name), t, data, t)
+            elif kind == CHANNEL:
+                _, idx, bus, direction, process = item
+                ids[idx] = w.register_channel(
+                    S.frame_topic(bus, direction, process), "json", self._schema(S.CAN_FRAME),
+                    {"bus": bus, "direction": direction, "process": process})
+                prefix[idx] = S.frame_prefix(bus, direction, process)
+                continue  # a declaration, not a record
+            else:
+                raise ValueError(f"unknown record kind {kind!r}")
+            n += 1
+        self.written += n
+
+    def _event(self, ev: S.Event) -> None:
+        add = self._writer.add_message
+        add(self._topic(S.TOPIC_EVENTS, S.EVENT), ev.wall_ns, S.encode_dataclass(ev), ev.wall_ns)
+        add(self._topic(S.TOPIC_LOG, S.FOXGLOVE_LOG), ev.wall_ns, S.encode_foxglove_log(ev), ev.wall_ns)
+
+    def producer_counts(self, enqueued: int, dropped: int, high_water: int) -> None:
+        self.enqueued = enqueued
+        self.high_water = max(self.high_water, high_water)
+        self.dropped = dropped
+        if dropped != self._dropped_reported:
+            self.report_overflow()
+
+    def report_overflow(self) -> None:
+        delta = self.dropped - self._dropped_reported
+        if delta == 0:
+            return
+        self._dropped_reported = self.dropped
+        # Counted as a written record, as the thread writer did (written == enqueued + events).
+        self._event(S.Event(time.monotonic_ns(), time.time_ns(), "queue_overflow", "error", "recorder",
+                            f"recorder queue full ({self.queue_max}); {delta} records dropped, "
+                            f"{self.dropped} in total", delta))
+        self.write_stats()
+
+    def write_stats(self) -> None:
+        st = S.RecorderStats(time.monotonic_ns(), time.time_ns(), self.enqueued, self.written,
+                             self.dropped, self.high_water, self.queue_max, self._file.tell(), self.flushes)
+        self._writer.add_message(self._topic(S.TOPIC_STATS, S.RECORDER_STATS), st.wall_ns,
+                                 S.encode_dataclass(st), st.wall_ns)
+
+    def flush(self) -> None:
+        """Finish the current chunk: it is on disk (page cache) now."""
+        self._writer.flush()
+        self.flushes += 1
+        self.durable = self.written
+
+    def finish(self) -> None:
+        self.report_overflow()
+        self.write_stats()
+        self._writer.finish()
+
+    def close_file(self) -> None:
+        self._file.close()
+
+
+def _decode(codec: int, body: bytes) -> Any:
+    return marshal.loads(body) if codec == CODEC_MARSHAL else pickle.loads(body)
+
+
+def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
+    """Read messages from `in_fd` until the clean close or end of input; 0 on success."""
+    buf = bytearray()
+    writer: RecordWriter | None = None
+    flush_n = flush_ns = stats_ns = 0
+    since_flush = 0
+    last_flush = last_stats = time.monotonic_ns()
+    closed = False
+    eof = False
+
+    def publish() -> None:
+        if writer is not None:
+            STATUS.pack_into(status, 0, writer.written, writer.durable, writer.flushes,
+                             writer.bytes_written, 0)
+
+    while not (closed or eof):
+        timeout = None
+        if writer is not None and since_flush and flush_ns:
+            timeout = max(0.0, (last_flush + flush_ns - time.monotonic_ns()) * 1e-9)
+        if writer is not None and stats_ns:
+            t_stats = max(0.0, (last_stats + stats_ns - time.monotonic_ns()) * 1e-9)
+            timeout = t_stats if timeout is None else min(timeout, t_stats)
+        ready, _, _ = select.select([in_fd], [], [], timeout)
+        if ready:
+            chunk = os.read(in_fd, 1 << 20)
+            if not chunk:
+                eof = True
+            buf += chunk
+        off = 0
+        wrote = 0
+        while len(buf) - off >= MSG_HEADER.size:
+            length, codec = MSG_HEADER.unpack_from(buf, off)
+            end = off + MSG_HEADER.size + length
+            if end > len(buf):
+                break
+            msg = _decode(codec, bytes(buf[off + MSG_HEADER.size:end]))
+            off = end
+            tag = msg[0]
+            if tag == "B":
+                assert writer is not None, "batch before header"
+                _, enq, dropped, high, records = msg
+                writer.write_records(records)
+                wrote += len(records)
+                writer.producer_counts(enq, dropped, high)
+            elif tag == "H":
+                _, cfg, metadata, attachments = msg
+                writer = RecordWriter(path, cfg, metadata, attachments)
+                flush_n = int(cfg["flush_every_n"])
+                flush_ns = int(cfg["flush_interval_ms"]) * 1_000_000
+                stats_ns = int(cfg["stats_interval_ms"]) * 1_000_000
+                cpu = cfg.get("cpu")
+                if cpu is not None:
+                    with contextlib.suppress(OSError):
+                        os.sched_setaffinity(0, {int(cpu)})
+            elif tag == "X":
+                assert writer is not None, "close before header"
+                _, enq, dropped, high = msg
+                writer.producer_counts(enq, dropped, high)
+                closed = True
+                break
+            else:
+                raise ValueError(f"unknown message tag {tag!r}")
+        del buf[:off]
+        if writer is None:
+            continue
+        since_flush += wrote
+        now = time.monotonic_ns()
+        if stats_ns and now - last_stats >= stats_ns:
+            writer.write_stats()
+            last_stats = now
+        if since_flush and (eof or (flush_n and since_flush >= flush_n)
+                            or (flush_ns and now - last_flush >= flush_ns)):
+            writer.flush()
+            since_flush = 0
+            last_flush = now
+        publish()
+    if writer is None:
+        return 0
+    if closed:
+        writer.finish()
+    # else: the producer died; everything it shipped is in finished chunks (flushed above),
+    # the file stays without summary/footer like any crashed recording.
+    writer.close_file()
+    publish()
+    return 0
+
+
+def main(argv: Sequence[str]) -> int:
+    path, status_fd = argv[0], int(argv[1])
+    _tight_timer_slack()
+    status = mmap.mmap(status_fd, STATUS_SIZE)
+    try:
+        return serve(0, status, path)
+    except BaseException as exc:  # report to the producer through the status block, then fail
+        text = f"{type(exc).__name__}: {exc}".encode(errors="replace")[:STATUS_SIZE - _ERROR_OFFSET]
+        status[_ERROR_OFFSET:_ERROR_OFFSET + len(text)] = text
+        written = struct.unpack_from("<q", status, 0)[0]
+        STATUS.pack_into(status, 0, written, struct.unpack_from("<q", status, 8)[0],
+                         struct.unpack_from("<q", status, 16)[0], struct.unpack_from("<q", status, 24)[0],
+                         len(text))
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
