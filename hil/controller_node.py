@@ -38,7 +38,7 @@ import numpy as np
 
 from hil.busset import BusSet
 from hil.closed_loop import ControllerLike
-from hil.errors import ConfigError, HilError, HilTimeoutError, SafetyStop
+from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
 from hil.fieldbus.drive import EDS_PATH
@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 
 JOINT_NAMES = tuple(f"joint_{i + 1}" for i in range(6))
 Mode = Literal["lockstep", "realtime"]
+MASTER_NODE_ID = 0x7F  # the controller's node id for its heartbeat (0x77F)
 
 
 @dataclass(frozen=True)
@@ -99,8 +100,19 @@ class SafetyLimits:
             watchdog_cycles=cfg.watchdog_cycles)
 
     def check(self, k: int, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
-              period_s: float) -> str | None:
-        """The first violated limit as a message naming it, or None."""
+              period_s: float, q_prev: np.ndarray | None = None) -> str | None:
+        """The first violated limit as a message naming it, or None.
+
+        With `q_prev`, an encoder plausibility check too: a joint cannot move more than twice
+        its velocity limit allows in one period (a corrupt or spoofed position frame)."""
+        if q_prev is not None and self.max_dq_rad_s:
+            step = np.abs(meas.q_rad - q_prev)
+            allowed = 2.0 * np.asarray(self.max_dq_rad_s) * period_s + 1e-6
+            bad = np.nonzero(step > allowed)[0]
+            if bad.size:
+                j = int(bad[0])
+                return (f"cycle {k}: joint {j + 1} position jumped {step[j]:.4f} rad in one period "
+                        f"(plausible <= {allowed[j]:.4f} rad): corrupt or spoofed position feedback")
         if self.max_contact_force_n > 0:
             f = float(np.linalg.norm(meas.wrench_S[:3]))
             if f > self.max_contact_force_n:
@@ -149,7 +161,8 @@ class ControllerNode:
                  watchdog_cycles: int = 3, boot_timeout_s: float = 30.0,
                  eds_path: Path = EDS_PATH, record_internals: bool = True,
                  progress: Callable[[int, int], None] | None = None,
-                 safety: SafetyLimits | None = None) -> None:
+                 safety: SafetyLimits | None = None, heartbeat_ms: int = 0,
+                 consumer_heartbeat_ms: int = 0) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -175,6 +188,11 @@ class ControllerNode:
         self.record_internals = record_internals
         self.progress = progress
         self.safety = safety or SafetyLimits(watchdog_cycles=watchdog_cycles)
+        # CANopen heartbeat of the master (node MASTER_NODE_ID): the drives consume it
+        # (0x1016, written at set-up) and fault if it stops, e.g. when this process dies.
+        self.heartbeat_ns = heartbeat_ms * 1_000_000
+        self.consumer_heartbeat_ms = consumer_heartbeat_ms
+        self._next_heartbeat_ns = 0
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
                       velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
@@ -192,6 +210,12 @@ class ControllerNode:
         self._emcy: list[pdo.Emcy] = []
         self._prev_q: np.ndarray | None = None
         self.velocity_from_position = not all(c.velocity_tpdo for c in self.cycles)
+        self.anomalies: dict[str, int] = {}
+        self._bus_fault: str | None = None
+        self._seen_this_cycle: set[int] = set()
+        # Frames this master sends itself (a bus that echoes them must not count them as strays).
+        self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID} | {
+            base + n for n in self.all_nodes for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE, pdo.SDO_TX_BASE)}
 
     # --- set-up -------------------------------------------------------------------------
 
@@ -225,8 +249,10 @@ class ControllerNode:
 
     def configure(self) -> None:
         """SDO set-up of every drive; the drives' torque scaling must be the scenario's."""
+        consumer = (MASTER_NODE_ID, self.consumer_heartbeat_ms) if self.consumer_heartbeat_ms > 0 else None
         for c in self.cycles:
-            infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path)
+            infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
+                                     consumer_heartbeat=consumer)
             self.drive_infos.update(infos)
             for j, nid in zip(c.joints, c.node_ids, strict=True):
                 info = infos[nid]
@@ -244,28 +270,72 @@ class ControllerNode:
 
     # --- one cycle's frames ---------------------------------------------------------------
 
+    def _heartbeat(self) -> None:
+        if self.heartbeat_ns <= 0:
+            return
+        now = time.monotonic_ns()
+        if now >= self._next_heartbeat_ns:
+            hb = pdo.encode_heartbeat(MASTER_NODE_ID, pdo.HB_OPERATIONAL)
+            for name in self.buses.names:
+                self.buses.send(name, hb)
+            self._next_heartbeat_ns = now + self.heartbeat_ns
+
     def _send_cycle(self, torque_wire: np.ndarray) -> None:
+        self._heartbeat()
         for c in self.cycles:
             tq = [int(torque_wire[j]) for j in c.joints]
             self.buses.send_all(c.name, c.codec.cycle_frames(self._cws[c.name], tq))
         self.ft.reset()
+        self._seen_this_cycle.clear()
 
     def _feedback_complete(self) -> bool:
         return self.ft.complete and all(c.codec.feedback.complete for c in self.cycles)
 
     def _on_frame(self, bus_name: str, msg: can.Message) -> None:
-        for c in self.cycles:
-            if c.name == bus_name:
-                if c.codec.feedback.on_frame(msg):
-                    return
-                break
-        if bus_name == self.ft_bus and self.ft.on_frame(msg):
+        """One received frame: feedback, F/T, EMCY, or something to count and report.
+
+        A malformed frame from a drive or the sensor (wrong length, bad payload) and a bus
+        error frame are faults of the bus: the run stops on them (`self._bus_fault`). Frames
+        of IDs this master does not expect (strays, spoofing) and repeats within one cycle
+        are counted and recorded, never used.
+        """
+        if msg.is_error_frame:
+            self._bus_fault = self._bus_fault or (
+                f"bus {bus_name}: error frame 0x{msg.arbitration_id:X} (bus-off / error passive?)")
             return
-        if (msg.arbitration_id & 0x780) == pdo.EMCY_BASE and msg.arbitration_id != pdo.SYNC_ID \
-                and len(msg.data) == 8:
+        cid = msg.arbitration_id
+        try:
+            for c in self.cycles:
+                if c.name == bus_name:
+                    fb = c.codec.feedback
+                    if cid in self._seen_this_cycle:
+                        self._note("duplicate_frame", f"bus {bus_name}: 0x{cid:03X} twice in cycle")
+                    if fb.on_frame(msg):
+                        self._seen_this_cycle.add(cid)
+                        return
+                    break
+            if bus_name == self.ft_bus and self.ft.on_frame(msg):
+                return
+        except FrameError as exc:
+            self._bus_fault = self._bus_fault or f"bus {bus_name}: malformed frame 0x{cid:03X}: {exc}"
+            return
+        base = cid & 0x780
+        if base == pdo.EMCY_BASE and cid != pdo.SYNC_ID and len(msg.data) == 8:
             emcy = pdo.decode_emcy(msg)
             if emcy.error_code != pdo.EMCY_NO_ERROR:
                 self._emcy.append(emcy)
+            return
+        if base == pdo.HEARTBEAT_BASE or cid in self._own_ids:
+            return
+        self._note("unexpected_frame", f"bus {bus_name}: frame 0x{cid:X} (len {len(msg.data)}) not "
+                   "expected by this master: ignored (stray or spoofed?)")
+
+    def _note(self, kind: str, message: str) -> None:
+        """Count an anomaly; record the first few of each kind (a flood must not flood the MCAP)."""
+        n = self.anomalies.get(kind, 0) + 1
+        self.anomalies[kind] = n
+        if self.recorder is not None and (n <= 10 or n % 1000 == 0):
+            self.recorder.event(kind, f"{message} (#{n})", level="warning", process="controller")
 
     def _wait_feedback(self, deadline_ns: int) -> bool:
         """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes."""
@@ -381,6 +451,7 @@ class ControllerNode:
         loop = FixedPeriodLoop(replace(self.rt, period_ns=self.period_ns, pacing=pacing))
         cmd = self.sensors.zero_torque_wire()
         u_prev: np.ndarray | None = None
+        q_prev: np.ndarray | None = None
         missing_cycles = 0
         progress_every = max(1, n_cycles // 50)
         consecutive_missing = 0
@@ -400,8 +471,10 @@ class ControllerNode:
                         limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
                     complete = self._wait_feedback(limit)
                     if not complete:
+                        if self._bus_fault is not None:
+                            raise SafetyStop(f"cycle {k}: {self._bus_fault}")
                         if not pacing:
-                            raise HilTimeoutError(
+                            raise SafetyStop(
                                 f"cycle {k}: feedback incomplete after {self.feedback_timeout_s} s "
                                 f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
                                 f"F/T {self.ft.complete})")
@@ -415,6 +488,8 @@ class ControllerNode:
                         consecutive_missing = 0
                         fb_ns = time.monotonic_ns()
                     fb = self._collect()
+                    if self._bus_fault is not None:
+                        raise SafetyStop(f"cycle {k}: {self._bus_fault}")
                     if self._emcy:
                         e = self._emcy[0]
                         raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
@@ -425,7 +500,8 @@ class ControllerNode:
                 u = np.asarray(self.controller.update(meas), dtype=np.float64)
                 if u.shape != (6,) or not np.all(np.isfinite(u)):
                     raise SafetyStop(f"cycle {k}: controller returned {u}")
-                violation = self.safety.check(k, meas, u, u_prev, self.period_s)
+                violation = self.safety.check(k, meas, u, u_prev, self.period_s, q_prev)
+                q_prev = meas.q_rad
                 if violation is not None:
                     raise SafetyStop(violation)
                 u_prev = u

@@ -57,7 +57,7 @@ class PlantResult:
 
 
 def drive_configs(layout: Layout, sensors: SensorSuite, *, rpdo_timeout_syncs: int = 0,
-                  heartbeat_ms: int = 100) -> dict[int, DriveConfig]:
+                  heartbeat_ms: int = 100, sync_timeout_ms: int = 0) -> dict[int, DriveConfig]:
     """Each joint's DriveConfig, scaled exactly as `sensors` encodes (one source of scaling)."""
     out: dict[int, DriveConfig] = {}
     buses = {b.name: b for b in layout.buses}
@@ -73,6 +73,7 @@ def drive_configs(layout: Layout, sensors: SensorSuite, *, rpdo_timeout_syncs: i
             encoder_revolutions=1,
             heartbeat_ms=heartbeat_ms,
             rpdo_timeout_syncs=rpdo_timeout_syncs,
+            sync_timeout_ms=sync_timeout_ms,
             **bus.drive_profile(node_id),  # type: ignore[arg-type]
         )
     return out
@@ -98,7 +99,7 @@ class PlantNode:
 
     def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet, plant: PlantLike,
                  sensors: SensorSuite, *, recorder: Recorder | None = None,
-                 rpdo_timeout_syncs: int = 0) -> None:
+                 rpdo_timeout_syncs: int = 0, sync_timeout_ms: int = 0) -> None:
         check_ft_scaling(layout, sensors)
         if layout.n_joints != 6:
             raise ConfigError(f"layout {layout.name} has {layout.n_joints} joints; the arm has 6")
@@ -113,7 +114,8 @@ class PlantNode:
         self.recorder = recorder
         self.period_s = scenario.scenario.period_s
         self.period_ns = round(self.period_s * 1e9)
-        cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs)
+        cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs,
+                             sync_timeout_ms=sync_timeout_ms)
         self.drives = [EmulatedDrive(cfgs[j]) for j in range(6)]
         self.joint_bus = [bus for bus, _ in layout.joint_map()]
         self.hosts = {b.name: DriveHost([self.drives[j] for j in b.joints]) for b in layout.buses}
@@ -186,7 +188,13 @@ class PlantNode:
         last_sync = time.monotonic()
         reason = "stopped by the master (NMT stop)"
         while True:
-            item = self.buses.recv(0.1)
+            # Wake in time for the drives' own supervision (SYNC / heartbeat timeouts).
+            wait_s = 0.1
+            for h in self.hosts.values():
+                dl = h.next_deadline_ns()
+                if dl is not None:
+                    wait_s = min(wait_s, max(0.0, (dl - time.monotonic_ns()) * 1e-9))
+            item = self.buses.recv(wait_s)
             now = time.monotonic()
             for name, h in self.hosts.items():
                 hb = h.tick(time.monotonic_ns())
@@ -207,6 +215,11 @@ class PlantNode:
                 continue
             host = bus_host
             if host.is_sync(msg):
+                valid, emcy = host.check_sync(msg)
+                if emcy:
+                    self.buses.send_all(bus_name, emcy)
+                if not valid:
+                    continue  # a SYNC of the wrong length is no SYNC (EMCY 0x8240)
                 if msg.arbitration_id != pdo.SYNC_ID:
                     # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
                     self.buses.send_all(bus_name, host.on_frame(msg))

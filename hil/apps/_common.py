@@ -15,6 +15,8 @@ import os
 import sys
 from pathlib import Path
 
+import can
+
 from hil.buses import TRANSPORTS, TransportConfig, parse_channel_map
 from hil.errors import ConfigError
 from hil.fieldbus.drive import EDS_PATH
@@ -46,6 +48,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus-config", default=None,
                    help="transport 'config': TOML with [buses.<name>] python-can settings per bus")
     p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
+    p.add_argument("--faults", type=Path, default=None,
+                   help="fault plan TOML: its [plant] / [controller] table is injected on that "
+                        "process's buses (docs/faults.md)")
     p.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
@@ -118,6 +123,29 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     n_cpu = os.cpu_count() or 1
     writer_cpu = (args.cpu + 1) % n_cpu if args.cpu is not None and n_cpu > 1 else None
     return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu)
+
+
+def wrap_faults(raw: dict[str, can.BusABC], path: Path | None, process: str,
+                rec: Recorder | None) -> dict[str, can.BusABC]:
+    """Wrap this process's buses in FaultyBus when the fault plan has a [<process>] table;
+    every injected fault becomes an MCAP event."""
+    if path is None:
+        return raw
+    from hil.faults import FaultEvent, FaultPlan, FaultyBus
+
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"--faults {path}: cannot read it ({exc})") from exc
+    if f"[{process}" not in text:
+        return raw
+    plan = FaultPlan.from_toml(text, table=process)
+
+    def on_event(e: FaultEvent) -> None:
+        if rec is not None:
+            rec.event("fault_injected", e.message(), level="warning", process=process)
+
+    return {name: FaultyBus(b, plan, on_event=on_event, name=name) for name, b in raw.items()}
 
 
 def load_arms(sc: Scenario) -> tuple[ArmModel, ArmModel]:

@@ -24,6 +24,7 @@ from hil.apps._common import (
     setup_logging,
     transport_of,
     tune_interpreter,
+    wrap_faults,
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
@@ -48,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watchdog-cycles", type=int, default=None,
                         help="real-time: safe stop after this many cycles of missing feedback "
                              "(default: the scenario's safety.watchdog_cycles, 3)")
+    parser.add_argument("--heartbeat-ms", type=int, default=50,
+                        help="the master's CANopen heartbeat period (node 0x7F), ms (0: none)")
+    parser.add_argument("--consumer-heartbeat-ms", type=int, default=500,
+                        help="written to every drive's 0x1016: it faults (EMCY 0x8130) when the "
+                             "master's heartbeat is missing this long, ms (0: not written)")
     parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
 
 
@@ -76,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         print(report.summary(), file=sys.stderr)
     rec = open_recorder(args.record, sc, layout, args, "controller")
     raw, release = open_layout_buses(layout, transport_of(args), "controller")
-    buses = BusSet(raw, recorder=rec, process="controller")
+    buses = BusSet(wrap_faults(raw, args.faults, "controller", rec), recorder=rec, process="controller")
     safety_cfg = sc.safety
     if args.watchdog_cycles is not None:
         safety_cfg = dataclasses.replace(safety_cfg, watchdog_cycles=args.watchdog_cycles)
@@ -92,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
         node = ControllerNode(sc, layout, buses, controller, sensors, recorder=rec, mode=args.mode,
                               rt=rt, feedback_timeout_s=args.feedback_timeout,
                               watchdog_cycles=safety_cfg.watchdog_cycles, progress=_progress,
-                              safety=SafetyLimits.from_config(safety_cfg, ctrl_arm))
+                              safety=SafetyLimits.from_config(safety_cfg, ctrl_arm),
+                              heartbeat_ms=args.heartbeat_ms,
+                              consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0)
         rss = RssSampler(interval_s=0.5).start()
         try:
             result = node.run(sc.n_steps)

@@ -24,6 +24,7 @@ from hil.apps._common import (
     setup_logging,
     transport_of,
     tune_interpreter,
+    wrap_faults,
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up when no SYNC arrives for this long, s (default 20)")
     parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
                         help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
+    parser.add_argument("--sync-timeout-ms", type=int, default=0,
+                        help="drives fault (EMCY 0x8100) when no SYNC arrives for this long (0: off)")
     parser.add_argument("--summary-json", default=None, help="write the plant's run summary as JSON here")
 
 
@@ -74,11 +77,12 @@ def run(args: argparse.Namespace) -> int:
     fmu_path = getattr(plant, "path", None)
     rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path)
     raw, release = open_layout_buses(layout, transport_of(args), "plant")
-    buses = BusSet(raw, recorder=rec, process="plant")
+    buses = BusSet(wrap_faults(raw, args.faults, "plant", rec), recorder=rec, process="plant")
     rc = 0
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
-                         rpdo_timeout_syncs=args.rpdo_timeout_syncs)
+                         rpdo_timeout_syncs=args.rpdo_timeout_syncs,
+                         sync_timeout_ms=args.sync_timeout_ms)
         rss = RssSampler(interval_s=0.5).start()
         try:
             result = node.run(idle_timeout_s=args.idle_timeout)

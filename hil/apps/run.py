@@ -55,7 +55,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watchdog-cycles", type=int, default=None,
                         help="real-time: safe stop after this many cycles of missing feedback "
                              "(default: the scenario's safety.watchdog_cycles, 3)")
+    parser.add_argument("--sync-timeout-ms", type=int, default=0,
+                        help="plant drives fault (EMCY 0x8100) when no SYNC arrives for this long (0: off)")
+    parser.add_argument("--heartbeat-ms", type=int, default=50, help="master heartbeat period, ms (0: none)")
+    parser.add_argument("--consumer-heartbeat-ms", type=int, default=500,
+                        help="drives fault (EMCY 0x8130) after this long without the master's heartbeat, ms")
     parser.add_argument("--fmu", type=Path, default=None, help="plant FMU (default: the project's, built if needed)")
+    parser.add_argument("--feedback-timeout", type=float, default=5.0,
+                        help="lock-step: safe stop when a cycle's feedback takes longer, s (default 5)")
+    parser.add_argument("--idle-timeout", type=float, default=20.0,
+                        help="the plant gives up when no SYNC arrives for this long, s")
     parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
 
 
@@ -67,6 +76,8 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> li
              "--key-prefix", key_prefix]
     if args.zenoh_config:
         argv += ["--zenoh-config", args.zenoh_config]
+    if args.faults:
+        argv += ["--faults", str(args.faults)]
     if args.channels:
         argv += ["--channels", args.channels]
     if args.bus_config:
@@ -138,7 +149,9 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     common = _common_argv(args, endpoint, key_prefix)
     cpu_p, cpu_c = _cpus(args.cpus)
     plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs),
-                  "--summary-json", str(out / "plant_summary.json")]
+                  "--idle-timeout", str(args.idle_timeout),
+                  "--summary-json", str(out / "plant_summary.json"),
+                  "--sync-timeout-ms", str(args.sync_timeout_ms)]
     if args.fmu is not None:
         plant_argv += ["--fmu", str(args.fmu)]
     ctrl_argv = ["control", *common, "--controller", args.controller, "--mode", args.mode,
@@ -147,6 +160,9 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
         ctrl_argv += ["--fifo", str(args.fifo)]
     if args.watchdog_cycles is not None:
         ctrl_argv += ["--watchdog-cycles", str(args.watchdog_cycles)]
+    ctrl_argv += ["--feedback-timeout", str(args.feedback_timeout),
+                  "--heartbeat-ms", str(args.heartbeat_ms),
+                  "--consumer-heartbeat-ms", str(args.consumer_heartbeat_ms)]
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
@@ -222,6 +238,7 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         scenario_of,
         sensors_of,
         transport_of,
+        wrap_faults,
     )
     from hil.apps.plant import make_fmu_plant
     from hil.buses import open_layout_buses
@@ -240,14 +257,17 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     plant = make_fmu_plant(sc, arm, args.fmu)
     rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
     rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
-    pbus = BusSet(open_layout_buses(layout, tc, "plant")[0], recorder=rec_p, process="plant")
-    cbus = BusSet(open_layout_buses(layout, tc, "controller")[0], recorder=rec_c, process="controller")
+    pbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "plant")[0], args.faults, "plant", rec_p),
+                  recorder=rec_p, process="plant")
+    cbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "controller")[0], args.faults, "controller",
+                              rec_c), recorder=rec_c, process="controller")
     errors: dict[str, BaseException] = {}
 
     def serve() -> None:
         try:
             PlantNode(sc, layout, pbus, plant, sensors, recorder=rec_p,
-                      rpdo_timeout_syncs=args.rpdo_timeout_syncs).run(idle_timeout_s=10.0)
+                      rpdo_timeout_syncs=args.rpdo_timeout_syncs,
+                      sync_timeout_ms=args.sync_timeout_ms).run(idle_timeout_s=args.idle_timeout)
         except BaseException as exc:
             errors["plant"] = exc
 
@@ -257,7 +277,10 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     try:
         ctrl = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
         node = ControllerNode(sc, layout, cbus, ctrl, sensors, recorder=rec_c, mode=args.mode,
-                              safety=SafetyLimits.from_config(sc.safety, ctrl_arm))
+                              feedback_timeout_s=args.feedback_timeout,
+                              safety=SafetyLimits.from_config(sc.safety, ctrl_arm),
+                              heartbeat_ms=args.heartbeat_ms,
+                              consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0)
         result = node.run(sc.n_steps)
         summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
                        layout=layout.name, transport="virtual")

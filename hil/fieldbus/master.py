@@ -62,10 +62,14 @@ def configure_drives(
     eds_path: Path = EDS_PATH,
     sdo_timeout_s: float = 0.5,
     max_torque_permille: Mapping[int, int] | None = None,
+    consumer_heartbeat: tuple[int, int] | None = None,
 ) -> dict[int, DriveInfo]:
     """SDO setup of each drive: check 0x1000, read 0x1018, write 0x6060 = 10 and check 0x6061.
 
     `max_torque_permille` (node id -> value) writes 0x6072 before reading it back.
+    `consumer_heartbeat` = (master node id, time ms) writes 0x1016:1 so each drive faults
+    (EMCY 0x8130) when the master's heartbeat stops for that long; written as raw bytes,
+    since not every EDS lists 0x1016.
     Raises ProtocolError when a node is not a CiA 402 drive or refuses CST, HilTimeoutError
     when it does not answer.
     """
@@ -87,6 +91,9 @@ def configure_drives(
                     )
                 if max_torque_permille and node_id in max_torque_permille:
                     node.sdo[0x6072].raw = max_torque_permille[node_id]
+                if consumer_heartbeat is not None:
+                    master, ms = consumer_heartbeat
+                    node.sdo.download(0x1016, 1, ((master & 0xFF) << 16 | (ms & 0xFFFF)).to_bytes(4, "little"))
                 node.sdo[0x6060].raw = MODE_CST
                 mode = node.sdo[0x6061].raw
                 if mode != MODE_CST:

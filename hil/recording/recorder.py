@@ -1,89 +1,75 @@
-"""MCAP recorder: the control thread enqueues tiny tuples, a writer thread encodes and writes.
+"""MCAP recorder: the control thread builds tiny tuples, a writer PROCESS encodes and writes.
 
 Why this shape (measured, see ../shared/design/perf-notes.md and bench/bench_recording.py):
-`mcap.Writer.add_message` costs ~3 us and finishing a chunk stalls 0.1-0.5 ms, so nothing
-of it may run on the control thread. A record call appends one tuple to a bounded
-`collections.deque` (~0.2-0.4 us, no lock, no JSON); when the queue holds `queue_max`
-items the record is dropped and counted (`dropped`), and the writer thread writes a
-`queue_overflow` Event plus a RecorderStats record, so an overflow is never silent.
+`mcap.Writer.add_message` plus the JSON encoding costs ~5 us per record and finishing a
+chunk stalls 0.1-0.5 ms, so none of it may run on the control thread. It may not run on
+another thread of the control process either: such a writer thread held the GIL most of
+the time in a lock-step run, and every GIL re-acquisition of the loop thread (after the
+FMU step, a queue wait, a Zenoh put) waited up to the switch interval for it; the loop ran
+at ~0.7x real time with recording against ~1.2x without. So the writer is a child process
+(`hil.recording.writer_process`, its own GIL, pinned to `cpu`), and a record call here
+only appends a tuple of plain values (~0.5-1 us). Every `batch_records` records, or at the
+latest every `ship_interval_ms` (a small timer thread), the batch is marshalled and written
+to the child's stdin pipe in one non-blocking `os.write`; while the pipe is full batches
+wait in a backlog, so a slow writer never blocks the loop. At most `queue_max` records are
+in flight (enqueued, not yet written by the child); beyond that a record is dropped and
+counted (`dropped`), and the writer records a `queue_overflow` Event plus a RecorderStats
+record, so an overflow is never silent.
 
-The writer thread shares the GIL with the control thread. A thread waiting for the GIL
-waits up to the switch interval (5 ms) before CPython forces a hand-over, so the writer
-works in slices of `slice_records` records and then sleeps briefly, which bounds how
-long a waking control thread can wait for the GIL to about one slice (~0.1 ms).
-
-Crash safety: the mcap writer gets an unbuffered file, so every finished chunk reaches
-the kernel (the page cache survives a SIGKILL of the process; no fsync needed) the moment
-it is written. Chunks end at `chunk_size` bytes or at the latest every `flush_interval_ms`
-(or `flush_every_n` records), so a SIGKILL loses at most the unfinished chunk and what
-was still queued. `hil.recording.reader.recover` rewrites the rest into a finished file.
-Metadata and attachments are written first so they survive too.
+Crash safety: the writer gets an unbuffered file, so every finished chunk reaches the
+kernel (the page cache survives a SIGKILL; no fsync needed) the moment it is written.
+Chunks end at `chunk_size` bytes or at the latest every `flush_interval_ms` (or
+`flush_every_n` records). A SIGKILL of the control process loses the records not yet
+shipped (at most one batch or `ship_interval_ms`, far less than a chunk): the writer then
+sees the end of its input, writes what it got, ends the chunk and leaves the file without
+footer, like any crashed recording; `hil.recording.reader.recover` rewrites it into a
+finished file. Metadata and attachments are written first so they survive too.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
-import ctypes
+import fcntl
 import logging
+import mmap
+import operator
 import os
+import struct
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import can
-from mcap.writer import CompressionType, IndexType, Writer
 
 from hil.errors import ConfigError, RecordingError
 from hil.recording import schemas as S
+from hil.recording import writer_process as W
 
 log = logging.getLogger(__name__)
 
-PROFILE = ""  # no ROS profile: plain JSON channels
-LIBRARY = "hil-iftc recorder"
-
-# Queue item kinds (first tuple element); small ints compare fastest.
-_FRAME, _CTRL, _PLANT, _JOINT, _WRENCH, _TASK, _EVENT, _GENERIC = range(8)
-_FLAGS = S.FRAME_FLAGS
-_TEMPLATES = S.FRAME_TEMPLATES
+_FRAME, _CTRL, _PLANT, _JOINT, _WRENCH, _TASK, _EVENT, _GENERIC, _CHANNEL = (
+    W.FRAME, W.CTRL, W.PLANT, W.JOINT, W.WRENCH, W.TASK, W.EVENT, W.GENERIC, W.CHANNEL)
+_F_SETPIPE_SZ = 1031  # Linux fcntl: grow the pipe so bursts never wait for the writer
+_PIPE_SIZE = 1 << 20
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 
 
-def _tight_timer_slack() -> None:
-    """prctl(PR_SET_TIMERSLACK, 1) for the calling thread (Linux; ignored elsewhere)."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)
+def _getter(cls: type) -> Callable[[Any], tuple[Any, ...]]:
+    """A record dataclass -> tuple of its fields (in order), as one C call."""
+    return operator.attrgetter(*(f.name for f in fields(cls)))  # type: ignore[arg-type]
 
 
-class _UnbufferedFile:
-    """Write-through file for mcap.Writer: every record it writes goes to the kernel at once.
-
-    A plain `open(..., "wb")` would keep up to 8 KiB in a user-space buffer that a SIGKILL
-    throws away, possibly the tail of the last complete chunk. (Passing a raw FileIO does
-    not help: mcap.Writer wraps any RawIOBase in a BufferedWriter.)
-    """
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self._fd = os.open(os.fspath(path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._pos = 0
-
-    def write(self, data: bytes | bytearray | memoryview) -> int:
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-            self._pos += n
-        return len(data)
-
-    def tell(self) -> int:
-        return self._pos
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        os.close(self._fd)
+_CTRL_FIELDS = _getter(S.ControllerCycle)
+_PLANT_FIELDS = _getter(S.PlantCycle)
+_JOINT_FIELDS = _getter(S.JointState)
+_WRENCH_FIELDS = _getter(S.Wrench)
+_EVENT_FIELDS = _getter(S.Event)
 
 
 @dataclass(frozen=True)
@@ -91,24 +77,27 @@ class RecorderConfig:
     chunk_size: int = 64 * 1024  # bytes; 0.1-0.3 ms to finish one, ~20 ms of a 1 kHz run
     flush_every_n: int = 0  # finish a chunk after this many records (0: off)
     flush_interval_ms: int = 250  # finish a chunk at least this often (0: off)
-    queue_max: int = 200_000  # ~10 s of a 1 kHz 6-joint run
+    queue_max: int = 200_000  # records in flight at most (~10 s of a 1 kHz 6-joint run)
     compression: str = "lz4"  # "lz4" (fast), "zstd" (smaller, slower chunk finish), "none"
-    slice_records: int = 32  # writer works this many records, then lets the GIL go
+    slice_records: int = 32  # unused since the writer is a process (kept for old configs)
     stats_interval_ms: int = 1000  # how often a RecorderStats record is written
-    cpu: int | None = None  # pin the writer thread to this CPU (None: leave as is)
+    cpu: int | None = None  # pin the writer process to this CPU (None: leave as is)
+    batch_records: int = 64  # ship a batch to the writer after this many records
+    ship_interval_ms: int = 20  # ... or at the latest this long after the first of a batch
 
     def __post_init__(self) -> None:
         if self.chunk_size < 1024:
             raise ConfigError(f"Recorder chunk_size={self.chunk_size}: must be >= 1024 bytes")
         if self.queue_max < 1:
             raise ConfigError(f"Recorder queue_max={self.queue_max}: must be >= 1")
-        if self.compression not in _COMPRESSION:
-            raise ConfigError(f"Recorder compression={self.compression!r}: choose from {list(_COMPRESSION)}")
+        if self.compression not in W.COMPRESSION:
+            raise ConfigError(f"Recorder compression={self.compression!r}: choose from {list(W.COMPRESSION)}")
         if self.slice_records < 1:
             raise ConfigError(f"Recorder slice_records={self.slice_records}: must be >= 1")
-
-
-_COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+        if self.batch_records < 1:
+            raise ConfigError(f"Recorder batch_records={self.batch_records}: must be >= 1")
+        if self.ship_interval_ms < 1:
+            raise ConfigError(f"Recorder ship_interval_ms={self.ship_interval_ms}: must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -128,9 +117,10 @@ class FrameChannel:
 class Recorder:
     """Records CAN frames and per-cycle records into one MCAP file.
 
-    Thread-safe producers; one writer thread. Use as a context manager or call `close()`.
-    Record calls never block and never raise on the control path: after a writer failure
-    they drop (and count) records; `close()` then raises the RecordingError.
+    Thread-safe producers; the writing happens in a child process. Use as a context
+    manager or call `close()`. Record calls never block and never raise on the control
+    path: after a writer failure they drop (and count) records; `close()` then raises the
+    RecordingError.
     """
 
     def __init__(
@@ -150,44 +140,89 @@ class Recorder:
                 raise ConfigError(f"Recorder: unknown option in {sorted(overrides)}: {exc}") from exc
         self.config = cfg
         self.path = os.fspath(path)
-        try:
-            self._file = _UnbufferedFile(path)
+        try:  # fail here, in the caller, on a bad path (the child would only report it later)
+            with open(self.path, "wb"):
+                pass
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        self._writer = Writer(self._file, chunk_size=cfg.chunk_size,  # type: ignore[arg-type]
-                              compression=_COMPRESSION[cfg.compression], index_types=IndexType.ALL)
-        self._writer.start(profile=PROFILE, library=LIBRARY)
-        now = time.time_ns()
-        for name, entries in (metadata or {}).items():
-            self._writer.add_metadata(name, {str(k): str(v) for k, v in entries.items()})
-        for name, media_type, data in attachments:
-            self._writer.add_attachment(create_time=now, log_time=now, name=name,
-                                        media_type=media_type, data=bytes(data))
-        self._schema_ids: dict[str, int] = {}
-        self._topic_ids: dict[str, int] = {}  # generic topics -> mcap channel id
-        self._frame_channels: list[FrameChannel] = []
-        self._frame_ids: list[int] = []  # FrameChannel.index -> mcap channel id
-        self._frame_prefix: list[bytes] = []
-        self._channel_lock = threading.Lock()
+        self._status_fd = os.memfd_create("hil-recorder-status")
+        os.ftruncate(self._status_fd, W.STATUS_SIZE)
+        self._status = mmap.mmap(self._status_fd, W.STATUS_SIZE)
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "hil.recording.writer_process", self.path, str(self._status_fd)],
+                stdin=subprocess.PIPE, pass_fds=(self._status_fd,), env=env)
+        except OSError as exc:
+            raise RecordingError(f"cannot start the recording writer for {self.path}: {exc}") from exc
+        assert self._proc.stdin is not None
+        self._pipe = self._proc.stdin
+        self._fd = self._pipe.fileno()
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, _PIPE_SIZE)
+        os.set_blocking(self._fd, False)
 
-        self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
-        self._append = self._queue.append
+        self._frame_channels: list[FrameChannel] = []
+        self._channel_lock = threading.Lock()
+        self._pending: deque[tuple[Any, ...]] = deque()
+        self._append = self._pending.append
+        self._batch_n = cfg.batch_records
         self._queue_max = cfg.queue_max
-        self._drop_lock = threading.Lock()
+        self._ship_lock = threading.Lock()
+        self._out: deque[bytes] = deque()  # shipped batches the pipe has not taken yet
+        self._out_off = 0
+        self._written_seen = 0
         self.enqueued = 0
         self.dropped = 0
-        self.written = 0
-        self.flushes = 0
-        # Records of finished chunks (on disk, survive a SIGKILL) as of the last timed /
-        # counted flush; a lower bound, chunks that fill up also land on disk.
-        self.durable = 0
         self.queue_high_water = 0
-        self._dropped_reported = 0
         self._closing = False
         self._closed = False
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="hil-recorder", daemon=True)
-        self._thread.start()
+        self._last_ship_ns = time.monotonic_ns()
+        header_cfg = {k: getattr(cfg, k) for k in ("chunk_size", "flush_every_n", "flush_interval_ms",
+                                                    "queue_max", "compression", "stats_interval_ms", "cpu")}
+        md = {str(n): {str(k): str(v) for k, v in e.items()} for n, e in (metadata or {}).items()}
+        att = [(str(n), str(t), bytes(d)) for n, t, d in attachments]
+        self._out.append(W.encode_message(("H", header_cfg, md, att)))
+        with self._ship_lock:
+            self._drain()
+        self._stop = threading.Event()
+        self._timer = threading.Thread(target=self._run_timer, name="hil-recorder-ship", daemon=True)
+        self._timer.start()
+
+    # ------------------------------------------------------------------ status (child's counters)
+    def _read_status(self) -> tuple[int, int, int, int, int]:
+        return W.STATUS.unpack_from(self._status, 0)  # type: ignore[return-value]
+
+    @property
+    def written(self) -> int:
+        return self._read_status()[0]
+
+    @property
+    def durable(self) -> int:
+        """Records in finished chunks (on disk, survive a SIGKILL) as of the writer's last flush."""
+        return self._read_status()[1]
+
+    @property
+    def flushes(self) -> int:
+        return self._read_status()[2]
+
+    @property
+    def queue_len(self) -> int:
+        return max(0, self.enqueued - self.written)
+
+    @property
+    def error(self) -> BaseException | None:
+        self._check_child()
+        return self._error
+
+    def _check_child(self) -> None:
+        if self._error is None:
+            n = self._read_status()[4]
+            if n:
+                text = bytes(self._status[W.STATUS.size:W.STATUS.size + n]).decode(errors="replace")
+                self._error = RecordingError(f"writer process failed: {text}")
 
     # ------------------------------------------------------------------ producer API
     def frame_channel(self, bus: str, direction: str, process: str) -> FrameChannel:
@@ -203,85 +238,159 @@ class Recorder:
                     return ch
             ch = FrameChannel(len(self._frame_channels), bus, direction, process)
             self._frame_channels.append(ch)
-            self._frame_prefix.append(S.frame_prefix(bus, direction, process))
+            self._append((_CHANNEL, ch.index, bus, direction, process))  # declared before use, in order
             return ch
 
+    def _full(self) -> bool:
+        """True if this record must be dropped (in-flight bound reached, writer failed, closing)."""
+        if self._error is not None or self._closing:
+            return True
+        self._written_seen = self._read_status()[0]
+        return self.enqueued - self._written_seen >= self._queue_max
+
     def _put(self, item: tuple[Any, ...]) -> bool:
-        q = self._queue
-        if len(q) >= self._queue_max or self._error is not None or self._closing:
-            with self._drop_lock:
-                self.dropped += 1
+        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
+                or self._closing) and self._full():
+            self.dropped += 1
             return False
         self._append(item)
         self.enqueued += 1
+        if len(self._pending) >= self._batch_n:
+            self._ship_nowait()
         return True
 
     def frame(self, channel: FrameChannel, msg: can.Message, mono_ns: int, wall_ns: int,
               hw_ns: int | None = None) -> bool:
-        """Record one frame. O(1): stores a reference, so do not mutate `msg` afterwards.
-
-        Returns False if the record was dropped (queue full; counted and reported).
-        """
-        q = self._queue
-        if len(q) >= self._queue_max or self._error is not None or self._closing:
-            with self._drop_lock:
-                self.dropped += 1
+        """Record one frame (its values are copied now). Returns False if it was dropped
+        (too many records in flight or writer failed; counted and reported)."""
+        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
+                or self._closing) and self._full():
+            self.dropped += 1
             return False
-        self._append((_FRAME, channel.index, msg, mono_ns, wall_ns, hw_ns))
+        m = msg
+        remote = m.is_remote_frame
+        self._append((_FRAME, channel.index, m.arbitration_id,
+                      m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
+                      | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
+                      m.dlc, b"" if remote else bytes(m.data), mono_ns, wall_ns, hw_ns))
         self.enqueued += 1
+        if len(self._pending) >= self._batch_n:
+            self._ship_nowait()
         return True
 
+    def frames(self, channel: FrameChannel, msgs: Sequence[can.Message], mono_ns: int, wall_ns: int) -> int:
+        """Record several frames with the same times; returns how many were accepted."""
+        n = 0
+        for m in msgs:
+            n += self.frame(channel, m, mono_ns, wall_ns)
+        return n
+
     def controller_cycle(self, c: S.ControllerCycle, wall_ns: int | None = None) -> bool:
-        return self._put((_CTRL, c, time.time_ns() if wall_ns is None else wall_ns))
+        return self._put((_CTRL, _CTRL_FIELDS(c), time.time_ns() if wall_ns is None else wall_ns))
 
     def plant_cycle(self, p: S.PlantCycle, wall_ns: int | None = None) -> bool:
-        return self._put((_PLANT, p, time.time_ns() if wall_ns is None else wall_ns))
+        return self._put((_PLANT, _PLANT_FIELDS(p), time.time_ns() if wall_ns is None else wall_ns))
 
     def joint_state(self, js: S.JointState, topic: str = "/joint_state") -> bool:
-        return self._put((_JOINT, topic, js))
+        return self._put((_JOINT, topic, _JOINT_FIELDS(js)))
 
     def wrench(self, w: S.Wrench, topic: str = "/wrench") -> bool:
-        return self._put((_WRENCH, topic, w))
+        return self._put((_WRENCH, topic, _WRENCH_FIELDS(w)))
 
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
-        return self._put((_TASK, topic, t))
+        return self._put((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
+                                         dict(t.internals))))
 
     def event(self, kind: str, message: str, *, level: str = "info", process: str = "",
               count: int = 1) -> bool:
         ev = S.Event(time.monotonic_ns(), time.time_ns(), kind, level, process, message, count)
-        return self._put((_EVENT, ev))
+        return self._put((_EVENT, _EVENT_FIELDS(ev)))
 
     def generic(self, topic: str, schema_name: str, obj: Mapping[str, Any], log_time_ns: int) -> bool:
-        """Any JSON object on `topic` with a schema of `schemas.SCHEMAS` (encoded on the writer)."""
+        """Any JSON object on `topic` with a schema of `schemas.SCHEMAS` (encoded here: such
+        records are rare, and a bad object then fails in the caller, not in the writer)."""
         if schema_name not in S.SCHEMAS:
             raise ConfigError(f"generic record on {topic}: unknown schema {schema_name!r}")
-        return self._put((_GENERIC, topic, schema_name, obj, log_time_ns))
+        return self._put((_GENERIC, topic, schema_name, S.encode_json(obj), log_time_ns))
 
-    @property
-    def queue_len(self) -> int:
-        return len(self._queue)
+    # ------------------------------------------------------------------ shipping
+    def _ship_nowait(self) -> None:
+        if self._ship_lock.acquire(blocking=False):
+            try:
+                self._ship()
+            finally:
+                self._ship_lock.release()
 
-    @property
-    def error(self) -> BaseException | None:
-        return self._error
+    def _ship(self) -> None:
+        """Move the pending records into one message and push the backlog into the pipe
+        (caller holds _ship_lock)."""
+        q = self._pending
+        n = len(q)
+        if n:
+            popleft = q.popleft
+            records = [popleft() for _ in range(n)]
+            in_flight = self.enqueued - self._written_seen
+            if in_flight > self.queue_high_water:
+                self.queue_high_water = in_flight
+            self._out.append(W.encode_message(("B", self.enqueued, self.dropped,
+                                               self.queue_high_water, records)))
+            self._last_ship_ns = time.monotonic_ns()
+        if self._out:
+            self._drain()
+
+    def _drain(self) -> None:
+        out = self._out
+        try:
+            while out:
+                buf = out[0]
+                n = os.write(self._fd, memoryview(buf)[self._out_off:])
+                self._out_off += n
+                if self._out_off >= len(buf):
+                    out.popleft()
+                    self._out_off = 0
+        except BlockingIOError:
+            return  # pipe full: the timer thread or the next batch retries
+        except OSError as exc:  # BrokenPipe: the writer died
+            self._check_child()
+            if self._error is None:
+                self._error = RecordingError(f"writer process of {self.path} is gone: {exc}")
+            out.clear()
+            log.error("recorder %s: %s", self.path, self._error)
+
+    def _run_timer(self) -> None:
+        interval_s = self.config.ship_interval_ms * 1e-3
+        interval_ns = self.config.ship_interval_ms * 1_000_000
+        while not self._stop.wait(interval_s):
+            if (self._pending and time.monotonic_ns() - self._last_ship_ns >= interval_ns) or self._out:
+                with self._ship_lock:
+                    self._ship()
+            if self._error is None:
+                self._check_child()
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
-        """Drain the queue, write final stats, finish the file (summary + indexes)."""
+        """Ship everything, let the writer write final stats and finish the file."""
         if self._closed:
             return
         self._closing = True
-        self._thread.join()
+        self._stop.set()
+        self._timer.join()
         self._closed = True
-        try:
+        with self._ship_lock:
+            self._ship()
             if self._error is None:
-                self._report_overflow()
-                self._write_stats()
-                self._writer.finish()
-        except Exception as exc:
-            self._error = exc
-        finally:
-            self._file.close()
+                self._out.append(W.encode_message(("X", self.enqueued, self.dropped, self.queue_high_water)))
+                os.set_blocking(self._fd, True)
+                self._drain()
+        with contextlib.suppress(OSError):
+            self._pipe.close()
+        rc = self._proc.wait()
+        self._check_child()
+        if self._error is None and rc != 0:
+            self._error = RecordingError(f"writer process exited with code {rc}")
+        self._status_final = self._read_status()
+        with contextlib.suppress(OSError, ValueError):
+            os.close(self._status_fd)
         if self._error is not None:
             raise RecordingError(f"recording {self.path} failed: {self._error}; "
                                  "recover the readable part with hil.recording.recover") from self._error
@@ -292,132 +401,9 @@ class Recorder:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ writer thread
-    def _schema(self, name: str) -> int:
-        sid = self._schema_ids.get(name)
-        if sid is None:
-            sid = self._writer.register_schema(name, "jsonschema", S.schema_bytes(name))
-            self._schema_ids[name] = sid
-        return sid
-
-    def _topic(self, topic: str, schema_name: str) -> int:
-        cid = self._topic_ids.get(topic)
-        if cid is None:
-            cid = self._writer.register_channel(topic, "json", self._schema(schema_name))
-            self._topic_ids[topic] = cid
-        return cid
-
-    def _frame_id(self, index: int) -> int:
-        ids = self._frame_ids
-        while len(ids) <= index:
-            ch = self._frame_channels[len(ids)]
-            ids.append(self._writer.register_channel(
-                ch.topic, "json", self._schema(S.CAN_FRAME),
-                {"bus": ch.bus, "direction": ch.direction, "process": ch.process}))
-        return ids[index]
-
-    def _write(self, item: tuple[Any, ...]) -> None:
-        kind = item[0]
-        w = self._writer
-        if kind == _FRAME:
-            _, idx, m, mono, wall, hw = item
-            cid = self._frame_ids[idx] if idx < len(self._frame_ids) else self._frame_id(idx)
-            data = m.data if not m.is_remote_frame else b""
-            flags = _FLAGS[m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
-                           | m.error_state_indicator << 3 | m.is_error_frame << 4
-                           | m.is_remote_frame << 5]
-            w.add_message(cid, wall, _TEMPLATES[len(data)] % (
-                self._frame_prefix[idx], m.arbitration_id, flags, m.dlc, *data, mono, wall,
-                b"null" if hw is None else b"%d" % hw), wall)
-        elif kind == _CTRL:
-            w.add_message(self._topic(S.TOPIC_CONTROLLER_CYCLE, S.CONTROLLER_CYCLE), item[2],
-                          S.encode_dataclass(item[1]), item[2])
-        elif kind == _PLANT:
-            w.add_message(self._topic(S.TOPIC_PLANT_CYCLE, S.PLANT_CYCLE), item[2],
-                          S.encode_dataclass(item[1]), item[2])
-        elif kind == _JOINT:
-            js = item[2]
-            w.add_message(self._topic(item[1], S.JOINT_STATE), js.wall_ns, S.encode_joint_state(js), js.wall_ns)
-        elif kind == _WRENCH:
-            wr = item[2]
-            w.add_message(self._topic(item[1], S.WRENCH), wr.wall_ns, S.encode_wrench(wr), wr.wall_ns)
-        elif kind == _TASK:
-            ts = item[2]
-            w.add_message(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
-        elif kind == _EVENT:
-            ev = item[1]
-            w.add_message(self._topic(S.TOPIC_EVENTS, S.EVENT), ev.wall_ns, S.encode_dataclass(ev), ev.wall_ns)
-            w.add_message(self._topic(S.TOPIC_LOG, S.FOXGLOVE_LOG), ev.wall_ns, S.encode_foxglove_log(ev), ev.wall_ns)
-        else:
-            _, topic, schema_name, obj, t = item
-            w.add_message(self._topic(topic, schema_name), t, S.encode_json(obj), t)
-        self.written += 1
-
-    def _report_overflow(self) -> None:
-        dropped = self.dropped
-        if dropped != self._dropped_reported:
-            delta = dropped - self._dropped_reported
-            self._dropped_reported = dropped
-            log.warning("recorder %s: queue overflow, %d records dropped (%d in total)",
-                        self.path, delta, dropped)
-            self._write((_EVENT, S.Event(time.monotonic_ns(), time.time_ns(), "queue_overflow", "error",
-                                         "recorder", f"recorder queue full ({self._queue_max}); "
-                                         f"{delta} records dropped, {dropped} in total", delta)))
-            self._write_stats()
-
-    def _write_stats(self) -> None:
-        st = S.RecorderStats(time.monotonic_ns(), time.time_ns(), self.enqueued, self.written,
-                             self.dropped, self.queue_high_water, self._queue_max,
-                             self._file.tell(), self.flushes)
-        self._writer.add_message(self._topic(S.TOPIC_STATS, S.RECORDER_STATS), st.wall_ns,
-                                 S.encode_dataclass(st), st.wall_ns)
-
-    def _run(self) -> None:
-        cfg = self.config
-        _tight_timer_slack()  # so the 20 us GIL-yield sleep lasts ~20 us, not 70
-        if cfg.cpu is not None:
-            try:
-                os.sched_setaffinity(0, {cfg.cpu})  # 0 = this thread on Linux
-            except OSError as exc:
-                log.warning("recorder: cannot pin writer thread to CPU %d: %s", cfg.cpu, exc)
-        q = self._queue
-        popleft = q.popleft
-        write = self._write
-        slice_n = cfg.slice_records
-        flush_n = cfg.flush_every_n
-        flush_ns = cfg.flush_interval_ms * 1_000_000
-        stats_ns = cfg.stats_interval_ms * 1_000_000
-        since_flush = 0
-        last_flush = last_stats = time.monotonic_ns()
-        try:
-            while True:
-                n = len(q)
-                if n > self.queue_high_water:
-                    self.queue_high_water = n
-                done = 0
-                while q and done < slice_n:
-                    write(popleft())
-                    done += 1
-                since_flush += done
-                now = time.monotonic_ns()
-                if self.dropped != self._dropped_reported:
-                    self._report_overflow()
-                if stats_ns and now - last_stats >= stats_ns:
-                    self._write_stats()
-                    last_stats = now
-                if since_flush and ((flush_n and since_flush >= flush_n)
-                                    or (flush_ns and now - last_flush >= flush_ns)):
-                    self._writer.flush()  # finish the chunk: it is on disk (page cache) now
-                    self.flushes += 1
-                    self.durable = self.written
-                    since_flush = 0
-                    last_flush = now
-                if q:
-                    time.sleep(0.00002)  # a slice done: let a waiting control thread take the GIL
-                elif self._closing:
-                    return
-                else:
-                    time.sleep(0.002)
-        except BaseException as exc:  # keep the failure for close(); producers start dropping
-            self._error = exc
-            log.error("recorder %s: writer thread failed: %s", self.path, exc)
+    def __del__(self) -> None:
+        # Never closed (a crash path): end the writer's input, so it writes what it got and
+        # leaves a truncated file, as after a SIGKILL.
+        with contextlib.suppress(Exception):
+            if not self._closed:
+                self._pipe.close()
