@@ -56,11 +56,14 @@ def _hil_run(out: Path, transport: str, duration_s: float) -> dict[str, Any]:
         plant = subprocess.Popen([*exe, "plant", *common, "--fmu", str(FMU), "--idle-timeout", "120"],
                                  stdout=plog, stderr=subprocess.STDOUT)
         ctrl = subprocess.Popen([*exe, "control", *common, "--mode", "lockstep",
-                                 "--feedback-timeout", "60", "--summary-json",
+                                 "--feedback-timeout", "60", "--heartbeat-ms", "1000",
+                                 "--consumer-heartbeat-ms", "60000", "--summary-json",
                                  str(out / "summary.json"), "--record", str(out / "controller.mcap")],
                                 stdout=clog, stderr=subprocess.STDOUT)
         try:
             rc_c = ctrl.wait(timeout=RUN_TIMEOUT_S)
+            if rc_c != 0:
+                plant.terminate()
             rc_p = plant.wait(timeout=60.0)
         finally:
             for p in (ctrl, plant):

@@ -2,7 +2,9 @@
 
 A process of the HIL owns one bus per layout bus ("can0", "can1", ...). With one bus the
 reader calls `bus.recv(timeout)` directly (no thread hop: on this 2-vCPU machine waking
-another thread costs more than the frame). With several, one reader thread per bus feeds
+another thread costs more than the frame); a bus that offers `recv_batch` (ZenohBus) hands
+over all frames of one transport message at once, so a cycle's eight feedback frames cost
+one trip through the bus layers instead of eight. With several, one reader thread per bus feeds
 a single queue, so the node's loop still blocks on one call. Every frame received or sent
 goes to the optional Recorder with its monotonic and wall-clock times and, where the
 transport stamps one (SocketCAN's kernel time), the hardware/kernel timestamp.
@@ -14,7 +16,8 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
 
 import can
 
@@ -72,6 +75,13 @@ class RecordedBus(can.BusABC):
             self._recorder.frame(self._rx, msg, time.monotonic_ns(), time.time_ns(), hw_ns)
         return msg, True
 
+    def record_rx(self, msgs: Sequence[can.Message]) -> None:
+        """Record frames received from `inner` past this wrapper (BusSet's batch path)."""
+        now_m, now_w = time.monotonic_ns(), time.time_ns()
+        frame, ch = self._recorder.frame, self._rx
+        for msg in msgs:
+            frame(ch, msg, now_m, now_w, int(msg.timestamp * 1e9) if msg.timestamp else None)
+
     def shutdown(self) -> None:
         super().shutdown()
         self.inner.shutdown()
@@ -96,6 +106,10 @@ class BusSet:
         }
         self.names = tuple(self.buses)
         self._single = self.buses[self.names[0]] if len(self.names) == 1 else None
+        # Batch path of a single bus: the raw bus's recv_batch, recorded here.
+        self._raw0 = buses[self.names[0]]
+        self._recorded0 = self._single if isinstance(self._single, RecordedBus) else None
+        self._ready: deque[can.Message] = deque()
         self._queue: queue.SimpleQueue[tuple[str, can.Message]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -125,9 +139,27 @@ class BusSet:
             if msg is not None:
                 self._queue.put((name, msg))
 
+    def _recv_batch(self, timeout_s: float | None) -> can.Message | None:
+        msgs = self._raw0.recv_batch(timeout_s)  # type: ignore[attr-defined]
+        if not msgs:
+            return None
+        if self._recorded0 is not None:
+            self._recorded0.record_rx(msgs)
+        if len(msgs) > 1:
+            self._ready.extend(msgs[1:])
+        return msgs[0]
+
     def recv(self, timeout_s: float | None) -> tuple[str, can.Message] | None:
         if self._single is not None:
-            msg = self._single.recv(timeout_s)
+            if self._ready:
+                self.received += 1
+                return self.names[0], self._ready.popleft()
+            raw = self._raw0
+            if getattr(raw, "recv_batch", None) is not None and getattr(raw, "_filters", None) is None \
+                    and not getattr(raw, "receive_own_messages", False):
+                msg = self._recv_batch(timeout_s)
+            else:
+                msg = self._single.recv(timeout_s)
             if msg is None:
                 return None
             self.received += 1

@@ -27,6 +27,7 @@ quick stop controlword and zero torque to every drive, then the error is raised.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -99,38 +100,43 @@ class SafetyLimits:
             max_dq_rad_s=dq, max_torque_rate_nm_s=cfg.max_torque_rate_nm_s,
             watchdog_cycles=cfg.watchdog_cycles)
 
+    def __post_init__(self) -> None:
+        # Arrays once, not per cycle: this check runs in every control cycle.
+        object.__setattr__(self, "_lo", np.asarray(self.q_lower_rad, dtype=np.float64))
+        object.__setattr__(self, "_hi", np.asarray(self.q_upper_rad, dtype=np.float64))
+        object.__setattr__(self, "_dq", np.asarray(self.max_dq_rad_s, dtype=np.float64))
+
     def check(self, k: int, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
               period_s: float, q_prev: np.ndarray | None = None) -> str | None:
         """The first violated limit as a message naming it, or None.
 
         With `q_prev`, an encoder plausibility check too: a joint cannot move more than twice
         its velocity limit allows in one period (a corrupt or spoofed position frame)."""
-        if q_prev is not None and self.max_dq_rad_s:
-            step = np.abs(meas.q_rad - q_prev)
-            allowed = 2.0 * np.asarray(self.max_dq_rad_s) * period_s + 1e-6
-            bad = np.nonzero(step > allowed)[0]
-            if bad.size:
-                j = int(bad[0])
+        lo: np.ndarray = self._lo  # type: ignore[attr-defined]
+        hi: np.ndarray = self._hi  # type: ignore[attr-defined]
+        dq_max: np.ndarray = self._dq  # type: ignore[attr-defined]
+        q = meas.q_rad
+        if q_prev is not None and dq_max.size:
+            step = np.abs(q - q_prev)
+            allowed = 2.0 * period_s * dq_max + 1e-6
+            if (step > allowed).any():
+                j = int(np.argmax(step > allowed))
                 return (f"cycle {k}: joint {j + 1} position jumped {step[j]:.4f} rad in one period "
                         f"(plausible <= {allowed[j]:.4f} rad): corrupt or spoofed position feedback")
         if self.max_contact_force_n > 0:
-            f = float(np.linalg.norm(meas.wrench_S[:3]))
+            fx, fy, fz = float(meas.wrench_S[0]), float(meas.wrench_S[1]), float(meas.wrench_S[2])
+            f = math.sqrt(fx * fx + fy * fy + fz * fz)
             if f > self.max_contact_force_n:
                 return (f"cycle {k}: contact force {f:.1f} N exceeds safety.max_contact_force_n = "
                         f"{self.max_contact_force_n:g} N")
-        if self.q_lower_rad:
-            q = meas.q_rad
-            bad = np.nonzero((q < np.asarray(self.q_lower_rad)) | (q > np.asarray(self.q_upper_rad)))[0]
-            if bad.size:
-                j = int(bad[0])
-                return (f"cycle {k}: joint {j + 1} at {q[j]:.4f} rad is outside its limits "
-                        f"[{self.q_lower_rad[j]:.4f}, {self.q_upper_rad[j]:.4f}] rad")
-        if self.max_dq_rad_s:
-            bad = np.nonzero(np.abs(meas.dq_rad_s) > np.asarray(self.max_dq_rad_s))[0]
-            if bad.size:
-                j = int(bad[0])
-                return (f"cycle {k}: joint {j + 1} velocity {meas.dq_rad_s[j]:.3f} rad/s exceeds "
-                        f"{self.max_dq_rad_s[j]:g} rad/s")
+        if lo.size and ((q < lo).any() or (q > hi).any()):
+            j = int(np.argmax((q < lo) | (q > hi)))
+            return (f"cycle {k}: joint {j + 1} at {q[j]:.4f} rad is outside its limits "
+                    f"[{lo[j]:.4f}, {hi[j]:.4f}] rad")
+        if dq_max.size and (np.abs(meas.dq_rad_s) > dq_max).any():
+            j = int(np.argmax(np.abs(meas.dq_rad_s) > dq_max))
+            return (f"cycle {k}: joint {j + 1} velocity {meas.dq_rad_s[j]:.3f} rad/s exceeds "
+                    f"{dq_max[j]:g} rad/s")
         if self.max_torque_rate_nm_s > 0 and u_prev is not None:
             rate = np.abs(u - u_prev) / period_s
             j = int(np.argmax(rate))

@@ -14,12 +14,16 @@ controller processes of the HIL, so both sides quantize exactly alike (contracts
 Each model has `ideal=True`: the value is then carried losslessly as the int64 bit pattern
 of its float64 (still an integer on the wire, decoded bit-exactly; no clamping, no noise).
 All models are frozen dataclasses; the functions are pure apart from the generator they get.
+Each model converts its tuples to numpy arrays once (`functools.cached_property`): the
+per-cycle path ran ~20 small tuple -> array conversions, a third of its time. The arithmetic
+is the same expressions in the same order, so the wire integers are bit-for-bit unchanged.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -58,24 +62,29 @@ class EncoderModel:
     def resolution_rad(self) -> np.ndarray:
         return 1.0 / np.abs(np.asarray(self.counts_per_rad))
 
+    @cached_property
+    def _cpr(self) -> np.ndarray:
+        return np.asarray(self.counts_per_rad)
+
     def encode_position(self, q_rad: np.ndarray) -> np.ndarray:
         if self.ideal:
             return _bits(q_rad)
-        c = np.rint(np.asarray(q_rad) * np.asarray(self.counts_per_rad))
-        if np.any(np.abs(c) > INT32_MAX):
+        c = np.rint(np.asarray(q_rad) * self._cpr)
+        if np.abs(c).max() > INT32_MAX:
             raise ConfigError("encoder position exceeds INT32 counts: lower counts_per_rev")
         return c.astype(np.int64)
 
     def decode_position(self, counts: np.ndarray) -> np.ndarray:
         if self.ideal:
             return _unbits(counts)
-        return np.asarray(counts, dtype=np.float64) / np.asarray(self.counts_per_rad)
+        return np.asarray(counts, dtype=np.float64) / self._cpr
 
     def encode_velocity(self, dq_rad_s: np.ndarray) -> np.ndarray:
         if self.ideal:
             return _bits(dq_rad_s)
-        c = np.rint(np.asarray(dq_rad_s) * np.asarray(self.counts_per_rad))
-        return np.clip(c, -INT32_MAX, INT32_MAX).astype(np.int64)
+        c = np.rint(np.asarray(dq_rad_s) * self._cpr)
+        # = np.clip(c, -INT32_MAX, INT32_MAX) (also for NaN), without clip's Python wrapper
+        return np.minimum(np.maximum(c, -INT32_MAX), INT32_MAX).astype(np.int64)
 
     def decode_velocity(self, counts_s: np.ndarray) -> np.ndarray:
         return self.decode_position(counts_s)
@@ -93,18 +102,27 @@ class TorqueModel:
     def max_nm(self) -> np.ndarray:
         return np.asarray(self.rated_nm) * np.asarray(self.max_permille) / 1000.0
 
+    @cached_property
+    def _rated(self) -> np.ndarray:
+        return np.asarray(self.rated_nm)
+
+    @cached_property
+    def _lim(self) -> tuple[np.ndarray, np.ndarray]:
+        lim = np.asarray(self.max_permille, dtype=np.float64)
+        return -lim, lim
+
     def encode(self, tau_nm: np.ndarray) -> np.ndarray:
         """Command (0x6071) or torque actual (0x6077) on the wire."""
         if self.ideal:
             return _bits(tau_nm)
-        pm = np.rint(np.asarray(tau_nm) / np.asarray(self.rated_nm) * 1000.0)
-        lim = np.asarray(self.max_permille, dtype=np.float64)
-        return np.clip(pm, -lim, lim).astype(np.int64)
+        pm = np.rint(np.asarray(tau_nm) / self._rated * 1000.0)
+        lo, hi = self._lim
+        return np.minimum(np.maximum(pm, lo), hi).astype(np.int64)  # = np.clip(pm, lo, hi)
 
     def decode(self, permille: np.ndarray) -> np.ndarray:
         if self.ideal:
             return _unbits(permille)
-        return np.asarray(permille, dtype=np.float64) * np.asarray(self.rated_nm) / 1000.0
+        return np.asarray(permille, dtype=np.float64) * self._rated / 1000.0
 
     def saturated(self, tau_nm: np.ndarray) -> np.ndarray:
         """Which joints the drive clamps at 0x6072 (never in the ideal model)."""
@@ -123,18 +141,23 @@ class FtSensorModel:
     bias: tuple[float, ...]
     ideal: bool = False
 
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.asarray(self.noise_std), np.asarray(self.bias), np.asarray(self.counts_per_unit)
+
     def encode(self, wrench: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.ideal:
             return _bits(wrench)
+        std, bias, cpu = self._arrays
         # Always draw, even with zero std, so the generator's sequence never depends on config.
-        noise = rng.standard_normal(6) * np.asarray(self.noise_std)
-        c = np.rint((np.asarray(wrench) + np.asarray(self.bias) + noise) * np.asarray(self.counts_per_unit))
-        return np.clip(c, -INT16_MAX, INT16_MAX).astype(np.int64)
+        noise = rng.standard_normal(6) * std
+        c = np.rint((np.asarray(wrench) + bias + noise) * cpu)
+        return np.minimum(np.maximum(c, -INT16_MAX), INT16_MAX).astype(np.int64)  # = np.clip
 
     def decode(self, counts: np.ndarray) -> np.ndarray:
         if self.ideal:
             return _unbits(counts)
-        return np.asarray(counts, dtype=np.float64) / np.asarray(self.counts_per_unit)
+        return np.asarray(counts, dtype=np.float64) / self._arrays[2]
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ Modelled on python-can's test/back2back_test.py. Parametrized over:
 from __future__ import annotations
 
 import os
+import socket
 import threading
 import time
 import uuid
@@ -47,8 +48,12 @@ def _open(transport: str, role: str, ctx: dict[str, Any], **kw: Any) -> can.BusA
         return can.Bus(interface="zenoh", channel=ctx["channel"], ignore_config=True, fd=True,
                        connect=[tcp_endpoint(ctx["port"])], mode="client" if router else "peer", **kw)
     if transport == "socketcan":
-        return can.Bus(interface="socketcan", channel=os.environ.get("HIL_VCAN_CHANNEL", "vcan0"),
-                       ignore_config=True, fd=True, **kw)
+        bus = can.Bus(interface="socketcan", channel=os.environ.get("HIL_VCAN_CHANNEL", "vcan0"),
+                      ignore_config=True, fd=True, **kw)
+        # vcan drops frames when a socket's receive buffer is full (measured: 88 of a 1000-frame
+        # burst inside the emulated VM); give the test's sockets room, as a logger would.
+        bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        return bus
     raise AssertionError(transport)
 
 

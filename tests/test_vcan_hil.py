@@ -58,6 +58,10 @@ TOOL_TIMEOUT_S = 60.0
 MARK_ID = 0x7FF  # sentinel proving candump listens; no project frame uses it
 MARK_DATA = b"hilmark!"
 LOAD_TOLERANCE = 0.03  # canbusload vs the layout's load per cycle, relative
+# The master's heartbeat and the drives' consumer supervision (0x1016) run on the wall
+# clock; in the emulated guest a lock-step cycle takes ~100 ms of wall time, so the default
+# 50 ms / 500 ms would fault the drives (EMCY 0x8130). Kept on, with VM-sized times.
+MASTER_HEARTBEAT = ("--heartbeat-ms", "1000", "--consumer-heartbeat-ms", "60000")
 
 
 def _out_root() -> Path:
@@ -177,11 +181,14 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
                                      stdout=plog, stderr=subprocess.STDOUT)
             ctrl = subprocess.Popen(_hil("control", *common, "--controller", "iftc",
                                          "--mode", "lockstep", "--feedback-timeout", "60",
+                                         *MASTER_HEARTBEAT,
                                          "--summary-json", str(out / "summary.json"),
                                          "--record", str(out / "controller.mcap")),
                                     stdout=clog, stderr=subprocess.STDOUT)
             try:
                 rc_c = ctrl.wait(timeout=RUN_TIMEOUT_S)
+                if rc_c != 0:
+                    plant.terminate()  # nobody will send it the NMT stop
                 rc_p = plant.wait(timeout=60.0)
             finally:
                 _stop(ctrl, signal.SIGTERM)
@@ -388,16 +395,23 @@ def test_candump_log_equals_mcap_export(which: str, request: pytest.FixtureReque
             tx_ids = {k[0] for k, (_, d) in zip(b, exported[bus], strict=True) if d == "T"}
             rx_ids = {k[0] for k, (_, d) in zip(b, exported[bus], strict=True) if d == "R"}
             assert tx_ids and rx_ids and not tx_ids & rx_ids, (where, tx_ids & rx_ids)
-            # A process cannot record what crossed the bus before it opened its socket: the
-            # plant misses the first NMT resets the master sends while it is starting. Those,
-            # and only those, are left out: frames of the other side before its first frame.
-            first_own = next(i for i, k in enumerate(a) if k[0] in tx_ids)
+            # A process cannot record what crossed the bus before it opened its socket or
+            # after it closed it: the plant misses the first NMT resets the master sends while
+            # it starts, the master the last heartbeats after its NMT stop. Those, and only
+            # those, are left out: frames of the other side before its first own frame or
+            # after its last.
+            own = [i for i, k in enumerate(a) if k[0] in tx_ids]
             missing = len(a) - len(b)
-            assert 0 <= missing <= first_own, (where, len(a), len(b), first_own)
-            assert all(k[0] in rx_ids for k in a[:missing]), (where, a[:missing])
-            a = a[missing:]
+            assert missing >= 0, (where, len(a), len(b))
+            want = sorted(b)
+            lead = next((i for i in range(missing + 1)
+                         if sorted(a[i:i + len(b)]) == want), None)
+            assert lead is not None, f"{where}: candump and MCAP hold different frames"
+            trail = len(a) - lead - len(b)
+            assert lead <= own[0] and len(a) - trail > own[-1], (where, lead, trail, own[0], own[-1])
+            assert all(k[0] in rx_ids for k in a[:lead] + a[len(a) - trail:]), where
+            a = a[lead:lead + len(b)]
             assert len(a) > 3 * _n_cycles(), (where, len(a))
-            assert sorted(a) == sorted(b), f"{where}: candump and MCAP hold different frames"
             # Each side's frames: exactly candump's order.
             for ids in (tx_ids, rx_ids):
                 a_dir = [k for k in a if k[0] in ids]
@@ -412,7 +426,7 @@ def test_candump_log_equals_mcap_export(which: str, request: pytest.FixtureReque
             # order is in the MCAP too: every received frame carries SocketCAN's receive
             # stamp, the same skb time candump prints. Frame for frame, to the microsecond
             # (float seconds in python-can: +-1 us).
-            ts = _candump_times_us(run.candump, iface)[missing:]  # type: ignore[arg-type]
+            ts = _candump_times_us(run.candump, iface)[lead:lead + len(b)]  # type: ignore[arg-type]
             rec = open_recording(run.out / f"{process}.mcap")
             rx = sorted((f for f in rec.iter_frames(bus=bus, direction="rx")),
                         key=lambda f: f.hw_ns or 0)
@@ -519,9 +533,17 @@ def test_canbusload_agrees_with_project_bus_load(classical_run: HilRun) -> None:
         assert frames == len(msgs), (iface, frames, len(msgs))
         ours = sum(frame_bits(len(m.data), fd=m.is_fd, extended=m.is_extended_id) for m in msgs)
         assert bits == ours, (iface, bits, ours)
-        # Per control cycle (SYNC), canbusload's bits at 1 Mbit/s and 1 kHz are the layout's
-        # load figure; the start-up (SDO, NMT, heartbeats) adds a little.
+        # Per control cycle: canbusload's bits minus the frames that are not part of the
+        # cycle (NMT, SDO, heartbeats: the heartbeats follow the wall clock, and the VM runs
+        # at ~1 % of real time, so they are ~10 % of the raw total here), per SYNC, at
+        # 1 Mbit/s and the 1 ms period, is the layout's own load figure.
+        cfg = next(b for b in layout.buses if b.name == bus)
+        cyclic_ids = {spec.can_id for spec in cfg.cycle_frames()}
+        other_bits = sum(frame_bits(len(m.data), fd=m.is_fd, extended=m.is_extended_id)
+                         for m in msgs if m.arbitration_id not in cyclic_ids)
         syncs = sum(1 for m in msgs if m.arbitration_id == 0x80 and not m.is_extended_id)
-        load_cb = bits / syncs / (layout.period_ns * 1e-9 * 1_000_000)
+        assert syncs >= _n_cycles()
+        load_cb = (bits - other_bits) / syncs / (layout.period_ns * 1e-9 * cfg.nominal_bitrate)
         assert load_cb == pytest.approx(loads[bus].load, rel=LOAD_TOLERANCE), (iface, load_cb,
                                                                                loads[bus].load)
+        assert other_bits < 0.5 * bits

@@ -34,7 +34,6 @@ import logging
 import mmap
 import operator
 import os
-import struct
 import subprocess
 import sys
 import threading
@@ -62,7 +61,7 @@ _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 
 def _getter(cls: type) -> Callable[[Any], tuple[Any, ...]]:
     """A record dataclass -> tuple of its fields (in order), as one C call."""
-    return operator.attrgetter(*(f.name for f in fields(cls)))  # type: ignore[arg-type]
+    return operator.attrgetter(*(f.name for f in fields(cls)))
 
 
 _CTRL_FIELDS = _getter(S.ControllerCycle)
@@ -193,7 +192,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ status (child's counters)
     def _read_status(self) -> tuple[int, int, int, int, int]:
-        return W.STATUS.unpack_from(self._status, 0)  # type: ignore[return-value]
+        return W.STATUS.unpack_from(self._status, 0)
 
     @property
     def written(self) -> int:

@@ -28,9 +28,15 @@ interfaces do: float seconds on the `time.time()` clock, taken when the Zenoh sa
 this process (like a SocketCAN software receive timestamp). `preserve_timestamps=True`
 puts the sender's timestamp into `msg.timestamp` instead (as python-can's virtual bus does).
 
-Receiving never polls: a Zenoh callback decodes into a `queue.SimpleQueue` and
+Receiving never polls: the Zenoh callback only copies the sample's bytes into a
+`queue.SimpleQueue` (one item per sample, so a batch of frames wakes the reader once), and
 `_recv_internal` blocks on it with the timeout (polling would cost the GIL's 5 ms switch
-interval per frame). `send()` uses a reliable, blocking-congestion publisher, so frames from
+interval per frame), then decodes and validates in the reader's thread. Decoding in the
+callback held the GIL while the woken reader waited for it, up to the switch interval per
+frame of a batch. Frames of this bus itself (a shared session delivers them locally) are
+recognised by the sender id in the raw header and dropped without decoding; with a session
+of its own, or as the only bus of its key on a shared session, a bus does not even get them
+(Zenoh `Locality.REMOTE`): local delivery runs our callback inside our own `put`. `send()` uses a reliable, blocking-congestion publisher, so frames from
 one sender arrive complete and in order; its `timeout` is not enforceable through Zenoh's
 put and is ignored (put blocks only while Zenoh's transmit queue is full).
 """
@@ -43,6 +49,8 @@ import queue
 import struct
 import threading
 import time
+import weakref
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +84,13 @@ _PHYSICAL_OPTIONS = frozenset(("bitrate", "data_bitrate", "timing", "sjw", "tseg
                                "sample_point", "f_clock"))
 
 
+# Buses per (shared session, key expression) in this process: only when there are several
+# must a publisher deliver locally (Locality.ANY); see ZenohBus._declare_publisher.
+_LOCAL_BUSES: dict[tuple[int, str], list[weakref.ref[ZenohBus]]] = {}
+_LOCAL_LOCK = threading.Lock()
+_SENDER_OFFSET = 8  # byte offset of the sender id in a version-1 frame header
+
+
 class ZenohMessage(can.Message):
     """A received frame plus what travelled with it: sender id, its sequence number and
     the sender's timestamp in integer ns (`msg.timestamp` is the receive time)."""
@@ -90,7 +105,7 @@ class ZenohMessage(can.Message):
 @dataclass(frozen=True)
 class ZenohBusStats:
     tx_frames: int
-    rx_frames: int  # delivered to the receive queue
+    rx_frames: int  # delivered to the reader (decoded, validated, passed the filters)
     rx_malformed: int  # payload failed validation (dropped, logged)
     rx_own_dropped: int  # our own frames seen again (shared session, routing loop)
     rx_fd_dropped: int  # CAN FD frames seen by a bus opened with fd=False
@@ -98,14 +113,62 @@ class ZenohBusStats:
     rx_lost: int  # sequence-number gaps: frames another sender sent that never arrived
 
 
+def frame_problem(can_id: int, flags: int, dlc: int, data_len: int) -> str | None:
+    """Why a frame is not a valid CAN / CAN FD frame (python-can's `Message._check` rules,
+    same messages, plus the CAN FD lengths), or None. Plain integer tests: constructing a
+    checked `can.Message` to validate cost ~4 us per frame on the cyclic path."""
+    remote = flags & FLAG_RTR
+    fd = flags & FLAG_FD
+    if remote:
+        if flags & FLAG_ERROR:
+            return "a message cannot be a remote and an error frame at the same time"
+        if fd:
+            return "CAN FD does not support remote frames"
+    if can_id < 0:
+        return "arbitration IDs may not be negative"
+    if flags & FLAG_EXTENDED:
+        if can_id >= 0x20000000:
+            return "Extended arbitration IDs must be less than 2^29"
+    elif can_id >= 0x800:
+        return "Normal arbitration IDs must be less than 2^11"
+    if dlc < 0:
+        return "DLC may not be negative"
+    if fd:
+        if dlc > 64:
+            return f"DLC was {dlc} but it should be <= 64 for CAN FD frames"
+    elif dlc > 8:
+        return f"DLC was {dlc} but it should be <= 8 for normal CAN frames"
+    if remote:
+        if data_len:
+            return "remote frames may not carry any data"
+    elif dlc != data_len:
+        return "the DLC and the length of the data must match up for non remote frames"
+    if not fd:
+        if flags & FLAG_BRS:
+            return "bitrate switch is only allowed for CAN FD frames"
+        if flags & FLAG_ESI:
+            return "error state indicator is only allowed for CAN FD frames"
+    return None
+
+
+def message_flags(msg: can.Message) -> int:
+    return ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
+            | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
+            | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
+
+
 def encode_frame(msg: can.Message, sender_id: int, seq: int, timestamp_ns: int) -> bytes:
     """Pack one frame (validates it first: an invalid frame raises `hil.errors.FrameError`)."""
-    validate_message(msg)
-    flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
-             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
-             | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
-    data = b"" if msg.is_remote_frame else bytes(msg.data)
-    return HEADER.pack(WIRE_VERSION, flags, msg.dlc, len(data), msg.arbitration_id,
+    flags = message_flags(msg)
+    data = b"" if flags & FLAG_RTR else bytes(msg.data)
+    can_id = msg.arbitration_id
+    dlc = msg.dlc
+    problem = frame_problem(can_id, flags, dlc, len(data))
+    if problem is None and flags & FLAG_FD and dlc not in FD_LENGTHS:
+        problem = f"length {dlc} is not one of {sorted(FD_LENGTHS)} (CAN FD)"
+    if problem is not None:
+        raise FrameError(f"cannot send CAN{' FD' if flags & FLAG_FD else ''} frame 0x{can_id:x}: {problem}")
+    return HEADER.pack(WIRE_VERSION, flags, dlc, len(data), can_id,
                        sender_id, seq & 0xFFFFFFFF, timestamp_ns) + data
 
 
@@ -158,15 +221,17 @@ def decode_frame(payload: bytes) -> ZenohMessage:
     is_fd = bool(flags & FLAG_FD)
     if is_fd and dlc not in FD_LENGTHS:
         raise FrameError(f"CAN FD frame length {dlc} is not a valid FD length")
-    try:
-        msg = ZenohMessage(
-            arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
-            is_remote_frame=bool(flags & FLAG_RTR), is_error_frame=bool(flags & FLAG_ERROR),
-            is_fd=is_fd, bitrate_switch=bool(flags & FLAG_BRS),
-            error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc,
-            data=payload[HEADER_SIZE:], is_rx=True, check=True)
-    except (ValueError, TypeError) as exc:
-        raise FrameError(f"zenoh CAN frame is not a valid CAN frame: {exc}") from exc
+    remote = bool(flags & FLAG_RTR)
+    # The data of a remote frame is ignored (python-can's Message drops it too).
+    problem = frame_problem(can_id, flags, dlc, 0 if remote else data_len)
+    if problem is not None:
+        raise FrameError(f"zenoh CAN frame is not a valid CAN frame: {problem}")
+    msg = ZenohMessage(
+        arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
+        is_remote_frame=remote, is_error_frame=bool(flags & FLAG_ERROR),
+        is_fd=is_fd, bitrate_switch=bool(flags & FLAG_BRS),
+        error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc,
+        data=None if remote else bytearray(payload[HEADER_SIZE:]), is_rx=True)
     msg.sender_id = sender_id
     msg.sender_timestamp_ns = ts_ns
     msg.seq = seq
@@ -175,14 +240,11 @@ def decode_frame(payload: bytes) -> ZenohMessage:
 
 def validate_message(msg: can.Message) -> None:
     """python-can's consistency rules plus CAN FD lengths; raises `FrameError`."""
-    try:
-        can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                    is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                    is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-                    error_state_indicator=msg.error_state_indicator, dlc=msg.dlc,
-                    data=None if msg.is_remote_frame else msg.data, check=True)
-    except (ValueError, TypeError) as exc:
-        raise FrameError(f"cannot send CAN frame 0x{msg.arbitration_id:x}: {exc}") from exc
+    flags = message_flags(msg)
+    problem = frame_problem(msg.arbitration_id, flags, msg.dlc,
+                            0 if flags & FLAG_RTR else len(msg.data))
+    if problem is not None:
+        raise FrameError(f"cannot send CAN frame 0x{msg.arbitration_id:x}: {problem}")
     if msg.is_fd and msg.dlc not in FD_LENGTHS:
         raise FrameError(f"cannot send CAN FD frame 0x{msg.arbitration_id:x}: length {msg.dlc} "
                          f"is not one of {sorted(FD_LENGTHS)}")
@@ -256,8 +318,12 @@ class ZenohBus(can.BusABC):
         self.fd = bool(fd)
         self._can_protocol = CanProtocol.CAN_FD if self.fd else CanProtocol.CAN_20
         self._rx_queue_size = int(rx_queue_size)
-        self._queue: queue.SimpleQueue[ZenohMessage | None] = queue.SimpleQueue()
+        # Items: (raw sample bytes, arrival time) from the callback, a decoded own frame
+        # (receive_own_messages), or None (shutdown).
+        self._queue: queue.SimpleQueue[tuple[bytes, float] | ZenohMessage | None] = queue.SimpleQueue()
+        self._pending: deque[ZenohMessage] = deque()  # decoded, not yet returned by recv
         self.sender_id = int.from_bytes(os.urandom(8), "little") or 1
+        self._sender_bytes = self.sender_id.to_bytes(8, "little")
         self._seq = 0
         self._tx_lock = threading.Lock()
         self._last_seq: dict[int, int] = {}
@@ -288,17 +354,16 @@ class ZenohBus(can.BusABC):
         else:
             self._endpoints = "shared session"
         self._session = session
+        self._express = express
+        self._local = False
+        self._local_key = (id(session), self.key_expr)
         try:
-            # REMOTE: our own subscriber never receives our frames when we own the session;
-            # with a shared session other buses on it must see them, so ANY + sender-id drop.
-            self._publisher = session.declare_publisher(
-                self.key_expr,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-                express=express,
-                allowed_destination=zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY,
-            )
-            self._matching_listener = self._publisher.declare_matching_listener(self._on_matching)
+            with _LOCAL_LOCK:
+                peers = self._register_local() if not self._owns_session else []
+                self._local = bool(peers)
+                self._publisher, self._matching_listener = self._declare_publisher(local=self._local)
+                for peer in peers:
+                    peer._redeclare_local()
             self._subscriber = session.declare_subscriber(self.key_expr, self._on_sample)
         except zenoh.ZError as exc:
             if self._owns_session:
@@ -309,6 +374,41 @@ class ZenohBus(can.BusABC):
         self._closed = False
         super().__init__(channel=self.channel_name, can_filters=can_filters, **kwargs)
 
+    def _declare_publisher(self, *, local: bool) -> tuple[Any, Any]:
+        # REMOTE: our own subscriber never receives our frames (when we own the session, or
+        # are the only bus of this key on a shared one). Other buses of the key on the same
+        # session must see them: ANY, and the sender-id drop in _on_sample.
+        pub = self._session.declare_publisher(
+            self.key_expr,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=self._express,
+            allowed_destination=zenoh.Locality.ANY if local else zenoh.Locality.REMOTE,
+        )
+        return pub, pub.declare_matching_listener(self._on_matching)
+
+    def _register_local(self) -> list[ZenohBus]:
+        """Add this bus to the registry; return the other open buses of its key (lock held)."""
+        refs = [r for r in _LOCAL_BUSES.get(self._local_key, []) if (b := r()) is not None and not b._closed]
+        peers = [b for r in refs if (b := r()) is not None]
+        refs.append(weakref.ref(self))
+        _LOCAL_BUSES[self._local_key] = refs
+        return peers
+
+    def _redeclare_local(self) -> None:
+        """Another bus joined our key on our session: deliver locally from now on."""
+        if self._local:
+            return
+        with self._tx_lock:
+            old_pub, old_listener = self._publisher, self._matching_listener
+            self._publisher, self._matching_listener = self._declare_publisher(local=True)
+            self._local = True
+            for entity in (old_listener, old_pub):
+                try:
+                    entity.undeclare()
+                except zenoh.ZError as exc:
+                    log.debug("ZenohBus %s: undeclare failed: %s", self.key_expr, exc)
+
     # -- receive path (Zenoh's thread) -------------------------------------------------
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         if status.matching:
@@ -317,8 +417,27 @@ class ZenohBus(can.BusABC):
             self._matching.clear()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: as little as possible under the GIL (see the module docstring)."""
         arrival_s = time.time()
         payload = sample.payload.to_bytes()
+        if payload[:1] == b"\x02":  # batch: every frame of it comes from one sender
+            off = BATCH_HEADER.size + _SENDER_OFFSET
+            if payload[off:off + 8] == self._sender_bytes:
+                self._rx_own += int.from_bytes(payload[2:4], "little")
+                return
+        elif payload[_SENDER_OFFSET:_SENDER_OFFSET + 8] == self._sender_bytes:
+            self._rx_own += 1
+            return
+        if self._queue.qsize() >= self._rx_queue_size:
+            self._rx_full += int.from_bytes(payload[2:4], "little") if payload[:1] == b"\x02" else 1
+            if self._rx_full <= 10 or self._rx_full % 1000 == 0:
+                log.warning("ZenohBus %s: receive queue full (%d samples), %d frames dropped so far",
+                            self.key_expr, self._rx_queue_size, self._rx_full)
+            return
+        self._queue.put((payload, arrival_s))
+
+    def _decode_sample(self, payload: bytes, arrival_s: float) -> None:
+        """Reader's thread: one sample's frames into `_pending` (validated, counted, filtered)."""
         if payload[:1] == b"\x02":
             try:
                 parts = split_batch(payload)
@@ -353,41 +472,70 @@ class ZenohBus(can.BusABC):
             self._rx_fd_dropped += 1
             return
         if self._filters is not None and not self._matches_filters(msg):
-            return  # pre-filtered here so a filtered-out frame never wakes the reader
+            return
         msg.timestamp = msg.sender_timestamp_ns / 1e9 if self.preserve_timestamps else arrival_s
         msg.channel = self.channel_name
-        self._enqueue(msg)
+        self._rx_frames += 1
+        self._pending.append(msg)
 
     def _enqueue(self, msg: ZenohMessage) -> None:
+        """An own frame for the reader (receive_own_messages)."""
         if self._queue.qsize() >= self._rx_queue_size:
             self._rx_full += 1
             if self._rx_full <= 10 or self._rx_full % 1000 == 0:
                 log.warning("ZenohBus %s: receive queue full (%d), dropped frame #%d",
                             self.key_expr, self._rx_queue_size, self._rx_full)
             return
-        self._rx_frames += 1
         self._queue.put(msg)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        # Filtering happens in _on_sample with BusABC's own matcher (self._filters is set by
-        # set_filters before this hook); recv() re-checks, so frames queued under older
-        # filters are still judged by the current ones.
+        # Filtering happens when the reader decodes a sample, with BusABC's own matcher
+        # (self._filters is set by set_filters before this hook); recv() re-checks own
+        # frames, so frames decoded under older filters are still judged by the current ones.
         return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._closed:
             raise can.CanOperationError(f"ZenohBus {self.key_expr} is shut down")
-        try:
-            if timeout is not None and timeout <= 0:
-                msg = self._queue.get_nowait()
-            else:
-                msg = self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None, False
-        if msg is None:  # shutdown() woke us; let any other blocked reader wake too
-            self._queue.put(None)
-            return None, False
-        return msg, False
+        pending = self._pending
+        if pending:
+            return pending.popleft(), False
+        deadline = None if timeout is None or timeout <= 0 else time.monotonic() + timeout
+        q = self._queue
+        while True:
+            try:
+                if timeout is not None and timeout <= 0:
+                    item = q.get_nowait()
+                elif deadline is None:
+                    item = q.get()
+                else:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        return None, False
+                    item = q.get(timeout=left)
+            except queue.Empty:
+                return None, False
+            if item is None:  # shutdown() woke us; let any other blocked reader wake too
+                q.put(None)
+                return None, False
+            if isinstance(item, ZenohMessage):  # own frame (receive_own_messages)
+                return item, False
+            self._decode_sample(*item)
+            if pending:
+                return pending.popleft(), False
+
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        """Every frame that is ready, waiting up to `timeout` for the first: the frames of
+        one sample (a batch) come back in one call instead of one `recv()` each. Filters
+        apply as in `recv()`; own frames (receive_own_messages) are included."""
+        msg, _ = self._recv_internal(timeout)
+        if msg is None:
+            return []
+        out = [msg]
+        pending = self._pending
+        while pending:
+            out.append(pending.popleft())
+        return out
 
     # -- transmit path -------------------------------------------------------------------
     def send_batch(self, msgs: list[can.Message]) -> None:
@@ -469,6 +617,13 @@ class ZenohBus(can.BusABC):
             return
         self._closed = True
         super().shutdown()
+        with _LOCAL_LOCK:
+            refs = [r for r in _LOCAL_BUSES.get(self._local_key, []) if (b := r()) is not None and b is not self
+                    and not b._closed]
+            if refs:
+                _LOCAL_BUSES[self._local_key] = refs
+            else:
+                _LOCAL_BUSES.pop(self._local_key, None)
         for entity in (self._subscriber, self._matching_listener, self._publisher):
             try:
                 entity.undeclare()

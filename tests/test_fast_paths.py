@@ -1,0 +1,123 @@
+"""The per-cycle fast paths give exactly what the plain code gave: sensor arithmetic with cached
+arrays (bit for bit against the straightforward numpy expressions), ZenohBus's integer frame
+checks (same verdicts as python-can's checked Message), the batch receive of BusSet, and
+the recorder's writer process (every record written, counters reported back)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from hil.busset import BusSet
+from hil.model import load_arm
+from hil.recording import Recorder, open_recording
+from hil.scenario import load_scenario
+from hil.sensors import INT16_MAX, INT32_MAX, SensorSuite
+from hil.transport import zenoh_bus as zb
+from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
+
+
+def test_sensor_fast_path_is_bit_identical_to_plain_numpy() -> None:
+    sc = load_scenario("plane_4_1")
+    s = SensorSuite.from_config(sc.sensors, load_arm())
+    cpr = np.asarray(s.encoder.counts_per_rad)
+    rated = np.asarray(s.torque.rated_nm)
+    lim = np.asarray(s.torque.max_permille, dtype=np.float64)
+    std, bias, cpu = (np.asarray(x) for x in (s.ft.noise_std, s.ft.bias, s.ft.counts_per_unit))
+    r = np.random.default_rng(3)
+    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
+    for _ in range(3000):
+        scale = 10.0 ** r.uniform(-3, 2)
+        q, dq, w = r.normal(size=6) * scale, r.normal(size=6) * scale * 50, r.normal(size=6) * scale * 300
+        u = r.normal(size=6) * scale * 100
+        fb = s.encode_feedback(q, dq, np.zeros(6, np.int64), w, rng_a)
+        assert np.array_equal(fb.position_counts, np.rint(q * cpr).astype(np.int64))
+        assert np.array_equal(fb.velocity_counts_s,
+                              np.clip(np.rint(dq * cpr), -INT32_MAX, INT32_MAX).astype(np.int64))
+        noise = rng_b.standard_normal(6) * std
+        assert np.array_equal(fb.ft_counts, np.clip(np.rint((w + bias + noise) * cpu),
+                                                     -INT16_MAX, INT16_MAX).astype(np.int64))
+        cmd = s.encode_command(u)
+        assert np.array_equal(cmd, np.clip(np.rint(u / rated * 1000.0), -lim, lim).astype(np.int64))
+        assert s.decode_command(cmd).tobytes() == (cmd.astype(np.float64) * rated / 1000.0).tobytes()
+        m = s.measurement(0, fb)
+        assert m.q_rad.tobytes() == (fb.position_counts.astype(np.float64) / cpr).tobytes()
+        assert m.wrench_S.tobytes() == (fb.ft_counts.astype(np.float64) / cpu).tobytes()
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"arbitration_id": 0x7FF, "is_extended_id": False, "data": bytes(8)},
+    {"arbitration_id": 0x800, "is_extended_id": False, "data": b""},
+    {"arbitration_id": 0x1FFFFFFF, "is_extended_id": True, "data": b"\x01"},
+    {"arbitration_id": 0x20000000, "is_extended_id": True, "data": b""},
+    {"arbitration_id": 1, "is_extended_id": False, "data": bytes(9)},
+    {"arbitration_id": 1, "is_extended_id": False, "is_fd": True, "data": bytes(64)},
+    {"arbitration_id": 1, "is_extended_id": False, "is_fd": True, "data": bytes(65)},
+    {"arbitration_id": 1, "is_extended_id": False, "is_remote_frame": True, "dlc": 4},
+    {"arbitration_id": 1, "is_extended_id": False, "is_remote_frame": True, "is_fd": True},
+    {"arbitration_id": 1, "is_extended_id": False, "is_remote_frame": True, "is_error_frame": True},
+    {"arbitration_id": 1, "is_extended_id": False, "bitrate_switch": True, "data": b"\x00"},
+    {"arbitration_id": 1, "is_extended_id": False, "error_state_indicator": True, "data": b"\x00"},
+    {"arbitration_id": 1, "is_extended_id": False, "dlc": 3, "data": b"\x00"},
+])
+def test_integer_frame_check_agrees_with_python_can(kwargs: dict[str, object]) -> None:
+    msg = can.Message(**kwargs)  # type: ignore[arg-type]
+    try:
+        can.Message(**kwargs, check=True)  # type: ignore[arg-type]
+        expected = None
+    except ValueError as exc:
+        expected = str(exc)
+    flags = zb.message_flags(msg)
+    assert zb.frame_problem(msg.arbitration_id, flags, msg.dlc,
+                            0 if msg.is_remote_frame else len(msg.data)) == expected
+
+
+@pytest.mark.zenoh
+def test_busset_batch_receive_keeps_order_and_records_every_frame(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    a = zb.ZenohBus("fp", listen=[tcp_endpoint(port)], fd=True)
+    b = zb.ZenohBus("fp", connect=[tcp_endpoint(port)], fd=True)
+    rec = Recorder(tmp_path / "rx.mcap")
+    bs = BusSet({"can0": b}, recorder=rec, process="controller")
+    try:
+        assert a.wait_for_peer(5) and b.wait_for_peer(5)
+        sent = [can.Message(arbitration_id=0x180 + i, is_extended_id=False, is_fd=True, data=bytes([i]) * 12)
+                for i in range(8)]
+        a.send_batch(sent)
+        got: list[tuple[str, can.Message]] = []
+        deadline = time.monotonic() + 5
+        while len(got) < 8 and time.monotonic() < deadline:
+            item = bs.recv(1.0)
+            if item is not None:
+                got.append(item)
+        assert [name for name, _ in got] == ["can0"] * 8
+        assert [(m.arbitration_id, bytes(m.data)) for _, m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+        assert bs.received == 8 and bs.recv(0.05) is None
+    finally:
+        bs.close()
+        a.shutdown()
+        rec.close()
+    frames = list(open_recording(tmp_path / "rx.mcap", strict=True).iter_frames(direction="rx"))
+    assert [f.msg.arbitration_id for f in frames] == [0x180 + i for i in range(8)]
+    assert all(f.hw_ns is not None for f in frames)  # the Zenoh arrival stamp, as per-frame recv gave
+
+
+def test_recorder_process_writes_every_record_and_reports_counts(tmp_path: Path) -> None:
+    path = tmp_path / "many.mcap"
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(8)))
+    n = 5000
+    with Recorder(path, batch_records=64) as rec:
+        ch = rec.frame_channel("can0", "tx", "plant")
+        for i in range(n):
+            assert rec.frame(ch, msg, i, 1_700_000_000_000_000_000 + i)
+        rec.event("note", "tail record", process="plant")
+    assert rec.enqueued == n + 1 and rec.dropped == 0 and rec.written == n + 1
+    r = open_recording(path, strict=True)
+    assert [f.mono_ns for f in r.iter_frames()] == list(range(n))
+    assert all(bytes(f.msg.data) == bytes(range(8)) for f in r.iter_frames())
+    st = r.recorder_stats()[-1]
+    assert (st.enqueued, st.written, st.dropped) == (n + 1, n + 1, 0)
