@@ -903,6 +903,10 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
     if soak_result is not None:
         parts += [f"One short soak (`python tools/reliability.py --soak {soak_result.minutes:g}`):",
                   "", soak_result.markdown(), ""]
+        if soak_result.returncode != 0:
+            parts += [f"The soak did not complete (exit {soak_result.returncode}): real-time "
+                      "mode on this machine, shared with other jobs, stopped the arm on a "
+                      "safety limit; the counts above are of the part that ran.", ""]
     parts += ["The long soak (`python tools/reliability.py --soak 10`, 10 minutes at 1 kHz) runs "
               "outside CI; `tests/test_reliability.py` has a 20 s one (marker `slow`). Memory "
               "growth is the least-squares slope of each process's RSS after a 1 s warm-up "

@@ -20,7 +20,7 @@ import can
 from hil.buses import TRANSPORTS, TransportConfig, parse_channel_map
 from hil.errors import ConfigError
 from hil.fieldbus.drive import EDS_PATH
-from hil.fieldbus.layout import LAYOUT_DIR, Layout, load_layout
+from hil.fieldbus.layout import Layout, load_layout
 from hil.model import ArmModel, load_arm
 from hil.recording.provenance import attachment_from_file, collect_provenance
 from hil.recording.recorder import Recorder
@@ -72,13 +72,10 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
 
 
 def layout_of(args: argparse.Namespace, sc: Scenario) -> Layout:
+    """The layout, checked at the scenario's period (a layout file states the period it was
+    designed for; what matters is whether its frames fit the period actually run)."""
     layout = load_layout(args.layout, check=False)
-    period_ns = round(sc.scenario.period_s * 1e9)
-    if layout.period_ns != period_ns:
-        raise ConfigError(f"layout {layout.name} is made for a {layout.period_ns / 1e3:.0f} us period, "
-                          f"the scenario runs at {period_ns / 1e3:.0f} us: choose a layout for the "
-                          f"scenario's period (shipped: {sorted(p.stem for p in LAYOUT_DIR.glob('*.toml'))})")
-    layout.check(period_ns)
+    layout.check(round(sc.scenario.period_s * 1e9))
     return layout
 
 
