@@ -49,7 +49,7 @@ from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_c
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, TaskState, Wrench
-from hil.rt import FixedPeriodLoop, RtConfig
+from hil.rt import CycleTiming, FixedPeriodLoop, RtConfig
 from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
 
@@ -217,6 +217,8 @@ class ControllerNode:
         self._prev_q: np.ndarray | None = None
         self.velocity_from_position = not all(c.velocity_tpdo for c in self.cycles)
         self.anomalies: dict[str, int] = {}
+        self.cycles_done = 0
+        self.missing_cycles_done = 0
         self._bus_fault: str | None = None
         self._seen_this_cycle: set[int] = set()
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
@@ -346,10 +348,15 @@ class ControllerNode:
     def _wait_feedback(self, deadline_ns: int) -> bool:
         """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes."""
         while not self._feedback_complete():
-            left = (deadline_ns - time.monotonic_ns()) * 1e-9
-            if left <= 0:
+            now = time.monotonic_ns()
+            left_ns = deadline_ns - now
+            if left_ns <= 0 or self._bus_fault is not None:
                 return False
-            item = self.buses.recv(left)
+            if self.heartbeat_ns > 0:
+                # A long wait (a stalled plant) must not silence the master's heartbeat.
+                self._heartbeat()
+                left_ns = min(left_ns, max(self._next_heartbeat_ns - now, 0))
+            item = self.buses.recv(max(left_ns, 0) * 1e-9)
             if item is not None:
                 self._on_frame(*item)
         return True
@@ -398,6 +405,14 @@ class ControllerNode:
                 self._send_cycle(zeros)
             except HilError as exc:
                 log.error("safe stop: could not send: %s", exc)
+        # Let the quick stop latch (one more SYNC), then NMT-stop the nodes: the plant ends.
+        try:
+            self._wait_feedback(time.monotonic_ns() + int(0.2e9))
+            self._send_cycle(zeros)
+            for name in self.buses.names:
+                self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
+        except HilError as exc:
+            log.error("safe stop: could not stop the nodes: %s", exc)
 
     def finish(self) -> None:
         """End of run: disable the drives (torque off), then NMT stop every node."""
@@ -411,6 +426,11 @@ class ControllerNode:
 
     # --- the loop -----------------------------------------------------------------------
 
+    def partial_summary(self) -> Mapping[str, object]:
+        """What a run that ended early had done (for the summary of a safe stop)."""
+        return {"cycles": self.cycles_done, "mode": self.mode,
+                "missing_feedback_cycles": self.missing_cycles_done}
+
     def _measurement(self, k: int, fb: DriveFeedback) -> Measurement:
         meas = self.sensors.measurement(k * self.period_ns, fb)
         if self.velocity_from_position:
@@ -419,6 +439,12 @@ class ControllerNode:
             self._prev_q = meas.q_rad
             meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
         return meas
+
+    def _record_missing(self, k: int, timing: CycleTiming, overruns: int) -> None:
+        if self.recorder is not None:
+            self.recorder.controller_cycle(ControllerCycle(
+                k, timing.scheduled_ns, timing.woke_ns, 0, None, timing.overrun, overruns, 1, 0),
+                wall_ns=time.time_ns())
 
     def _record(self, k: int, meas: Measurement, u: np.ndarray, timing: ControllerCycle) -> None:
         rec = self.recorder
@@ -501,6 +527,14 @@ class ControllerNode:
                         raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
                     if any(s != State.OPERATION_ENABLED for s in self._states):
                         raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
+                    if fb_ns is None:
+                        # Real time, feedback incomplete at the deadline: hold the last command
+                        # (the drives latch it again) rather than feed the law a stale sample,
+                        # whose zero acceleration would make the TDE command a torque spike.
+                        q_log[k] = fb.position_counts
+                        cmd_log[k] = cmd
+                        self._record_missing(k, timing, overruns)
+                        continue
                 c0 = time.monotonic_ns()
                 meas = self._measurement(k, fb)
                 u = np.asarray(self.controller.update(meas), dtype=np.float64)
@@ -522,6 +556,8 @@ class ControllerNode:
                     overruns, 0 if fb_ns is not None else 1, 0))
                 for c in self.cycles:
                     self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+                self.cycles_done = k + 1
+                self.missing_cycles_done = missing_cycles
                 if self.progress is not None and (k + 1) % progress_every == 0:
                     self.progress(k + 1, n_cycles)
             # The last command goes out too, so the plant steps n_cycles times like the closed loop.

@@ -127,6 +127,11 @@ class PlantNode:
         # Pre-run samples (brakes on) must not consume the run's noise sequence.
         self._idle_rng = np.random.default_rng(0)
         self._sync_seen: set[str] = set()
+        self.unexpected_frames = 0
+        self._listen_ids = {
+            b.name: {base + n for n in b.node_ids for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE)}
+            | ({b.fd_command_id} if b.fd_packed else set())
+            for b in layout.buses}
         self.k = -1  # control cycle index; -1 until every drive is enabled
         self.syncs = 0
         self._y: Any = None
@@ -181,6 +186,25 @@ class PlantNode:
                                             tuple(np.asarray(y.wrench_W).tolist())),
                                      topic="/plant/wrench_true")
 
+    def _expected(self, bus_name: str, msg: can.Message) -> bool:
+        """Frames a drive or the sensor on this bus listens to; everything else is foreign."""
+        cid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame:
+            return False
+        if cid in (pdo.NMT_ID, pdo.SYNC_ID) or (cid & 0x780) == pdo.HEARTBEAT_BASE:
+            return True
+        if bus_name == self.ft_bus and cid == self.ft.config.base_id:
+            return True
+        return cid in self._listen_ids[bus_name]
+
+    def _note_unexpected(self, bus_name: str, msg: can.Message) -> None:
+        self.unexpected_frames += 1
+        n = self.unexpected_frames
+        if self.recorder is not None and (n <= 10 or n % 1000 == 0):
+            self.recorder.event("unexpected_frame",
+                                f"plant bus {bus_name}: frame 0x{msg.arbitration_id:X} no drive or "
+                                f"sensor listens to: ignored (#{n})", level="warning", process="plant")
+
     def run(self, *, idle_timeout_s: float = 10.0, max_syncs: int | None = None) -> PlantResult:
         """Serve the bus until every drive is NMT STOPPED after a run, or SYNCs stop."""
         for name, h in self.hosts.items():
@@ -232,6 +256,9 @@ class PlantNode:
                     if max_syncs is not None and self.syncs >= max_syncs:
                         reason = f"max_syncs={max_syncs} reached"
                         break
+                continue
+            if not self._expected(bus_name, msg):
+                self._note_unexpected(bus_name, msg)
                 continue
             out = host.on_frame(msg)
             if out:

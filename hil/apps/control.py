@@ -89,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     rc = 0
 
     def _on_term(_sig: int, _frame: object) -> None:
-        # `hil run` stops us with SIGTERM when the plant fails: raise, so the loop's
-        # handler commands the safe stop before the process ends.
+        # `hil run` stops us with SIGTERM when the plant fails: raise once, so the loop's
+        # handler commands the safe stop; later SIGTERMs must not interrupt that clean-up.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise SafetyStop("terminated by SIGTERM (supervisor stop)")
 
     signal.signal(signal.SIGTERM, _on_term)
@@ -102,16 +103,28 @@ def run(args: argparse.Namespace) -> int:
                               heartbeat_ms=args.heartbeat_ms,
                               consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0)
         rss = RssSampler(interval_s=0.5).start()
+        outcome, reason = "completed", ""
         try:
             result = node.run(sc.n_steps)
+        except SafetyStop as exc:
+            outcome, reason, rc = "safe_stop", str(exc), 3
+        except HilError as exc:
+            outcome, reason, rc = "error", f"{type(exc).__name__}: {exc}", 1
         finally:
             rss.stop()
         mem = rss.growth(warmup_s=1.0)
-        summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
-                       layout=layout.name, transport=args.transport,
+        base = dict(result_summary(result)) if outcome == "completed" else dict(node.partial_summary())
+        summary = dict(base, outcome=outcome, reason=reason, controller=args.controller,
+                       scenario=sc.scenario.name, layout=layout.name, transport=args.transport,
+                       anomalies=dict(node.anomalies),
                        controller_peak_rss_mib=round(mem.peak_rss_kib / 1024, 1),
                        controller_rss_growth_kib_min=round(mem.growth_kib_per_min, 1))
-        print("control: " + ", ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
+        if outcome == "completed":
+            print("control: " + ", ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
+        elif outcome == "safe_stop":
+            print(f"hil control: SAFE STOP: {reason}", file=sys.stderr)
+        else:
+            print(f"hil control: error: {reason}", file=sys.stderr)
         if args.summary_json:
             with open(args.summary_json, "w") as f:
                 json.dump(summary, f, indent=1)

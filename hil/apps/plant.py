@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from hil.apps._common import (
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
-from hil.errors import HilError
+from hil.errors import HilError, HilTimeoutError
 from hil.model import ArmModel
 from hil.plant_node import PlantNode
 from hil.procstats import RssSampler
@@ -79,6 +80,12 @@ def run(args: argparse.Namespace) -> int:
     raw, release = open_layout_buses(layout, transport_of(args), "plant")
     buses = BusSet(wrap_faults(raw, args.faults, "plant", rec), recorder=rec, process="plant")
     rc = 0
+
+    def _on_term(_sig: int, _frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise HilTimeoutError("plant stopped by SIGTERM (supervisor)")
+
+    signal.signal(signal.SIGTERM, _on_term)
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
                          rpdo_timeout_syncs=args.rpdo_timeout_syncs,

@@ -186,14 +186,20 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
             rc_p, rc_c = plant.poll(), ctrl.poll()
             if rc_c is not None and rc_p is not None:
                 break
-            if rc_p not in (None, 0) and rc_c is None:
+            if rc_p not in (None, 0) and rc_c is None and failed is None:
                 failed = "plant"
-                ctrl.send_signal(signal.SIGTERM)  # the controller's safe stop
+                ctrl.send_signal(signal.SIGTERM)  # once: the controller's safe stop
             if rc_c is not None and rc_p is None:
+                # After a safe stop the controller NMT-stops the drives and the plant ends by
+                # itself; give it its idle timeout before asking (SIGTERM closes its MCAP).
                 try:
-                    plant.wait(timeout=10.0)
+                    plant.wait(timeout=args.idle_timeout + 5.0)
                 except subprocess.TimeoutExpired:
                     plant.terminate()
+                    try:
+                        plant.wait(timeout=10.0)
+                    except subprocess.TimeoutExpired:
+                        plant.kill()
             if time.monotonic() > t_end:
                 failed = failed or "timeout"
                 for p in procs.values():
