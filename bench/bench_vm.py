@@ -120,9 +120,9 @@ def _report(data: dict[str, Any], vm: Any) -> BenchReport:
         f"alternating, {n} vcan cycles; plant and controller are two processes, lock-step",
         "round trip = controller wake-up (sends the FD command, which is the SYNC) to the last "
         "feedback frame of the cycle: both directions of the transport plus the plant's FMU step",
-        "ratio = Zenoh / vcan: > 1 means vcan is faster (round trip) ; for speed the ratio is "
-        "Zenoh speed / vcan speed (< 1: vcan faster). Absolute values under emulation are not "
-        "representative; the ratio is",
+        "ratio column = Zenoh / vcan: for the round trip > 1 means vcan is faster, for the "
+        "speed < 1 means vcan is faster; absolute values under emulation are not "
+        "representative, the ratio is",
         f"VM: boot {vm.boot_s:.1f} s, command {vm.command_s:.1f} s, total {vm.total_s:.1f} s",
     )
     return BenchReport("vcan vs Zenoh inside the VM (lock-step HIL)", rows, notes)

@@ -30,6 +30,7 @@ BENCHMARKS: dict[str, str] = {
     "transport": "bench_transport.py",
     "rt": "bench_rt.py",
     "hil": "bench_hil.py",
+    "vm": "bench_vm.py",  # boots the qemu VM: vcan beside Zenoh inside it
     "recording": "bench_recording.py",
 }
 

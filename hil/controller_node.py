@@ -168,7 +168,7 @@ class ControllerNode:
                  eds_path: Path = EDS_PATH, record_internals: bool = True,
                  progress: Callable[[int, int], None] | None = None,
                  safety: SafetyLimits | None = None, heartbeat_ms: int = 0,
-                 consumer_heartbeat_ms: int = 0) -> None:
+                 consumer_heartbeat_ms: int = 0, sdo_timeout_s: float = 2.0) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -198,6 +198,7 @@ class ControllerNode:
         # (0x1016, written at set-up) and fault if it stops, e.g. when this process dies.
         self.heartbeat_ns = heartbeat_ms * 1_000_000
         self.consumer_heartbeat_ms = consumer_heartbeat_ms
+        self.sdo_timeout_s = sdo_timeout_s
         self._next_heartbeat_ns = 0
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
@@ -260,7 +261,7 @@ class ControllerNode:
         consumer = (MASTER_NODE_ID, self.consumer_heartbeat_ms) if self.consumer_heartbeat_ms > 0 else None
         for c in self.cycles:
             infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
-                                     consumer_heartbeat=consumer)
+                                     consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s)
             self.drive_infos.update(infos)
             for j, nid in zip(c.joints, c.node_ids, strict=True):
                 info = infos[nid]

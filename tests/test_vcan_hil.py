@@ -547,3 +547,16 @@ def test_canbusload_agrees_with_project_bus_load(classical_run: HilRun) -> None:
         assert load_cb == pytest.approx(loads[bus].load, rel=LOAD_TOLERANCE), (iface, load_cb,
                                                                                loads[bus].load)
         assert other_bits < 0.5 * bits
+
+
+def test_vcan_recording_round_trip_report_and_replay_check(fd_run: HilRun) -> None:
+    """run -> record -> report -> replay --check on a recording made over vcan."""
+    mcap = fd_run.out / "controller.mcap"
+    rep = subprocess.run(_hil("report", str(mcap), "--out", str(fd_run.out / "report"), "--no-plots", "-q"),
+                         capture_output=True, text=True, timeout=600)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    assert (fd_run.out / "report" / "report.json").is_file()
+    chk = subprocess.run(_hil("replay", str(mcap), "--check", "-q"), capture_output=True, text=True,
+                         timeout=600)
+    assert chk.returncode == 0, chk.stdout[-2000:] + chk.stderr[-2000:]
+    assert "identical" in (chk.stdout + chk.stderr)

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--consumer-heartbeat-ms", type=int, default=500,
                         help="written to every drive's 0x1016: it faults (EMCY 0x8130) when the "
                              "master's heartbeat is missing this long, ms (0: not written)")
+    parser.add_argument("--sdo-timeout", type=float, default=2.0,
+                        help="SDO answer timeout during set-up, s (default 2; real drives answer in ms, "
+                             "an emulated plant on a loaded or emulated machine can take longer)")
     parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
 
 
@@ -101,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
                               watchdog_cycles=safety_cfg.watchdog_cycles, progress=_progress,
                               safety=SafetyLimits.from_config(safety_cfg, ctrl_arm),
                               heartbeat_ms=args.heartbeat_ms,
-                              consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0)
+                              consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0,
+                              sdo_timeout_s=args.sdo_timeout)
         rss = RssSampler(interval_s=0.5).start()
         outcome, reason = "completed", ""
         try:
