@@ -31,7 +31,7 @@ if str(REPO) not in sys.path:
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
 
 
-def _run(out: Path, *argv: str) -> tuple[dict[str, object], Path]:
+def _run(out: Path, *argv: str, allow_stop: bool = False) -> tuple[dict[str, object], Path]:
     from hil.apps import run as run_app
     from hil.errors import HilError
 
@@ -39,6 +39,8 @@ def _run(out: Path, *argv: str) -> tuple[dict[str, object], Path]:
     run_app.add_arguments(p)
     args = p.parse_args(["plane_4_1", "--out", str(out), *argv])
     outcome = run_app.execute(args)
+    if allow_stop and outcome.returncode == 3 and outcome.summary:
+        return outcome.summary, outcome.out_dir / "controller.mcap"
     if outcome.returncode != 0:
         raise HilError(f"hil run {' '.join(argv)} failed: {outcome.message}")
     return outcome.summary, outcome.out_dir / "controller.mcap"
@@ -88,8 +90,11 @@ def run(quick: bool = False) -> BenchReport:
         rows.append(BenchRow("lock-step over Zenoh (CPU 0), sim s per wall s", best, "x real time",
                              baseline=ref_speed, baseline_name="in-process closed loop", goal=">= 3",
                              met=best >= 3.0))
+        # Real time: plant and controller on their own CPUs; a late sample is used (and
+        # counted), the run stops only after 20 cycles without feedback.
         s, mcap = _run(Path(tmp) / "rt", "--set", f"scenario.duration_s={dur_rt}", "--transport", "zenoh",
-                       "--mode", "realtime", "--fifo", "80", "--cpus", "0,0")
+                       "--mode", "realtime", "--fifo", "80", "--cpus", "1,0", "--watchdog-cycles", "20",
+                       allow_stop=True)
         rtt, jit = _cycle_stats(mcap)
         cycles = int(s["cycles"])  # type: ignore[arg-type]
         overruns = int(s["overruns"])  # type: ignore[arg-type]
@@ -98,15 +103,17 @@ def run(quick: bool = False) -> BenchReport:
                              goal="< 100", met=jit.p99_us < 100.0))
         rows.append(BenchRow("real time 1 kHz: overruns", 100.0 * overruns / max(cycles, 1), "% of cycles",
                              goal="< 0.1", met=overruns / max(cycles, 1) < 0.001))
-        rows.append(BenchRow("real time 1 kHz: cycles with missing feedback", 100.0 * missing / max(cycles, 1),
-                             "% of cycles"))
-        table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, CPU 0, {dur_rt:g} s | 1.00 | {rtt.median_us:.0f} | "
+        rows.append(BenchRow("real time 1 kHz: cycles with late feedback (used, counted)",
+                             100.0 * missing / max(cycles, 1), "% of cycles"))
+        table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, plant CPU 1 / controller CPU 0, {dur_rt:g} s | | {rtt.median_us:.0f} | "
                      f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
                      f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
                      f"{s.get('plant_rss_growth_kib_min', '')} |")
+        if s.get("outcome") != "completed":
+            notes.append(f"the real-time run ended early: {s.get('outcome')}: {s.get('reason')}")
         notes.append(f"real-time jitter: median {jit.median_us:.1f} us, p99 {jit.p99_us:.1f} us, "
                      f"p99.9 {jit.p999_us:.1f} us, max {jit.max_us:.0f} us over {cycles} cycles; "
-                     f"{overruns} overruns, {missing} cycles with missing feedback")
+                     f"{overruns} overruns, {missing} cycles whose feedback came after its due time")
     notes.append("lock-step runs record both processes to MCAP (as users run them); socketcan/vcan "
                  "numbers come from bench/bench_vm.py inside the VM")
     return BenchReport("Two-process HIL: lock-step speed, round trip, real-time jitter", tuple(rows),

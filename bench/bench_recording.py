@@ -180,8 +180,8 @@ def run(quick: bool) -> BenchReport:
         f"{'quick' if quick else 'full'} mode: {n_frames} frames for throughput, {cycles} cycles per loop run; "
         f"CPU affinity {sorted(os.sched_getaffinity(0))}, not pinned, default scheduler, timer slack 1 ns",
         f"timer pair overhead subtracted from the enqueue cost: median {timer.median_us * 1e3:.0f} ns",
-        "the writer thread shares the GIL: it works in slices of 32 records and sleeps between them, "
-        "so a waking control thread waits at most about one slice; the 200 us spin margin absorbs it",
+        "the writer is a child process (its own GIL, pinned to the other CPU): the loop thread only "
+        "builds tuples and ships them in batches through a pipe",
         "wake error is scheduled -> actual wake-up of the loop thread; the off-again run shows this "
         "machine's drift within one run (2 vCPUs shared with other jobs)",
     )

@@ -49,6 +49,8 @@ def _load(name: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    # Registered before it runs: dataclasses and multiprocessing look modules up by name.
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
 

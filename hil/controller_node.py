@@ -49,7 +49,7 @@ from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_c
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, TaskState, Wrench
-from hil.rt import CycleTiming, FixedPeriodLoop, RtConfig
+from hil.rt import FixedPeriodLoop, RtConfig
 from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
 
@@ -222,6 +222,8 @@ class ControllerNode:
         self.missing_cycles_done = 0
         self._bus_fault: str | None = None
         self._seen_this_cycle: set[int] = set()
+        self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
+        self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
         self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID} | {
             base + n for n in self.all_nodes for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE, pdo.SDO_TX_BASE)}
@@ -296,6 +298,8 @@ class ControllerNode:
             self.buses.send_all(c.name, c.codec.cycle_frames(self._cws[c.name], tq))
         self.ft.reset()
         self._seen_this_cycle.clear()
+        if self._ft_expected is not None:
+            self._ft_expected = (self._ft_expected + 1) & 0xFFFF
 
     def _feedback_complete(self) -> bool:
         return self.ft.complete and all(c.codec.feedback.complete for c in self.cycles)
@@ -324,6 +328,8 @@ class ControllerNode:
                         return
                     break
             if bus_name == self.ft_bus and self.ft.on_frame(msg):
+                if cid == self._ft_b_id and self._ft_expected is not None:
+                    self._check_sample_counter()
                 return
         except FrameError as exc:
             self._bus_fault = self._bus_fault or f"bus {bus_name}: malformed frame 0x{cid:03X}: {exc}"
@@ -338,6 +344,27 @@ class ControllerNode:
             return
         self._note("unexpected_frame", f"bus {bus_name}: frame 0x{cid:X} (len {len(msg.data)}) not "
                    "expected by this master: ignored (stray or spoofed?)")
+
+    def _check_sample_counter(self) -> None:
+        """The F/T sensor's sample counter tags the SYNC a reply set belongs to. A reply to an
+        older SYNC (it came late, after this cycle's SYNC went out) is stale: forget what was
+        collected since the previous set, so this cycle completes only with fresh frames and
+        a late cycle can never shift the feedback by one period for good."""
+        got, want = self.ft.counter, self._ft_expected
+        assert want is not None
+        ahead = (got - want) & 0xFFFF
+        if ahead == 0:
+            return
+        if ahead < 0x8000:  # the sensor skipped ahead (a SYNC we sent was lost): resync
+            self._ft_expected = got
+            self._note("sample_counter_jump", f"F/T sample counter {got}, expected {want}")
+            return
+        self._note("stale_feedback", f"reply set of an earlier SYNC (F/T counter {got}, expected "
+                   f"{want}) arrived late: discarded")
+        for c in self.cycles:
+            c.codec.feedback.reset()
+        self.ft.reset()
+        self._seen_this_cycle.clear()
 
     def _note(self, kind: str, message: str) -> None:
         """Count an anomaly; record the first few of each kind (a flood must not flood the MCAP)."""
@@ -441,12 +468,6 @@ class ControllerNode:
             meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
         return meas
 
-    def _record_missing(self, k: int, timing: CycleTiming, overruns: int) -> None:
-        if self.recorder is not None:
-            self.recorder.controller_cycle(ControllerCycle(
-                k, timing.scheduled_ns, timing.woke_ns, 0, None, timing.overrun, overruns, 1, 0),
-                wall_ns=time.time_ns())
-
     def _record(self, k: int, meas: Measurement, u: np.ndarray, timing: ControllerCycle) -> None:
         rec = self.recorder
         if rec is None:
@@ -478,6 +499,7 @@ class ControllerNode:
         self.wait_for_boot()
         self.configure()
         fb = self.enable()
+        self._ft_expected = self.ft.counter  # the sample of control cycle 0
         cmd_log = np.zeros((n_cycles, 6), np.int64)
         q_log = np.zeros((n_cycles, 6), np.int64)
         pacing = self.mode == "realtime"
@@ -487,7 +509,6 @@ class ControllerNode:
         q_prev: np.ndarray | None = None
         missing_cycles = 0
         progress_every = max(1, n_cycles // 50)
-        consecutive_missing = 0
         overruns = 0
         t_start = time.perf_counter()
         k = 0
@@ -495,31 +516,32 @@ class ControllerNode:
             for timing in loop.cycles(n_cycles):
                 k = timing.index
                 fb_ns: int | None = time.monotonic_ns()
+                due = 1 << 62  # cycle 0's sample came with the enable sequence: never late
                 if k > 0:
                     self._send_cycle(cmd)  # the command of cycle k-1
                     if pacing:
-                        # Feedback must be in before the next deadline, minus compute headroom.
-                        limit = timing.scheduled_ns + self.period_ns - self.rt.spin_margin_ns
+                        # Due before the next deadline (minus compute headroom). Later feedback
+                        # is still this cycle's sample (the plant's time advances per SYNC): use
+                        # it, count it late (the loop then overruns and skips a slot), and stop
+                        # only when it is missing for the watchdog's cycles. Computing on a stale
+                        # or skipped sample would feed the TDE a false acceleration.
+                        due = timing.scheduled_ns + self.period_ns - self.rt.spin_margin_ns
+                        limit = timing.scheduled_ns + self.period_ns * self.safety.watchdog_cycles
                     else:
-                        limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
+                        due = limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
                     complete = self._wait_feedback(limit)
                     if not complete:
                         if self._bus_fault is not None:
                             raise SafetyStop(f"cycle {k}: {self._bus_fault}")
-                        if not pacing:
-                            raise SafetyStop(
-                                f"cycle {k}: feedback incomplete after {self.feedback_timeout_s} s "
-                                f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
-                                f"F/T {self.ft.complete})")
-                        missing_cycles += 1
-                        consecutive_missing += 1
-                        fb_ns = None
-                        if consecutive_missing >= self.safety.watchdog_cycles:
-                            raise SafetyStop(f"feedback missing for {consecutive_missing} cycles "
-                                             f"at cycle {k} (watchdog {self.safety.watchdog_cycles})")
-                    else:
-                        consecutive_missing = 0
-                        fb_ns = time.monotonic_ns()
+                        what = (f"{self.feedback_timeout_s} s" if not pacing else
+                                f"{self.safety.watchdog_cycles} cycles (watchdog)")
+                        raise SafetyStop(
+                            f"cycle {k}: feedback incomplete after {what} "
+                            f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
+                            f"F/T {self.ft.complete})")
+                    fb_ns = time.monotonic_ns()
+                    if fb_ns > due:
+                        missing_cycles += 1  # late: after the cycle's due time
                     fb = self._collect()
                     if self._bus_fault is not None:
                         raise SafetyStop(f"cycle {k}: {self._bus_fault}")
@@ -528,14 +550,6 @@ class ControllerNode:
                         raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
                     if any(s != State.OPERATION_ENABLED for s in self._states):
                         raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
-                    if fb_ns is None:
-                        # Real time, feedback incomplete at the deadline: hold the last command
-                        # (the drives latch it again) rather than feed the law a stale sample,
-                        # whose zero acceleration would make the TDE command a torque spike.
-                        q_log[k] = fb.position_counts
-                        cmd_log[k] = cmd
-                        self._record_missing(k, timing, overruns)
-                        continue
                 c0 = time.monotonic_ns()
                 meas = self._measurement(k, fb)
                 u = np.asarray(self.controller.update(meas), dtype=np.float64)
@@ -554,7 +568,7 @@ class ControllerNode:
                     overruns += 1
                 self._record(k, meas, u, ControllerCycle(
                     k, timing.scheduled_ns, timing.woke_ns, compute_ns, fb_ns, timing.overrun,
-                    overruns, 0 if fb_ns is not None else 1, 0))
+                    overruns, 0, 1 if (pacing and fb_ns is not None and fb_ns > due) else 0))
                 for c in self.cycles:
                     self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
                 self.cycles_done = k + 1
