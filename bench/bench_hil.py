@@ -96,9 +96,9 @@ def run(quick: bool = False) -> BenchReport:
                        "--mode", "realtime", "--fifo", "80", "--cpus", "1,0", "--watchdog-cycles", "20",
                        allow_stop=True)
         rtt, jit = _cycle_stats(mcap)
-        cycles = int(s["cycles"])  # type: ignore[arg-type]
-        overruns = int(s["overruns"])  # type: ignore[arg-type]
-        missing = int(s["missing_feedback_cycles"])  # type: ignore[arg-type]
+        cycles = int(s.get("cycles", 0))  # type: ignore[call-overload]
+        overruns = int(s.get("overruns", 0))  # type: ignore[call-overload]
+        missing = int(s.get("missing_feedback_cycles", 0))  # type: ignore[call-overload]
         rows.append(BenchRow(f"real time 1 kHz over Zenoh, {dur_rt:g} s: wake-up jitter p99", jit.p99_us, "us",
                              goal="< 100", met=jit.p99_us < 100.0))
         rows.append(BenchRow("real time 1 kHz: overruns", 100.0 * overruns / max(cycles, 1), "% of cycles",

@@ -220,8 +220,11 @@ class ControllerNode:
         self.anomalies: dict[str, int] = {}
         self.cycles_done = 0
         self.missing_cycles_done = 0
+        self.overruns_done = 0
         self._bus_fault: str | None = None
         self._seen_this_cycle: set[int] = set()
+        self._running = False  # control cycles under way (node guarding armed)
+        self._node_set = frozenset(self.all_nodes)
         self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
         self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
@@ -340,7 +343,17 @@ class ControllerNode:
             if emcy.error_code != pdo.EMCY_NO_ERROR:
                 self._emcy.append(emcy)
             return
-        if base == pdo.HEARTBEAT_BASE or cid in self._own_ids:
+        if base == pdo.HEARTBEAT_BASE:
+            node = cid & 0x7F
+            if self._running and node in self._node_set and len(msg.data) == 1 \
+                    and msg.data[0] != pdo.HB_OPERATIONAL:
+                # A drive that restarted (boot-up 0x00) or left OPERATIONAL mid-run no longer
+                # executes our commands as configured: stop, as a CANopen master's node guard does.
+                state = {pdo.HB_BOOTUP: "boot-up (it restarted)", pdo.HB_STOPPED: "STOPPED",
+                         pdo.HB_PRE_OPERATIONAL: "PRE-OPERATIONAL"}.get(msg.data[0], f"0x{msg.data[0]:02X}")
+                self._bus_fault = self._bus_fault or f"node {node} heartbeat reports {state}"
+            return
+        if cid in self._own_ids:
             return
         self._note("unexpected_frame", f"bus {bus_name}: frame 0x{cid:X} (len {len(msg.data)}) not "
                    "expected by this master: ignored (stray or spoofed?)")
@@ -423,6 +436,7 @@ class ControllerNode:
     def safe_stop(self, reason: str) -> None:
         """Quick stop + zero torque to every drive (twice: a lost frame must not leave torque on)."""
         log.error("safe stop: %s", reason)
+        self._running = False
         if self.recorder is not None:
             self.recorder.event("safe_stop", reason, level="error", process="controller")
         zeros = self.sensors.zero_torque_wire()
@@ -444,6 +458,7 @@ class ControllerNode:
 
     def finish(self) -> None:
         """End of run: disable the drives (torque off), then NMT stop every node."""
+        self._running = False
         zeros = self.sensors.zero_torque_wire()
         for c in self.cycles:
             self._cws[c.name] = [0] * len(c.node_ids)
@@ -456,7 +471,7 @@ class ControllerNode:
 
     def partial_summary(self) -> Mapping[str, object]:
         """What a run that ended early had done (for the summary of a safe stop)."""
-        return {"cycles": self.cycles_done, "mode": self.mode,
+        return {"cycles": self.cycles_done, "mode": self.mode, "overruns": self.overruns_done,
                 "missing_feedback_cycles": self.missing_cycles_done}
 
     def _measurement(self, k: int, fb: DriveFeedback) -> Measurement:
@@ -500,6 +515,7 @@ class ControllerNode:
         self.configure()
         fb = self.enable()
         self._ft_expected = self.ft.counter  # the sample of control cycle 0
+        self._running = True
         cmd_log = np.zeros((n_cycles, 6), np.int64)
         q_log = np.zeros((n_cycles, 6), np.int64)
         pacing = self.mode == "realtime"
@@ -573,6 +589,7 @@ class ControllerNode:
                     self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
                 self.cycles_done = k + 1
                 self.missing_cycles_done = missing_cycles
+                self.overruns_done = overruns
                 if self.progress is not None and (k + 1) % progress_every == 0:
                     self.progress(k + 1, n_cycles)
             # The last command goes out too, so the plant steps n_cycles times like the closed loop.

@@ -80,11 +80,14 @@ def run(args: argparse.Namespace) -> int:
                   cpu_affinity=(args.cpu,) if args.cpu is not None else None,
                   sched_fifo_priority=args.fifo if args.mode == "realtime" else None,
                   mlockall=args.mlockall)
-    if args.mode == "realtime":
-        report = apply_process_rt(rt)
-        print(report.summary(), file=sys.stderr)
     rec = open_recorder(args.record, sc, layout, args, "controller")
     raw, release = open_layout_buses(layout, transport_of(args), "controller")
+    if args.mode == "realtime":
+        # After the transport's threads exist: SCHED_FIFO and timer slack apply to this (the
+        # loop) thread and are inherited by threads created later. Zenoh's runtime threads
+        # running SCHED_FIFO at the loop's priority on its CPU starved each other for tens of ms.
+        report = apply_process_rt(rt)
+        print(report.summary(), file=sys.stderr)
     buses = BusSet(wrap_faults(raw, args.faults, "controller", rec), recorder=rec, process="controller")
     safety_cfg = sc.safety
     if args.watchdog_cycles is not None:
