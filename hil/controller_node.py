@@ -168,7 +168,8 @@ class ControllerNode:
                  eds_path: Path = EDS_PATH, record_internals: bool = True,
                  progress: Callable[[int, int], None] | None = None,
                  safety: SafetyLimits | None = None, heartbeat_ms: int = 0,
-                 consumer_heartbeat_ms: int = 0, sdo_timeout_s: float = 2.0) -> None:
+                 consumer_heartbeat_ms: int = 0, sdo_timeout_s: float = 2.0,
+                 keep_wire_log: bool = False) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -199,6 +200,7 @@ class ControllerNode:
         self.heartbeat_ns = heartbeat_ms * 1_000_000
         self.consumer_heartbeat_ms = consumer_heartbeat_ms
         self.sdo_timeout_s = sdo_timeout_s
+        self.keep_wire_log = keep_wire_log
         self._next_heartbeat_ns = 0
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
@@ -516,8 +518,11 @@ class ControllerNode:
         fb = self.enable()
         self._ft_expected = self.ft.counter  # the sample of control cycle 0
         self._running = True
-        cmd_log = np.zeros((n_cycles, 6), np.int64)
-        q_log = np.zeros((n_cycles, 6), np.int64)
+        # Wire logs for in-process callers; off by default: a long run would grow RSS by
+        # ~100 B a cycle (the recording already holds every frame).
+        n_log = n_cycles if self.keep_wire_log else 0
+        cmd_log = np.zeros((n_log, 6), np.int64)
+        q_log = np.zeros((n_log, 6), np.int64)
         pacing = self.mode == "realtime"
         loop = FixedPeriodLoop(replace(self.rt, period_ns=self.period_ns, pacing=pacing))
         cmd = self.sensors.zero_torque_wire()
@@ -578,8 +583,9 @@ class ControllerNode:
                 u_prev = u
                 cmd = self.sensors.encode_command(u)
                 compute_ns = time.monotonic_ns() - c0
-                cmd_log[k] = cmd
-                q_log[k] = fb.position_counts
+                if n_log:
+                    cmd_log[k] = cmd
+                    q_log[k] = fb.position_counts
                 if timing.overrun:
                     overruns += 1
                 self._record(k, meas, u, ControllerCycle(
@@ -605,7 +611,7 @@ class ControllerNode:
             cycles=k + 1, period_s=self.period_s, mode=self.mode, wall_s=wall, overruns=summary.overruns,
             missing_feedback_cycles=missing_cycles,
             jitter_p99_us=summary.jitter.p99_us if pacing else None,
-            tau_cmd_wire=cmd_log[:k + 1], q_counts=q_log[:k + 1])
+            tau_cmd_wire=cmd_log[:min(k + 1, n_log)], q_counts=q_log[:min(k + 1, n_log)])
 
 
 def result_summary(r: ControlResult) -> Mapping[str, object]:

@@ -721,14 +721,9 @@ def markdown_table(rows: Sequence[Row]) -> str:
 
 
 def machine() -> str:
-    cpu = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from hil.bench import cpu_model
+
+    cpu = cpu_model()
     return (f"{platform.node() or 'host'}: {os.cpu_count()} CPU(s) {cpu}, Linux "
             f"{platform.release()}, Python {platform.python_version()}")
 

@@ -50,6 +50,8 @@ from hil.errors import ConfigError, RecordingError
 from hil.recording import schemas as S
 from hil.recording import writer_process as W
 
+_WRITER_MAIN = "import sys; from hil.recording.writer_process import main; sys.exit(main(sys.argv[1:]))"
+
 log = logging.getLogger(__name__)
 
 _FRAME, _CTRL, _PLANT, _JOINT, _WRENCH, _TASK, _EVENT, _GENERIC, _CHANNEL = (
@@ -151,7 +153,9 @@ class Recorder:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.recording.writer_process", self.path, str(self._status_fd)],
+                # -c, not -m: the package imports writer_process, and `-m` would run it a second
+                # time as __main__ (runpy warns about exactly that).
+                [sys.executable, "-c", _WRITER_MAIN, self.path, str(self._status_fd)],
                 stdin=subprocess.PIPE, pass_fds=(self._status_fd,), env=env)
         except OSError as exc:
             raise RecordingError(f"cannot start the recording writer for {self.path}: {exc}") from exc
