@@ -108,6 +108,9 @@ def _tail(path: Path, n: int = 12) -> str:
     return "\n".join(lines[-n:])
 
 
+_progress_state = {"tenth": -1}
+
+
 def _draw_progress(log_path: Path, t_start: float) -> None:
     """Progress bar on stderr from the controller's last `progress k/N` line."""
     try:
@@ -127,6 +130,13 @@ def _draw_progress(log_path: Path, t_start: float) -> None:
                 continue
             break
     el = time.monotonic() - t_start
+    if not sys.stderr.isatty():
+        # A log, not a terminal: one line per 10 %, no carriage-return redraws.
+        tenth = 10 * done // total if total else -1
+        if tenth > _progress_state["tenth"]:
+            _progress_state["tenth"] = tenth
+            sys.stderr.write(f"control cycles {done}/{total} ({10 * tenth} %), {el:.1f} s\n")
+        return
     if total:
         fill = 30 * done // total
         sys.stderr.write(f"\rcontrol cycles [{'#' * fill}{'.' * (30 - fill)}] {done}/{total} {el:5.1f} s")
@@ -181,6 +191,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
         procs = {"plant": plant, "controller": ctrl}
         t_start = time.monotonic()
         t_end = t_start + timeout
+        _progress_state["tenth"] = -1
         failed: str | None = None
         while True:
             rc_p, rc_c = plant.poll(), ctrl.poll()
@@ -216,7 +227,8 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
             time.sleep(0.1)
     if show_progress:
         _draw_progress(logs["controller"], t_start)
-        sys.stderr.write("\n")
+        if sys.stderr.isatty():
+            sys.stderr.write("\n")
     rc_p, rc_c = plant.wait(), ctrl.wait()
     summary: dict[str, object] = {}
     if (out / "summary.json").is_file():
