@@ -12,6 +12,9 @@ Baselines in the same run: the in-process closed loop (no bus at all) for speed,
 in-process `virtual` bus (both nodes as threads) for the transport cost.
 
     python bench/bench_hil.py [--quick]
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

@@ -24,6 +24,9 @@ growth, overruns and frame loss.
 
     python tools/reliability.py [--quick] [--out DIR] [--doc docs/reliability.md]
     python tools/reliability.py --soak 10
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

@@ -3,6 +3,9 @@
 Both processes of a run are started with the same scenario, overrides, layout and transport
 arguments, so they agree on scaling, timing and buses by construction; `hil run` passes its
 own arguments through to both.
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

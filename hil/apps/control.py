@@ -3,6 +3,9 @@ the chosen control law at a fixed period (lock-step or real time) over the buses
 
 Exit code 0 on a completed run, 3 on a safe stop (watchdog, drive fault, limit), 1 on any
 other error; the arm is commanded torque-off in every case.
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

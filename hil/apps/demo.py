@@ -5,6 +5,9 @@ After the run it checks the HIL against the in-process closed loop (the same sce
 seeds must give the same wire values, bit for bit), prints the control metrics and writes
 the paper-style plots and the recording's report. Everything lands in `--out`
 (default out/demo).
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ A user tests a controller change against a recording from real hardware this way
 python-can bus (`--interface virtual|socketcan|zenoh|...`, or python-can's configuration)
 at the recorded pace (`--speed`) or `--stepped`, like canplayer; bounded by the
 recording's end, `--max-frames` and `--max-seconds`.
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

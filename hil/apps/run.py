@@ -7,6 +7,9 @@ its safe stop), and the exit code is non-zero with a message naming the process 
 tail of its error output. With `--transport virtual` both run as threads of this process
 (python-can's virtual bus is in-process only). Each process writes its own MCAP into
 `--out` (plant.mcap, controller.mcap).
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations

@@ -5,4 +5,7 @@ configuration (socketcan, pcan, kvaser, gs_usb, virtual, ...), plus `zenoh`
 (`zenoh_bus.ZenohBus`, registered as the `can.interface` entry point `zenoh`).
 `zenoh_config` builds loopback-only Zenoh configs; `bridge.CanBridge` forwards frames
 between two buses.
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """

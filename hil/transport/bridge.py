@@ -11,6 +11,9 @@ Loops: a frame the bridge sends on bus B must not come back to it from B, so bot
 must have `receive_own_messages` off (checked). The bridge never stamps frames: the
 destination bus does what its interface does with `msg.timestamp` (ZenohBus carries it as
 the sender timestamp).
+
+Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
 from __future__ import annotations
