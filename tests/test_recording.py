@@ -11,6 +11,7 @@ import can
 import jsonschema
 import pytest
 from mcap.reader import make_reader
+from recording_samples import T0_WALL, sample_frames
 
 from hil.errors import ConfigError, TruncatedRecordingError
 from hil.recording import (
@@ -25,21 +26,6 @@ from hil.recording import (
     recover,
 )
 from hil.recording import schemas as S
-
-T0_WALL = 1_700_000_000_000_000_000
-
-
-def sample_frames() -> list[can.Message]:
-    return [
-        can.Message(arbitration_id=0x080, is_extended_id=False, data=b""),  # SYNC
-        can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(8))),
-        can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\xff\x00\x7f"),
-        can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=4),
-        can.Message(arbitration_id=0x222, is_extended_id=False, is_fd=True, bitrate_switch=True,
-                    error_state_indicator=True, data=bytes(range(64))),
-        can.Message(arbitration_id=0x333, is_extended_id=False, is_fd=True, data=bytes(range(12))),
-        can.Message(is_error_frame=True, arbitration_id=0, is_extended_id=False, data=b""),
-    ]
 
 
 def write_full(path: Path) -> list[can.Message]:
