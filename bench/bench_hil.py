@@ -80,6 +80,9 @@ def run(quick: bool = False) -> BenchReport:
             ("virtual (threads, one process)", ("--transport", "virtual")),
             ("zenoh, both processes on CPU 0", ("--transport", "zenoh", "--cpus", "0,0")),
             ("zenoh, unpinned", ("--transport", "zenoh", "--cpus", "none")),
+            ("zenoh, plant CPU 1 / controller CPU 0", ("--transport", "zenoh", "--cpus", "1,0")),
+            ("zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us",
+             ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0")),
         ):
             s, mcap = _run(Path(tmp) / f"ls{len(speeds)}", "--set", f"scenario.duration_s={dur_ls}", *argv)
             rtt, _ = _cycle_stats(mcap)
@@ -89,34 +92,42 @@ def run(quick: bool = False) -> BenchReport:
                          f"{rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
                          f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
                          f"{s.get('plant_rss_growth_kib_min', '')} |")
-        best = speeds["zenoh, both processes on CPU 0"]
-        rows.append(BenchRow("lock-step over Zenoh (CPU 0), sim s per wall s", best, "x real time",
+        best_name = max((n for n in speeds if n.startswith("zenoh")), key=lambda n: speeds[n])
+        best = speeds[best_name]
+        rows.append(BenchRow(f"lock-step over Zenoh ({best_name[7:]}), sim s per wall s", best, "x real time",
                              baseline=ref_speed, baseline_name="in-process closed loop", goal=">= 3",
                              met=best >= 3.0))
         # Real time: plant and controller on their own CPUs; a late sample is used (and
-        # counted), the run stops only after 20 cycles without feedback.
-        s, mcap = _run(Path(tmp) / "rt", "--set", f"scenario.duration_s={dur_rt}", "--transport", "zenoh",
-                       "--mode", "realtime", "--fifo", "80", "--cpus", "1,0", "--watchdog-cycles", "20",
-                       allow_stop=True)
-        rtt, jit = _cycle_stats(mcap)
-        cycles = int(s.get("cycles", 0))  # type: ignore[call-overload]
-        overruns = int(s.get("overruns", 0))  # type: ignore[call-overload]
-        missing = int(s.get("missing_feedback_cycles", 0))  # type: ignore[call-overload]
-        rows.append(BenchRow(f"real time 1 kHz over Zenoh, {dur_rt:g} s: wake-up jitter p99", jit.p99_us, "us",
-                             goal="< 100", met=jit.p99_us < 100.0))
-        rows.append(BenchRow("real time 1 kHz: overruns", 100.0 * overruns / max(cycles, 1), "% of cycles",
-                             goal="< 0.1", met=overruns / max(cycles, 1) < 0.001))
-        rows.append(BenchRow("real time 1 kHz: cycles with late feedback (used, counted)",
-                             100.0 * missing / max(cycles, 1), "% of cycles"))
-        table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, plant CPU 1 / controller CPU 0, {dur_rt:g} s | | {rtt.median_us:.0f} | "
-                     f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
-                     f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
-                     f"{s.get('plant_rss_growth_kib_min', '')} |")
-        if s.get("outcome") != "completed":
-            notes.append(f"the real-time run ended early: {s.get('outcome')}: {s.get('reason')}")
-        notes.append(f"real-time jitter: median {jit.median_us:.1f} us, p99 {jit.p99_us:.1f} us, "
-                     f"p99.9 {jit.p999_us:.1f} us, max {jit.max_us:.0f} us over {cycles} cycles; "
-                     f"{overruns} overruns, {missing} cycles whose feedback came after its due time")
+        # counted), the run stops only after 20 cycles without feedback. Side by side: the
+        # kernel's idle states as they are, and PM QoS 0 us (idle CPUs poll, as cyclictest
+        # asks); the goals are judged on the second, the documented real-time set-up.
+        for label, extra in (("default CPU idle", ()), ("PM QoS 0 us", ("--cpu-dma-latency-us", "0"))):
+            s, mcap = _run(Path(tmp) / f"rt{len(table)}", "--set", f"scenario.duration_s={dur_rt}",
+                           "--transport", "zenoh", "--mode", "realtime", "--fifo", "80", "--cpus", "1,0",
+                           "--watchdog-cycles", "20", *extra, allow_stop=True)
+            rtt, jit = _cycle_stats(mcap)
+            cycles = int(s.get("cycles", 0))  # type: ignore[call-overload]
+            overruns = int(s.get("overruns", 0))  # type: ignore[call-overload]
+            missing = int(s.get("missing_feedback_cycles", 0))  # type: ignore[call-overload]
+            goal = bool(extra)
+            rows.append(BenchRow(f"real time 1 kHz over Zenoh, {label}, {dur_rt:g} s: wake-up jitter p99",
+                                 jit.p99_us, "us", goal="< 100" if goal else "",
+                                 met=(jit.p99_us < 100.0) if goal else None))
+            rows.append(BenchRow(f"real time 1 kHz, {label}: overruns", 100.0 * overruns / max(cycles, 1),
+                                 "% of cycles", goal="< 0.1" if goal else "",
+                                 met=(overruns / max(cycles, 1) < 0.001) if goal else None))
+            rows.append(BenchRow(f"real time 1 kHz, {label}: cycles with late feedback (used, counted)",
+                                 100.0 * missing / max(cycles, 1), "% of cycles"))
+            table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, plant CPU 1 / controller CPU 0, {label}, "
+                         f"{dur_rt:g} s | | {rtt.median_us:.0f} | "
+                         f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
+                         f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
+                         f"{s.get('plant_rss_growth_kib_min', '')} |")
+            if s.get("outcome") != "completed":
+                notes.append(f"the real-time run ({label}) ended early: {s.get('outcome')}: {s.get('reason')}")
+            notes.append(f"real-time jitter ({label}): median {jit.median_us:.1f} us, p99 {jit.p99_us:.1f} us, "
+                         f"p99.9 {jit.p999_us:.1f} us, max {jit.max_us:.0f} us over {cycles} cycles; "
+                         f"{overruns} overruns, {missing} cycles whose feedback came after its due time")
     notes.append("lock-step runs record both processes to MCAP (as users run them); socketcan/vcan "
                  "numbers come from bench/bench_vm.py inside the VM")
     return BenchReport("Two-process HIL: lock-step speed, round trip, real-time jitter", tuple(rows),

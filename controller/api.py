@@ -2,8 +2,8 @@
 
 `Measurement` is what the controller process decodes from the wire each cycle; a
 `Controller` is pure (no I/O, no clocks, no sleeping): all its state is explicit in the
-object and advances only through `update`. `internals()` is for recording and plots and is
-off the hot path (it copies). `Measurement` is defined in `hil/sensors.py` (beside its
+object and advances only through `update`. `internals()` is for recording and plots: it returns
+views valid until the next `update` (a caller that keeps them copies them). `Measurement` is defined in `hil/sensors.py` (beside its
 decoder, so hil never imports controller) and re-exported here.
 """
 

@@ -46,14 +46,16 @@ class ImpedanceController:
         return tau
 
     def internals(self) -> Mapping[str, np.ndarray]:
+        """Views of the current internals, valid until the next `update` (copy to keep them):
+        the HIL records every cycle and packs them into one buffer itself."""
         o, i = self.outer, self.inner
         return {
-            "X": i.x_task(), "Xdot": np.asarray(i.xd).copy(),
-            "X_c": o.x_c.copy(), "X_c_dot": o.xd_c.copy(), "X_c_dd": o.xdd_c.copy(),
-            "X_d": o.x_d.copy(), "F_d": o.f_d.copy(), "F_e_W": i.f_w.copy(),
-            "e": i.e.copy(), "e_dot": np.asarray(i.ed).copy(), "u": np.asarray(i.u).copy(),
-            "H_hat": i.h_hat.copy(), "qdd_est": i.qdd_est.copy(), "Mbar": i.mbar.copy(),
-            "phi": o.phi.copy(), "tau": i.tau.copy(),
+            "X": i.x_task(), "Xdot": np.asarray(i.xd),
+            "X_c": o.x_c, "X_c_dot": o.xd_c, "X_c_dd": o.xdd_c,
+            "X_d": o.x_d, "F_d": o.f_d, "F_e_W": i.f_w,
+            "e": i.e, "e_dot": np.asarray(i.ed), "u": np.asarray(i.u),
+            "H_hat": i.h_hat, "qdd_est": i.qdd_est, "Mbar": i.mbar,
+            "phi": o.phi, "tau": i.tau,
         }
 
 

@@ -17,9 +17,10 @@ frames. The first feedback in which every drive reports OPERATION ENABLED is con
     send RPDOs(u_k) + SYNC on every bus                    # the plant latches, steps, samples
     wait for every TPDO + the F/T frames of cycle k+1
 
-Lock-step mode waits for the feedback (up to `feedback_timeout_s`), so a run is
-deterministic and runs as fast as the machine allows. Real-time mode paces the sends on
-absolute deadlines (`hil.rt.FixedPeriodLoop`), counts late or missing feedback, and stops
+Lock-step mode sends u_k as soon as it is computed and records the cycle while the plant
+steps, then waits for the feedback (up to `feedback_timeout_s`), so a run is
+deterministic and runs as fast as the machine allows. Real-time mode sends u_k on the next
+period's tick, as a fieldbus master sends SYNC, pacing the sends on absolute deadlines (`hil.rt.FixedPeriodLoop`), counts late or missing feedback, and stops
 the arm when it is missing for `watchdog_cycles` cycles. Any error ends in a safe stop:
 quick stop controlword and zero torque to every drive, then the error is raised.
 """
@@ -48,7 +49,7 @@ from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
-from hil.recording.schemas import ControllerCycle, JointState, TaskState, Wrench
+from hil.recording.schemas import ControllerCycle, JointState, Wrench
 from hil.rt import FixedPeriodLoop, RtConfig
 from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
@@ -105,6 +106,9 @@ class SafetyLimits:
         object.__setattr__(self, "_lo", np.asarray(self.q_lower_rad, dtype=np.float64))
         object.__setattr__(self, "_hi", np.asarray(self.q_upper_rad, dtype=np.float64))
         object.__setattr__(self, "_dq", np.asarray(self.max_dq_rad_s, dtype=np.float64))
+        object.__setattr__(self, "_lo_l", [float(x) for x in self.q_lower_rad])
+        object.__setattr__(self, "_hi_l", [float(x) for x in self.q_upper_rad])
+        object.__setattr__(self, "_dq_l", [float(x) for x in self.max_dq_rad_s])
 
     def check(self, k: int, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
               period_s: float, q_prev: np.ndarray | None = None) -> str | None:
@@ -112,6 +116,39 @@ class SafetyLimits:
 
         With `q_prev`, an encoder plausibility check too: a joint cannot move more than twice
         its velocity limit allows in one period (a corrupt or spoofed position frame)."""
+        # Every cycle passes this on Python floats (six joints: cheaper than a dozen numpy
+        # calls); only a cycle that fails one test goes through `_explain` for the message.
+        lo: list[float] = self._lo_l  # type: ignore[attr-defined]
+        hi: list[float] = self._hi_l  # type: ignore[attr-defined]
+        dq_max: list[float] = self._dq_l  # type: ignore[attr-defined]
+        q = meas.q_rad.tolist()
+        if q_prev is not None and dq_max:
+            scale = 2.0 * period_s
+            for a, b, m in zip(q, q_prev.tolist(), dq_max, strict=True):
+                if abs(a - b) > scale * m + 1e-6:
+                    return self._explain(k, meas, u, u_prev, period_s, q_prev)
+        if self.max_contact_force_n > 0:
+            fx, fy, fz = meas.wrench_S[:3].tolist()
+            if math.sqrt(fx * fx + fy * fy + fz * fz) > self.max_contact_force_n:
+                return self._explain(k, meas, u, u_prev, period_s, q_prev)
+        if lo:
+            for a, low, high in zip(q, lo, hi, strict=True):
+                if a < low or a > high:
+                    return self._explain(k, meas, u, u_prev, period_s, q_prev)
+        if dq_max:
+            for d, m in zip(meas.dq_rad_s.tolist(), dq_max, strict=True):
+                if abs(d) > m:
+                    return self._explain(k, meas, u, u_prev, period_s, q_prev)
+        if self.max_torque_rate_nm_s > 0 and u_prev is not None:
+            lim = self.max_torque_rate_nm_s
+            for a, b in zip(u.tolist(), u_prev.tolist(), strict=True):
+                if abs(a - b) / period_s > lim:
+                    return self._explain(k, meas, u, u_prev, period_s, q_prev)
+        return None
+
+    def _explain(self, k: int, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
+                 period_s: float, q_prev: np.ndarray | None) -> str | None:
+        """`check`'s message for the first violated limit (numpy, as the limits are stated)."""
         lo: np.ndarray = self._lo  # type: ignore[attr-defined]
         hi: np.ndarray = self._hi  # type: ignore[attr-defined]
         dq_max: np.ndarray = self._dq  # type: ignore[attr-defined]
@@ -202,6 +239,8 @@ class ControllerNode:
         self.sdo_timeout_s = sdo_timeout_s
         self.keep_wire_log = keep_wire_log
         self._next_heartbeat_ns = 0
+        self._task_keys: tuple[str, ...] = ()
+        self._task_layout: tuple[tuple[str, int], ...] = ()
         self.cycles = [
             _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
                       velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
@@ -499,15 +538,14 @@ class ControllerNode:
                    topic="/controller/wrench_measured")
         if self.record_internals:
             ints = self.controller.internals()
-
-            def vec(name: str) -> tuple[float, ...]:
-                v = ints.get(name)
-                return () if v is None else tuple(np.ravel(v).tolist())
-
-            extra = {key: tuple(np.ravel(v).tolist()) for key, v in ints.items()
-                     if key not in ("X", "X_c", "X_d", "F_d")}
-            rec.task_state(TaskState(mono, wall, k, vec("X"), vec("X_c"), vec("X_d"), vec("F_d"),
-                                     extra), topic="/controller/task_state")
+            keys = tuple(ints)
+            if keys != self._task_keys:
+                self._task_keys = keys
+                self._task_layout = tuple((key, int(np.size(v))) for key, v in ints.items())
+            # One float64 buffer; the writer process splits it into the TaskState.
+            flat = np.concatenate([np.ravel(v) for v in ints.values()]).astype(np.float64, copy=False)
+            rec.task_state_packed("/controller/task_state", mono, wall, k, self._task_layout,
+                                  flat.tobytes())
 
     def run(self, n_cycles: int) -> ControlResult:
         """Set up, then `n_cycles` control cycles; always ends torque-off (finish or safe stop)."""
@@ -531,6 +569,7 @@ class ControllerNode:
         missing_cycles = 0
         progress_every = max(1, n_cycles // 50)
         overruns = 0
+        sent_ns = cycle_sync_ns = 0
         t_start = time.perf_counter()
         k = 0
         try:
@@ -539,8 +578,8 @@ class ControllerNode:
                 fb_ns: int | None = time.monotonic_ns()
                 due = 1 << 62  # cycle 0's sample came with the enable sequence: never late
                 if k > 0:
-                    self._send_cycle(cmd)  # the command of cycle k-1
                     if pacing:
+                        self._send_cycle(cmd)  # the command of cycle k-1, on the period's tick
                         # Due before the next deadline (minus compute headroom). Later feedback
                         # is still this cycle's sample (the plant's time advances per SYNC): use
                         # it, count it late (the loop then overruns and skips a slot), and stop
@@ -583,23 +622,33 @@ class ControllerNode:
                 u_prev = u
                 cmd = self.sensors.encode_command(u)
                 compute_ns = time.monotonic_ns() - c0
+                for c in self.cycles:
+                    self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+                if not pacing:
+                    # Lock-step: the command goes out now and the plant steps while this
+                    # process records the cycle (recording is off the round trip).
+                    sent_ns = time.monotonic_ns()
+                    self._send_cycle(cmd)
                 if n_log:
                     cmd_log[k] = cmd
                     q_log[k] = fb.position_counts
                 if timing.overrun:
                     overruns += 1
                 self._record(k, meas, u, ControllerCycle(
-                    k, timing.scheduled_ns, timing.woke_ns, compute_ns, fb_ns, timing.overrun,
+                    # Lock-step: the cycle's SYNC left at the end of the previous cycle; its
+                    # time is the "wake" the report measures the round trip from.
+                    k, timing.scheduled_ns, timing.woke_ns if pacing or k == 0 else cycle_sync_ns,
+                    compute_ns, fb_ns, timing.overrun,
                     overruns, 0, 1 if (pacing and fb_ns is not None and fb_ns > due) else 0))
-                for c in self.cycles:
-                    self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+                cycle_sync_ns = sent_ns  # the SYNC of cycle k + 1
                 self.cycles_done = k + 1
                 self.missing_cycles_done = missing_cycles
                 self.overruns_done = overruns
                 if self.progress is not None and (k + 1) % progress_every == 0:
                     self.progress(k + 1, n_cycles)
             # The last command goes out too, so the plant steps n_cycles times like the closed loop.
-            self._send_cycle(cmd)
+            if pacing:
+                self._send_cycle(cmd)
             self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
         except BaseException as exc:
             self.safe_stop(f"{type(exc).__name__}: {exc}")

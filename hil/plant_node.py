@@ -17,6 +17,12 @@ drive leaves OPERATION ENABLED afterwards, the joints' holding brakes hold the a
 is not stepped and velocity reads zero. The F/T noise generator is drawn only in control
 cycles, so the noise sequence matches the closed loop's. The node ends when the master
 puts every drive in NMT STOPPED after the run, or when SYNCs stop for `idle_timeout_s`.
+
+vcan and Zenoh deliver a frame at once. With `bus_timing` the replies leave when a real bus
+of the layout would have delivered them (the master's frames of the cycle, then the replies
+serialised by arbitration: `hil.fieldbus.layout.BusTimeModel`), so a real-time run shows
+the feedback latency of the bus a robot would have, and a bus too slow for the period
+shows up as late feedback. Heartbeats, EMCY and SDO answers are sent at once.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
 from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample
 from hil.fieldbus.ftsensor import FtSensorEmulator
-from hil.fieldbus.layout import Layout
+from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import JointState, PlantCycle, Wrench
 from hil.scenario import Scenario
@@ -99,7 +105,8 @@ class PlantNode:
 
     def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet, plant: PlantLike,
                  sensors: SensorSuite, *, recorder: Recorder | None = None,
-                 rpdo_timeout_syncs: int = 0, sync_timeout_ms: int = 0) -> None:
+                 rpdo_timeout_syncs: int = 0, sync_timeout_ms: int = 0,
+                 bus_timing: bool = False) -> None:
         check_ft_scaling(layout, sensors)
         if layout.n_joints != 6:
             raise ConfigError(f"layout {layout.name} has {layout.n_joints} joints; the arm has 6")
@@ -132,6 +139,14 @@ class PlantNode:
             b.name: {base + n for n in b.node_ids for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE)}
             | ({b.fd_command_id} if b.fd_packed else set())
             for b in layout.buses}
+        # Bus timing model (opt-in): each reply frame leaves when a real bus would have
+        # delivered it (see `_release_times`), instead of at once as vcan / Zenoh do.
+        self.bus_timing = bus_timing
+        self._bus_cfg = {b.name: b for b in layout.buses}
+        self._time_models = {b.name: BusTimeModel(b) for b in layout.buses}
+        self._cmd_bus_ns: dict[str, float] = {b.name: 0.0 for b in layout.buses}
+        self._sync_rx_ns: dict[str, int] = {b.name: 0 for b in layout.buses}
+        self._sync_cmd_ns: dict[str, float] = {b.name: 0.0 for b in layout.buses}
         self.k = -1  # control cycle index; -1 until every drive is enabled
         self.syncs = 0
         self._y: Any = None
@@ -143,13 +158,15 @@ class PlantNode:
         torques = np.array([d.latch() for d in self.drives], dtype=np.int64)
         enabled = all(d.state == State.OPERATION_ENABLED for d in self.drives)
         step_ns = 0
+        tau_nm: np.ndarray | None = None
         if self.k < 0:
             if enabled:
                 self.k = 0
                 self._braked = False
         elif enabled and not self._braked:
             s0 = time.monotonic_ns()
-            self._y = self.plant.step(self.sensors.decode_command(torques), self.period_s)
+            tau_nm = self.sensors.decode_command(torques)
+            self._y = self.plant.step(tau_nm, self.period_s)
             step_ns = time.monotonic_ns() - s0
             self.k += 1
         else:
@@ -171,20 +188,50 @@ class PlantNode:
             out[self.joint_bus[j]] += d.sample(JointSample(int(wire.position_counts[j]),
                                                            int(wire.velocity_counts_s[j]), None))
         out[self.ft_bus] += self.ft.sample([int(c) for c in wire.ft_counts])
-        for name, frames in out.items():
-            self.buses.send_all(name, frames)
+        if self.bus_timing:
+            self._send_timed(out)
+        else:
+            for name, frames in out.items():
+                self.buses.send_all(name, frames)
         if self.recorder is not None:
             now_wall = time.time_ns()
             self.recorder.plant_cycle(PlantCycle(self.k, t0, step_ns), wall_ns=now_wall)
             if self.k >= 0:
                 mono = time.monotonic_ns()
-                tau = self.sensors.decode_command(torques)
+                tau = self.sensors.decode_command(torques) if tau_nm is None else tau_nm
                 self.recorder.joint_state(JointState(mono, now_wall, JOINT_NAMES, tuple(q.tolist()),
                                                      tuple(dq.tolist()), tuple(tau.tolist())),
                                           topic="/plant/joint_state")
                 self.recorder.wrench(Wrench(mono, now_wall, "world",
                                             tuple(np.asarray(y.wrench_W).tolist())),
                                      topic="/plant/wrench_true")
+
+    def _release_times(self, out: Mapping[str, list[can.Message]]) -> list[tuple[int, str, can.Message]]:
+        """When each reply frame would be delivered on a real bus, monotonic ns, in send order.
+
+        The master's frames of the cycle (RPDOs, then SYNC or the FD command frame) reached
+        us instantly; on the bus they would have taken `_sync_cmd_ns`, so the SYNC is
+        delivered that long after its arrival here, and the replies queue behind it, by
+        arbitration (`BusTimeModel`). Buses run in parallel."""
+        timed: list[tuple[int, str, can.Message]] = []
+        for name, frames in out.items():
+            if not frames:
+                continue
+            t_sync = self._sync_rx_ns[name] + round(self._sync_cmd_ns[name])
+            for t_rel, msg in self._time_models[name].deliveries([(0, m) for m in frames]):
+                timed.append((t_sync + t_rel, name, msg))
+        timed.sort(key=lambda t: t[0])
+        return timed
+
+    def _send_timed(self, out: Mapping[str, list[can.Message]]) -> None:
+        """Send each reply at its modelled delivery time (sleep, then spin the last 150 us)."""
+        for t_ns, name, msg in self._release_times(out):
+            left = t_ns - time.monotonic_ns()
+            if left > 300_000:
+                time.sleep((left - 150_000) * 1e-9)
+            while time.monotonic_ns() < t_ns:
+                pass
+            self.buses.send_all(name, [msg])
 
     def _expected(self, bus_name: str, msg: can.Message) -> bool:
         """Frames a drive or the sensor on this bus listens to; everything else is foreign."""
@@ -238,7 +285,13 @@ class PlantNode:
             if bus_host is None:
                 continue
             host = bus_host
+            if self.bus_timing:
+                self._cmd_bus_ns[bus_name] += self._bus_cfg[bus_name].message_time_ns(msg)
             if host.is_sync(msg):
+                if self.bus_timing:
+                    self._sync_rx_ns[bus_name] = time.monotonic_ns()
+                    self._sync_cmd_ns[bus_name] = self._cmd_bus_ns[bus_name]
+                    self._cmd_bus_ns[bus_name] = 0.0
                 valid, emcy = host.check_sync(msg)
                 if emcy:
                     self.buses.send_all(bus_name, emcy)

@@ -12,7 +12,7 @@ skipped slots, so the schedule stays on the grid. Timings go into preallocated n
 buffers (nothing grows per cycle) and summarise into `hil.benchreport.LatencyStats`.
 `pacing=False` runs the same cycles back to back (lock-step mode: the caller's wait for
 feedback paces the loop), still recording timings. `apply_process_rt` applies CPU
-affinity, SCHED_FIFO, mlockall and timer slack, and reports per step whether it was
+affinity, SCHED_FIFO, mlockall, timer slack and a PM QoS CPU latency, and reports per step whether it was
 applied or what to do when it was not permitted. The clock and the sleep are injectable
 so the scheduling logic is tested on a fake clock, not by timing a noisy VM.
 """
@@ -73,6 +73,9 @@ class RtConfig:
     pacing: bool = True  # False: no deadlines, cycles back to back (lock-step mode), timings still kept
     sleep_method: SleepMethod = "clock_nanosleep"  # absolute ctypes clock_nanosleep or time.sleep
     required: bool = False  # True: a requested setting that cannot be applied raises RtSetupError
+    # PM QoS: hold /dev/cpu_dma_latency at this many us while the process lives (0: idle CPUs
+    # poll instead of halting, as cyclictest requests); None = leave the CPU idle states alone.
+    cpu_dma_latency_us: int | None = None
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -93,6 +96,8 @@ class RtConfig:
             # prctl(PR_SET_TIMERSLACK, 0) means "reset to the default 50 us", not "zero".
             raise ConfigError(f"RtConfig.timer_slack_ns={self.timer_slack_ns}: must be >= 1 ns "
                               f"(0 would reset the kernel default of 50 us) or None")
+        if self.cpu_dma_latency_us is not None and self.cpu_dma_latency_us < 0:
+            raise ConfigError(f"RtConfig.cpu_dma_latency_us={self.cpu_dma_latency_us}: >= 0 us or None")
         if self.overrun_policy not in ("skip", "catch_up"):
             raise ConfigError(f"RtConfig.overrun_policy={self.overrun_policy!r}: 'skip' or 'catch_up'")
         if self.sleep_method not in ("clock_nanosleep", "time_sleep"):
@@ -234,6 +239,43 @@ def _apply_sched_fifo(cfg: RtConfig) -> RtStep:
                                    f"(threads it creates inherit it)")
 
 
+# The open /dev/cpu_dma_latency file: the kernel keeps the request while it stays open.
+_PM_QOS_FD: list[int] = []
+PM_QOS_PATH = Path("/dev/cpu_dma_latency")
+
+
+def hold_cpu_dma_latency(latency_us: int, path: Path = PM_QOS_PATH) -> RtStep:
+    """PM QoS request: no CPU idle state with an exit latency above `latency_us` for as long
+    as this process lives. On this VM kind an idle vCPU halts, and waking a halted vCPU for a
+    frame from the other one cost ~100 us of each cross-CPU hand-over; at 0 the idle loop
+    polls (measured by bench/bench_hil.py). System-wide: it holds for every process."""
+    name = "cpu_dma_latency"
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except PermissionError as exc:
+        return RtStep(name, "not permitted", f"open({path}): {exc}; run as root, or let this user "
+                                             f"write it (a udev rule giving the group write access)")
+    except OSError as exc:
+        return RtStep(name, "failed", f"open({path}): {exc}; this kernel has no PM QoS device "
+                                      f"(CONFIG_PM); keep the default idle states")
+    try:
+        os.write(fd, int(latency_us).to_bytes(4, "little", signed=True))
+    except OSError as exc:
+        os.close(fd)
+        return RtStep(name, "failed", f"write({path}, {latency_us}): {exc}")
+    for old in _PM_QOS_FD:  # a new request replaces this process's previous one
+        os.close(old)
+    _PM_QOS_FD[:] = [fd]
+    return RtStep(name, "applied", f"{latency_us} us held while this process runs "
+                                   f"(idle CPUs {'poll' if latency_us == 0 else 'stay in shallow states'})")
+
+
+def _apply_pm_qos(cfg: RtConfig) -> RtStep:
+    if cfg.cpu_dma_latency_us is None:
+        return RtStep("cpu_dma_latency", "not requested", "CPU idle states as the kernel chooses")
+    return hold_cpu_dma_latency(cfg.cpu_dma_latency_us)
+
+
 def apply_process_rt(cfg: RtConfig) -> RtSetupReport:
     """Apply the real-time settings `cfg` asks for to the calling thread / process.
 
@@ -244,7 +286,7 @@ def apply_process_rt(cfg: RtConfig) -> RtSetupReport:
     """
     # mlockall before SCHED_FIFO: faulting every page in can take a while, better not as RT.
     steps = (_apply_timer_slack(cfg), _apply_affinity(cfg), _apply_mlockall(cfg),
-             _apply_sched_fifo(cfg))
+             _apply_pm_qos(cfg), _apply_sched_fifo(cfg))
     report = RtSetupReport(steps=steps, rt_throttle=_rt_throttle_setting())
     for s in steps:
         if s.status == "applied":

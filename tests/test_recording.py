@@ -109,6 +109,28 @@ def test_typed_iteration_gives_back_what_was_recorded(tmp_path: Path) -> None:
     assert set(rec.topics()) >= {"/can/can0/rx/controller", "/can/can1/tx/controller", "/log"}
 
 
+def test_packed_task_state_reads_back_as_the_task_state(tmp_path: Path) -> None:
+    """The controller ships its internals as one float64 buffer; the file holds the same
+    TaskState as the tuple form, and a layout that disagrees with the buffer is an error."""
+    import numpy as np
+
+    from hil.recording.writer_process import unpack_task_state
+
+    vecs = {"X": np.arange(6.0), "e": np.array([1.5, -2.0, 3.25]), "F_d": np.full(6, 10.0),
+            "Mbar": np.eye(2), "X_c": np.zeros(6), "X_d": -np.ones(6)}
+    layout = tuple((k, v.size) for k, v in vecs.items())
+    buf = np.concatenate([v.ravel() for v in vecs.values()]).tobytes()
+    path = tmp_path / "packed.mcap"
+    with Recorder(path) as rec:
+        assert rec.task_state_packed("/controller/task_state", 5, T0_WALL, 42, layout, buf)
+    (ts,) = open_recording(path).iter_records(S.TASK_STATE)
+    assert (ts.mono_ns, ts.wall_ns, ts.cycle) == (5, T0_WALL, 42)
+    assert tuple(vecs["X"]) == ts.X and ts.F_d == (10.0,) * 6 and ts.X_d == (-1.0,) * 6
+    assert ts.internals == {"e": (1.5, -2.0, 3.25), "Mbar": (1.0, 0.0, 0.0, 1.0)}
+    with pytest.raises(ValueError, match="cycle 42: layout wants 32 values, buffer holds 31"):
+        unpack_task_state(5, T0_WALL, 42, (*layout, ("extra", 1)), buf)
+
+
 def test_encode_frame_matches_json_dumps() -> None:
     m = sample_frames()[4]
     fast = S.encode_frame(S.frame_prefix("b", "rx", "p"), m.arbitration_id, m.is_extended_id, m.is_fd,

@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -389,3 +390,23 @@ def test_privileged_setup_applies_every_step_as_root() -> None:
     assert out["policy_fifo"] and out["affinity"] == [out["cpu"]] and out["slack"] <= 1
     assert out["locked_kib"] > 1000  # the interpreter's pages are locked
     assert out["required_raised"] is False
+
+
+def test_pm_qos_request_is_written_held_and_refused_clearly(tmp_path: Path) -> None:
+    """The PM QoS request is the int32 cyclictest writes; a device that cannot be opened is
+    reported (not raised) with what to do."""
+    from hil import rt
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    step = rt.hold_cpu_dma_latency(0, path=dev)
+    assert step.status == "applied", step.message
+    assert dev.read_bytes() == (0).to_bytes(4, "little")
+    assert len(rt._PM_QOS_FD) == 1  # held open: closing it would drop the request
+    missing = rt.hold_cpu_dma_latency(0, path=tmp_path / "nope")
+    assert missing.status == "failed" and "PM QoS" in missing.message
+    with pytest.raises(ConfigError):
+        RtConfig(cpu_dma_latency_us=-1)
+    for fd in rt._PM_QOS_FD:
+        os.close(fd)
+    rt._PM_QOS_FD.clear()

@@ -55,6 +55,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="fault plan TOML: its [plant] / [controller] table is injected on that "
                         "process's buses (docs/faults.md)")
     p.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
+    p.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
+                   help="PM QoS: hold /dev/cpu_dma_latency at US while running (0: idle CPUs "
+                        "poll, as cyclictest does; cheap hand-overs between CPUs; needs root)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
 
@@ -94,6 +97,17 @@ def sensors_of(sc: Scenario, arm: ArmModel) -> SensorSuite:
         raise ConfigError("ideal sensor models carry float bit patterns and cannot go on a real "
                           "CAN frame; set sensors.*.ideal = false for a HIL run (use `hil sim` for ideal)")
     return SensorSuite.from_config(sc.sensors, arm)
+
+
+def hold_pm_qos(latency_us: int | None) -> None:
+    """--cpu-dma-latency-us: refused cleanly (exit 2) when the device cannot be written."""
+    if latency_us is None:
+        return
+    from hil.rt import hold_cpu_dma_latency
+
+    step = hold_cpu_dma_latency(latency_us)
+    if step.status != "applied":
+        raise ConfigError(f"--cpu-dma-latency-us {latency_us}: {step.status}: {step.message}")
 
 
 def pin_cpu(cpu: int | None) -> None:

@@ -18,6 +18,7 @@ import sys
 
 from hil.apps._common import (
     add_run_arguments,
+    hold_pm_qos,
     layout_of,
     load_arms,
     open_recorder,
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     tune_interpreter()
     pin_cpu(args.cpu)
+    hold_pm_qos(args.cpu_dma_latency_us)
     sc = scenario_of(args)
     layout = layout_of(args, sc)
     arm, ctrl_arm = load_arms(sc)

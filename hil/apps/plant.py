@@ -16,6 +16,7 @@ from typing import Any
 
 from hil.apps._common import (
     add_run_arguments,
+    hold_pm_qos,
     layout_of,
     load_arms,
     open_recorder,
@@ -48,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
     parser.add_argument("--sync-timeout-ms", type=int, default=0,
                         help="drives fault (EMCY 0x8100) when no SYNC arrives for this long (0: off)")
+    parser.add_argument("--bus-timing", choices=("instant", "model"), default="instant",
+                        help="instant: replies leave at once (as vcan / Zenoh deliver); model: each "
+                             "reply leaves when a real bus of the layout would have delivered it")
     parser.add_argument("--summary-json", default=None, help="write the plant's run summary as JSON here")
 
 
@@ -70,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     tune_interpreter()
     pin_cpu(args.cpu)
+    hold_pm_qos(args.cpu_dma_latency_us)
     sc = scenario_of(args)
     layout = layout_of(args, sc)
     arm, _ = load_arms(sc)
@@ -89,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
                          rpdo_timeout_syncs=args.rpdo_timeout_syncs,
-                         sync_timeout_ms=args.sync_timeout_ms)
+                         sync_timeout_ms=args.sync_timeout_ms,
+                         bus_timing=args.bus_timing == "model")
         rss = RssSampler(interval_s=0.5).start()
         try:
             result = node.run(idle_timeout_s=args.idle_timeout)

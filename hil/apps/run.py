@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lock-step: safe stop when a cycle's feedback takes longer, s (default 5)")
     parser.add_argument("--idle-timeout", type=float, default=20.0,
                         help="the plant gives up when no SYNC arrives for this long, s")
+    parser.add_argument("--bus-timing", choices=("instant", "model"), default="instant",
+                        help="plant: replies at once (instant) or when a real bus of the layout "
+                             "would have delivered them (model; for real-time runs)")
     parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
 
 
@@ -85,6 +88,8 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> li
         argv += ["--channels", args.channels]
     if args.bus_config:
         argv += ["--bus-config", args.bus_config]
+    if args.cpu_dma_latency_us is not None:
+        argv += ["--cpu-dma-latency-us", str(args.cpu_dma_latency_us)]
     if args.verbose:
         argv.append("-v")
     return argv
@@ -164,7 +169,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs),
                   "--idle-timeout", str(args.idle_timeout),
                   "--summary-json", str(out / "plant_summary.json"),
-                  "--sync-timeout-ms", str(args.sync_timeout_ms)]
+                  "--sync-timeout-ms", str(args.sync_timeout_ms), "--bus-timing", args.bus_timing]
     if args.fmu is not None:
         plant_argv += ["--fmu", str(args.fmu)]
     ctrl_argv = ["control", *common, "--controller", args.controller, "--mode", args.mode,
@@ -288,7 +293,8 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         try:
             PlantNode(sc, layout, pbus, plant, sensors, recorder=rec_p,
                       rpdo_timeout_syncs=args.rpdo_timeout_syncs,
-                      sync_timeout_ms=args.sync_timeout_ms).run(idle_timeout_s=args.idle_timeout)
+                      sync_timeout_ms=args.sync_timeout_ms,
+                      bus_timing=args.bus_timing == "model").run(idle_timeout_s=args.idle_timeout)
         except BaseException as exc:
             errors["plant"] = exc
 

@@ -54,8 +54,8 @@ _WRITER_MAIN = "import sys; from hil.recording.writer_process import main; sys.e
 
 log = logging.getLogger(__name__)
 
-_FRAME, _CTRL, _PLANT, _JOINT, _WRENCH, _TASK, _EVENT, _GENERIC, _CHANNEL = (
-    W.FRAME, W.CTRL, W.PLANT, W.JOINT, W.WRENCH, W.TASK, W.EVENT, W.GENERIC, W.CHANNEL)
+_FRAME, _CTRL, _PLANT, _JOINT, _WRENCH, _TASK, _EVENT, _GENERIC, _CHANNEL, _TASK_PACKED = (
+    W.FRAME, W.CTRL, W.PLANT, W.JOINT, W.WRENCH, W.TASK, W.EVENT, W.GENERIC, W.CHANNEL, W.TASK_PACKED)
 _F_SETPIPE_SZ = 1031  # Linux fcntl: grow the pipe so bursts never wait for the writer
 _PIPE_SIZE = 1 << 20
 _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
@@ -83,6 +83,9 @@ class RecorderConfig:
     slice_records: int = 32  # unused since the writer is a process (kept for old configs)
     stats_interval_ms: int = 1000  # how often a RecorderStats record is written
     cpu: int | None = None  # pin the writer process to this CPU (None: leave as is)
+    # Niceness of the writer process: it shares a CPU with the other HIL process's loop and
+    # must give way to it at once; 0 keeps the parent's. Raising it needs no privilege.
+    writer_nice: int = 10
     batch_records: int = 64  # ship a batch to the writer after this many records
     ship_interval_ms: int = 20  # ... or at the latest this long after the first of a batch
 
@@ -95,6 +98,8 @@ class RecorderConfig:
             raise ConfigError(f"Recorder compression={self.compression!r}: choose from {list(W.COMPRESSION)}")
         if self.slice_records < 1:
             raise ConfigError(f"Recorder slice_records={self.slice_records}: must be >= 1")
+        if not 0 <= self.writer_nice <= 19:
+            raise ConfigError(f"Recorder writer_nice={self.writer_nice}: must be 0..19")
         if self.batch_records < 1:
             raise ConfigError(f"Recorder batch_records={self.batch_records}: must be >= 1")
         if self.ship_interval_ms < 1:
@@ -184,7 +189,7 @@ class Recorder:
         self._error: BaseException | None = None
         self._last_ship_ns = time.monotonic_ns()
         header_cfg = {k: getattr(cfg, k) for k in ("chunk_size", "flush_every_n", "flush_interval_ms",
-                                                    "queue_max", "compression", "stats_interval_ms", "cpu")}
+                                                    "queue_max", "compression", "stats_interval_ms", "cpu", "writer_nice")}
         md = {str(n): {str(k): str(v) for k, v in e.items()} for n, e in (metadata or {}).items()}
         att = [(str(n), str(t), bytes(d)) for n, t, d in attachments]
         self._out.append(W.encode_message(("H", header_cfg, md, att)))
@@ -303,6 +308,13 @@ class Recorder:
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
         return self._put((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
                                          dict(t.internals))))
+
+    def task_state_packed(self, topic: str, mono_ns: int, wall_ns: int, cycle: int,
+                          layout: tuple[tuple[str, int], ...], values: bytes) -> bool:
+        """A TaskState as one float64 buffer (`layout`: each vector's name and length, in
+        buffer order; X, X_c, X_d, F_d become the fields, the rest the internals). The
+        writer process splits it: the control loop pays one copy, not a tuple per vector."""
+        return self._put((_TASK_PACKED, topic, (mono_ns, wall_ns, cycle, layout, values)))
 
     def event(self, kind: str, message: str, *, level: str = "info", process: str = "",
               count: int = 1) -> bool:

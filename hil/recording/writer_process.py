@@ -29,6 +29,7 @@ so a SIGKILL of the writer itself loses at most the unfinished chunk.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import ctypes
 import marshal
@@ -50,7 +51,7 @@ PROFILE = ""  # no ROS profile: plain JSON channels
 LIBRARY = "hil-iftc recorder"
 
 # Record kinds (first tuple element); small ints compare fastest.
-FRAME, CTRL, PLANT, JOINT, WRENCH, TASK, EVENT, GENERIC, CHANNEL = range(9)
+FRAME, CTRL, PLANT, JOINT, WRENCH, TASK, EVENT, GENERIC, CHANNEL, TASK_PACKED = range(10)
 COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 MSG_HEADER = struct.Struct("<IB")  # payload length, codec
@@ -62,6 +63,24 @@ _ERROR_OFFSET = STATUS.size
 
 _FLAGS = S.FRAME_FLAGS
 _TEMPLATES = S.FRAME_TEMPLATES
+
+
+def unpack_task_state(mono_ns: int, wall_ns: int, cycle: int, layout: tuple[tuple[str, int], ...],
+                      values: bytes) -> S.TaskState:
+    """A TaskState from `Recorder.task_state_packed`: `values` is float64 native order,
+    `layout` names each vector and its length in buffer order."""
+    flat = array.array("d")
+    flat.frombytes(values)
+    if sum(n for _, n in layout) != len(flat):
+        raise ValueError(f"packed task state of cycle {cycle}: layout wants "
+                         f"{sum(n for _, n in layout)} values, buffer holds {len(flat)}")
+    vecs: dict[str, tuple[float, ...]] = {}
+    off = 0
+    for name, n in layout:
+        vecs[name] = tuple(flat[off:off + n])
+        off += n
+    x, x_c, x_d, f_d = (vecs.pop(k, ()) for k in ("X", "X_c", "X_d", "F_d"))
+    return S.TaskState(mono_ns, wall_ns, cycle, x, x_c, x_d, f_d, vecs)
 
 
 def encode_message(obj: Any) -> bytes:
@@ -189,6 +208,9 @@ class RecordWriter:
             elif kind == TASK:
                 ts = S.TaskState(*item[2])
                 add(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
+            elif kind == TASK_PACKED:
+                ts = unpack_task_state(*item[2])
+                add(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
             elif kind == EVENT:
                 self._event(S.Event(*item[1]))
             elif kind == GENERIC:
@@ -308,6 +330,10 @@ def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
                 if cpu is not None:
                     with contextlib.suppress(OSError):
                         os.sched_setaffinity(0, {int(cpu)})
+                nice = int(cfg.get("writer_nice") or 0)
+                if nice > 0:
+                    with contextlib.suppress(OSError):
+                        os.setpriority(os.PRIO_PROCESS, 0, nice)
             elif tag == "X":
                 assert writer is not None, "close before header"
                 _, enq, dropped, high = msg
