@@ -32,6 +32,7 @@ BENCHMARKS: dict[str, str] = {
     "hil": "bench_hil.py",
     "vm": "bench_vm.py",  # boots the qemu VM: vcan beside Zenoh inside it
     "recording": "bench_recording.py",
+    "wake": "bench_wake.py",
 }
 
 

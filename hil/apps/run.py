@@ -48,9 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder for the MCAP files (default out/<scenario>_<controller>_<transport>)")
     parser.add_argument("--no-record", action="store_true", help="do not write MCAP files")
-    parser.add_argument("--cpus", default="0,0",
-                        help="CPU of the plant and of the controller, e.g. 0,1; 'none' to leave "
-                             "them unpinned (default 0,0: one CPU, the cheapest hand-over here)")
+    parser.add_argument("--cpus", default="auto",
+                        help="CPU of the plant and of the controller, e.g. 1,0; 'none' to leave "
+                             "them unpinned; 'auto' (default): plant on CPU 1 and controller on "
+                             "CPU 0 with PM QoS 0 us when /dev/cpu_dma_latency is writable (each "
+                             "keeps its caches, hand-overs stay cheap), else both on CPU 0")
     parser.add_argument("--timeout", type=float, default=None,
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
     parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
@@ -74,7 +76,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
 
 
-def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> list[str]:
+def placement(args: argparse.Namespace) -> tuple[int | None, int | None, int | None]:
+    """(plant CPU, controller CPU, PM QoS latency us) for `--cpus` / `--cpu-dma-latency-us`.
+
+    Measured here (bench/bench_hil.py): two CPUs without PM QoS are the slowest lock-step
+    set-up (waking the halted vCPU costs each hand-over ~100 us), one CPU for both is next
+    (the processes evict each other's caches), two CPUs with PM QoS 0 us the fastest."""
+    pm = args.cpu_dma_latency_us
+    if args.cpus != "auto":
+        return (*_cpus(args.cpus), pm)
+    n = os.cpu_count() or 1
+    if n >= 2 and (pm is not None or os.access("/dev/cpu_dma_latency", os.W_OK)):
+        return 1, 0, 0 if pm is None else pm
+    return 0, 0, pm
+
+
+def describe_placement(cpu_p: int | None, cpu_c: int | None, pm: int | None) -> str:
+    where = "unpinned" if cpu_p is None else f"plant CPU {cpu_p}, controller CPU {cpu_c}"
+    return where + ("" if pm is None else f", PM QoS {pm} us")
+
+
+def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
+                 pm_qos_us: int | None = None) -> list[str]:
     argv = [str(args.scenario)]
     for o in args.overrides:
         argv += ["--set", o]
@@ -88,8 +111,8 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str) -> li
         argv += ["--channels", args.channels]
     if args.bus_config:
         argv += ["--bus-config", args.bus_config]
-    if args.cpu_dma_latency_us is not None:
-        argv += ["--cpu-dma-latency-us", str(args.cpu_dma_latency_us)]
+    if pm_qos_us is not None:
+        argv += ["--cpu-dma-latency-us", str(pm_qos_us)]
     if args.verbose:
         argv.append("-v")
     return argv
@@ -164,8 +187,8 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     if args.transport == "zenoh" and endpoint == "tcp/127.0.0.1:7447" and not args.zenoh_config:
         endpoint = tcp_endpoint(free_tcp_port())  # parallel runs must not share a port
     key_prefix = args.key_prefix if args.key_prefix != "hil/can" else f"hil/can/run{os.getpid()}"
-    common = _common_argv(args, endpoint, key_prefix)
-    cpu_p, cpu_c = _cpus(args.cpus)
+    cpu_p, cpu_c, pm_qos_us = placement(args)
+    common = _common_argv(args, endpoint, key_prefix, pm_qos_us)
     plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs),
                   "--idle-timeout", str(args.idle_timeout),
                   "--summary-json", str(out / "plant_summary.json"),
@@ -243,6 +266,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
         summary = json.loads((out / "summary.json").read_text())
     if (out / "plant_summary.json").is_file():
         summary.update(json.loads((out / "plant_summary.json").read_text()))
+    summary["placement"] = describe_placement(cpu_p, cpu_c, pm_qos_us)
     if failed == "timeout":
         return RunOutcome(124, summary, out, f"run exceeded {timeout:.0f} s and was stopped\n"
                           f"--- controller ---\n{_tail(logs['controller'])}\n--- plant ---\n{_tail(logs['plant'])}")

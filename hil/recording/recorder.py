@@ -8,9 +8,10 @@ the time in a lock-step run, and every GIL re-acquisition of the loop thread (af
 FMU step, a queue wait, a Zenoh put) waited up to the switch interval for it; the loop ran
 at ~0.7x real time with recording against ~1.2x without. So the writer is a child process
 (`hil.recording.writer_process`, its own GIL, pinned to `cpu`), and a record call here
-only appends a tuple of plain values (~0.5-1 us). Every `batch_records` records, or at the
-latest every `ship_interval_ms` (a small timer thread), the batch is marshalled and written
-to the child's stdin pipe in one non-blocking `os.write`; while the pipe is full batches
+only appends a tuple of plain values (~0.5-1 us). Every `ship_interval_ms` a small timer
+thread marshals what is pending (in messages of `batch_records`) and writes it to the
+child's stdin pipe with non-blocking `os.write`s, so the loop thread neither marshals nor
+wakes the writer (it does only if `hot_ship_records` pile up); while the pipe is full batches
 wait in a backlog, so a slow writer never blocks the loop. At most `queue_max` records are
 in flight (enqueued, not yet written by the child); beyond that a record is dropped and
 counted (`dropped`), and the writer records a `queue_overflow` Event plus a RecorderStats
@@ -20,7 +21,7 @@ Crash safety: the writer gets an unbuffered file, so every finished chunk reache
 kernel (the page cache survives a SIGKILL; no fsync needed) the moment it is written.
 Chunks end at `chunk_size` bytes or at the latest every `flush_interval_ms` (or
 `flush_every_n` records). A SIGKILL of the control process loses the records not yet
-shipped (at most one batch or `ship_interval_ms`, far less than a chunk): the writer then
+shipped (at most `ship_interval_ms`, far less than a chunk): the writer then
 sees the end of its input, writes what it got, ends the chunk and leaves the file without
 footer, like any crashed recording; `hil.recording.reader.recover` rewrites it into a
 finished file. Metadata and attachments are written first so they survive too.
@@ -86,8 +87,12 @@ class RecorderConfig:
     # Niceness of the writer process: it shares a CPU with the other HIL process's loop and
     # must give way to it at once; 0 keeps the parent's. Raising it needs no privilege.
     writer_nice: int = 10
-    batch_records: int = 64  # ship a batch to the writer after this many records
-    ship_interval_ms: int = 20  # ... or at the latest this long after the first of a batch
+    batch_records: int = 64  # records per message to the writer (one marshal call each)
+    ship_interval_ms: int = 20  # the timer thread ships what is pending this often
+    # A record call ships itself only when this many records wait (the timer thread is
+    # starved): shipping on the loop thread woke the writer every few cycles and cost
+    # the lock-step run ~20 % of its speed (measured, bench/bench_hil.py).
+    hot_ship_records: int = 4096
 
     def __post_init__(self) -> None:
         if self.chunk_size < 1024:
@@ -102,6 +107,9 @@ class RecorderConfig:
             raise ConfigError(f"Recorder writer_nice={self.writer_nice}: must be 0..19")
         if self.batch_records < 1:
             raise ConfigError(f"Recorder batch_records={self.batch_records}: must be >= 1")
+        if self.hot_ship_records < self.batch_records:
+            raise ConfigError(f"Recorder hot_ship_records={self.hot_ship_records}: must be >= "
+                              f"batch_records={self.batch_records}")
         if self.ship_interval_ms < 1:
             raise ConfigError(f"Recorder ship_interval_ms={self.ship_interval_ms}: must be >= 1")
 
@@ -176,6 +184,7 @@ class Recorder:
         self._pending: deque[tuple[Any, ...]] = deque()
         self._append = self._pending.append
         self._batch_n = cfg.batch_records
+        self._hot_n = cfg.hot_ship_records
         self._queue_max = cfg.queue_max
         self._ship_lock = threading.Lock()
         self._out: deque[bytes] = deque()  # shipped batches the pipe has not taken yet
@@ -263,7 +272,7 @@ class Recorder:
             return False
         self._append(item)
         self.enqueued += 1
-        if len(self._pending) >= self._batch_n:
+        if len(self._pending) >= self._hot_n:
             self._ship_nowait()
         return True
 
@@ -282,7 +291,7 @@ class Recorder:
                       | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
                       m.dlc, b"" if remote else bytes(m.data), mono_ns, wall_ns, hw_ns))
         self.enqueued += 1
-        if len(self._pending) >= self._batch_n:
+        if len(self._pending) >= self._hot_n:
             self._ship_nowait()
         return True
 
@@ -337,13 +346,17 @@ class Recorder:
                 self._ship_lock.release()
 
     def _ship(self) -> None:
-        """Move the pending records into one message and push the backlog into the pipe
-        (caller holds _ship_lock)."""
+        """Move the pending records into messages of at most `batch_records` and push the
+        backlog into the pipe (caller holds _ship_lock). One marshal call holds the GIL
+        throughout, so a big backlog goes in slices: the loop thread gets the GIL back
+        between them."""
         q = self._pending
         n = len(q)
-        if n:
-            popleft = q.popleft
-            records = [popleft() for _ in range(n)]
+        popleft = q.popleft
+        while n > 0:
+            m = min(n, self._batch_n)
+            records = [popleft() for _ in range(m)]
+            n -= m
             in_flight = self.enqueued - self._written_seen
             if in_flight > self.queue_high_water:
                 self.queue_high_water = in_flight
@@ -374,9 +387,8 @@ class Recorder:
 
     def _run_timer(self) -> None:
         interval_s = self.config.ship_interval_ms * 1e-3
-        interval_ns = self.config.ship_interval_ms * 1_000_000
         while not self._stop.wait(interval_s):
-            if (self._pending and time.monotonic_ns() - self._last_ship_ns >= interval_ns) or self._out:
+            if self._pending or self._out:
                 with self._ship_lock:
                     self._ship()
             if self._error is None:
