@@ -15,7 +15,7 @@ import ctypes
 import shutil
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -72,23 +72,38 @@ _FMI2_OK, _FMI2_WARNING = 0, 1
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 
 
+_OUTPUT_FIELDS = ("t_s", "q_rad", "dq_rad_s", "ddq_rad_s2", "tau_applied_nm", "wrench_W", "wrench_S",
+                  "p_WE", "quat_WE", "v_WE", "penetration_m", "energy_kinetic_j", "energy_potential_j")
+if tuple(f.name for f in fields(PlantOutputs)) != _OUTPUT_FIELDS:
+    raise FmuError("hil.fmu: outputs_from_buffer fills PlantOutputs field by field; update _OUTPUT_FIELDS "
+                   "and outputs_from_buffer to the dataclass's new field list")
+_new_record = object.__new__
+_c_double = ctypes.c_double
+
+
 def outputs_from_buffer(t_s: float, y: np.ndarray) -> PlantOutputs:
-    """Build `PlantOutputs` from one vector in `OUTPUT_NAMES` order (copies the slices)."""
-    return PlantOutputs(
-        t_s=t_s,
-        q_rad=y[0:6].copy(),
-        dq_rad_s=y[6:12].copy(),
-        ddq_rad_s2=y[12:18].copy(),
-        tau_applied_nm=y[18:24].copy(),
-        wrench_W=y[24:30].copy(),
-        wrench_S=y[30:36].copy(),
-        p_WE=y[36:39].copy(),
-        quat_WE=y[39:43].copy(),
-        v_WE=y[43:46].copy(),
-        penetration_m=float(y[46]),
-        energy_kinetic_j=float(y[47]),
-        energy_potential_j=float(y[48]),
-    )
+    """Build `PlantOutputs` from one vector in `OUTPUT_NAMES` order.
+
+    It runs every cycle, so it is lean (1.7 us instead of 4.7 us): one copy of the buffer, whose
+    slices become the fields (the record owns its data; the next step does not change it), and the
+    fields go straight into the record's __dict__, because a frozen dataclass's __init__ sets each
+    of its 13 fields through object.__setattr__ (2 us). Same record, still frozen for its users.
+    """
+    c = y.copy()
+    out = _new_record(PlantOutputs)
+    d = out.__dict__
+    d["t_s"] = t_s
+    d["q_rad"] = c[0:6]
+    d["dq_rad_s"] = c[6:12]
+    d["ddq_rad_s2"] = c[12:18]
+    d["tau_applied_nm"] = c[18:24]
+    d["wrench_W"] = c[24:30]
+    d["wrench_S"] = c[30:36]
+    d["p_WE"] = c[36:39]
+    d["quat_WE"] = c[39:43]
+    d["v_WE"] = c[43:46]
+    d["penetration_m"], d["energy_kinetic_j"], d["energy_potential_j"] = c[46:49].tolist()
+    return out
 
 
 class ArmFmu:
@@ -142,16 +157,22 @@ class ArmFmu:
         self._callbacks.logger = fmi2CallbackLoggerTYPE(_logger)
         self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        fns = fmu._functions
-        self._c_set_real = fns["fmi2SetReal"]
-        self._c_get_real = fns["fmi2GetReal"]
-        self._c_do_step = fns["fmi2DoStep"]
+        # The per-step calls use fresh function pointers without argtypes (`dll[name]` is not
+        # fmpy's cached, argtypes-checked one), every argument pre-wrapped in its exact C type
+        # (void*, size_t, double, int): that skips ctypes' per-argument conversion, ~0.3 us per
+        # call, 1 us of the cycle. Arguments must stay wrapped: ctypes cannot check them here.
+        dll = fmu.dll
+        self._c_set_real = dll["fmi2SetReal"]
+        self._c_get_real = dll["fmi2GetReal"]
+        self._c_do_step = dll["fmi2DoStep"]
+        for fn in (self._c_set_real, self._c_get_real, self._c_do_step):
+            fn.restype = ctypes.c_int
         try:
             fmu.instantiate(callbacks=self._callbacks, loggingOn=False)
         except Exception as exc:
             self._cleanup()
             raise FmuError(f"{self._path}: fmi2Instantiate failed: {exc} {self._last_messages()}") from exc
-        self._comp = fmu.component
+        self._comp = ctypes.c_void_p(fmu.component)
 
         def vr_array(names: list[str]) -> Any:
             return (ctypes.c_uint * len(names))(*(by_name[n].valueReference for n in names))
@@ -165,7 +186,10 @@ class ArmFmu:
         # numpy views on the ctypes buffers: filling/reading them costs no per-element calls.
         self._np_tau = np.ctypeslib.as_array(self._buf_tau)
         self._np_out = np.ctypeslib.as_array(self._buf_out)
-        self._n_out = len(OUTPUT_NAMES)
+        self._n_tau = ctypes.c_size_t(N_JOINTS)
+        self._n_env = ctypes.c_size_t(len(INPUT_ENV))
+        self._n_out = ctypes.c_size_t(len(OUTPUT_NAMES))
+        self._fmi_true = ctypes.c_int(1)  # noSetFMUStatePriorToCurrentPoint
 
         params: dict[str, float | int | bool] = dict(parameters or {})
         if q0_rad is not None:
@@ -231,16 +255,23 @@ class ArmFmu:
                         stiffness_n_m: float, damping_n_s_m: float) -> None:
         b = self._buf_env
         b[0], b[1], b[2], b[3] = surface_pos_m, surface_vel_m_s, stiffness_n_m, damping_n_s_m
-        self._check(self._c_set_real(self._comp, self._vr_env, 4, b), "set_environment (fmi2SetReal)")
+        self._check(self._c_set_real(self._comp, self._vr_env, self._n_env, b), "set_environment (fmi2SetReal)")
 
     def step(self, tau_nm: np.ndarray, dt_s: float) -> PlantOutputs:
         """Apply `tau_nm` (held) over [t, t + dt_s] and return the outputs at t + dt_s."""
+        # The per-cycle path: three C calls, and the error text is only built on an error.
         self._np_tau[:] = tau_nm
-        self._check(self._c_set_real(self._comp, self._vr_tau, N_JOINTS, self._buf_tau),
-                    "step: fmi2SetReal(tau)")
-        self._check(self._c_do_step(self._comp, self._t_s, dt_s, 1), f"step: fmi2DoStep(t={self._t_s})")
+        comp = self._comp
+        status = self._c_set_real(comp, self._vr_tau, self._n_tau, self._buf_tau)
+        if status > _FMI2_WARNING:
+            self._check(status, "step: fmi2SetReal(tau)")
+        status = self._c_do_step(comp, _c_double(self._t_s), _c_double(dt_s), self._fmi_true)
+        if status > _FMI2_WARNING:
+            self._check(status, f"step: fmi2DoStep(t={self._t_s})")
         self._t_s += dt_s
-        self._fetch()
+        status = self._c_get_real(comp, self._vr_out, self._n_out, self._buf_out)
+        if status > _FMI2_WARNING:
+            self._check(status, "fmi2GetReal")
         return outputs_from_buffer(self._t_s, self._np_out)
 
     def outputs(self) -> PlantOutputs:

@@ -9,7 +9,7 @@ links only libc/libm (libstdc++ and libgcc are linked statically). modelDescript
 is written from the same variable list (`VARIABLES`), so value references, start values,
 units and descriptions cannot disagree between the XML and the binary.
 
-The compile takes 1.5-2 minutes of one core, so the result is cached under a sha256 of
+The compile takes about 20-30 s of one core, so the result is cached under a sha256 of
 every input (C++ sources, generated header and XML, this file, compiler flags, compiler
 version, Pinocchio version). An unchanged key reuses `build/fmu/Puma560Contact.fmu`.
 """
@@ -52,6 +52,12 @@ CXX_FLAGS: tuple[str, ...] = (
     # Pinocchio's CMake config exports these; without them boost::variant does not compile.
     "-DBOOST_MPL_LIMIT_LIST_SIZE=30", "-DBOOST_MPL_LIMIT_VECTOR_SIZE=30",
     "-DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
+    # Scalar Eigen: with the arm's small fixed-size 3-, 6- and 6x6 matrices one RK4 stage is 30 %
+    # faster without Eigen's SSE2 packets (more instructions, but they run faster; docs/fmu.md
+    # "Cost"). It only changes code generation inside this one translation unit; no Eigen type
+    # crosses the FMI API. Plain x86-64 (no -march): x86-64-v2 gained nothing measurable on top,
+    # v3 (AVX2) was slower.
+    "-DEIGEN_DONT_VECTORIZE",
     "-w",  # Boost/Pinocchio header warnings drown the useful output
 )
 LINK_FLAGS: tuple[str, ...] = (
@@ -389,7 +395,7 @@ def _build(out_dir: Path, inputs: BuildInputs, say: Callable[[str], None]) -> Pa
     so = work / f"{MODEL_IDENTIFIER}.so"
     cmd = [CXX, *CXX_FLAGS, f"-I{work / 'gen'}", *(f"-I{d}" for d in include_dirs()),
            *(str(p) for p in _sources() if p.suffix == ".cpp"), "-o", str(so), *LINK_FLAGS]
-    say(f"compiling the FMU binary (key {inputs.key[:12]}); this takes 1.5-3 minutes ...")
+    say(f"compiling the FMU binary (key {inputs.key[:12]}); this takes about half a minute ...")
     log.debug("compile command: %s", " ".join(cmd))
     compile_calls += 1
     t0 = time.monotonic()
@@ -435,3 +441,10 @@ def run(args: argparse.Namespace) -> int:
     path = ensure_built(args.out, force=args.force, progress=say)
     print(path)
     return 0
+
+
+if __name__ == "__main__":  # `python -m plant_fmu.build [--force] [--out DIR]`, same as `hil build-fmu`
+    _parser = argparse.ArgumentParser(prog="python -m plant_fmu.build",
+                                      description="build the arm + contact FMU (cached by a hash of its inputs)")
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))

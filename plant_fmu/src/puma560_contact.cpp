@@ -11,8 +11,18 @@
 // (viscous + tanh-smoothed Coulomb) -> aba(q, v, tau - friction, fext). Inputs are held over a
 // communication step (zero-order hold); the step is cut into ceil(dt / h_internal) equal sub-steps.
 //
+// Speed (issue 2; numbers in docs/fmu.md "Cost"): a 1 ms doStep runs this evaluation 40 times
+// (10 RK4 sub-steps), so the Pinocchio model is built over a joint collection holding only the
+// revolute-z joint type (no boost::variant dispatch per joint), in its (cos q, sin q) form (one
+// sincos per joint for both algorithms), aba runs in Pinocchio's WORLD convention, the energies
+// reuse the last evaluation's kinematics, and build.py compiles with EIGEN_DONT_VECTORIZE.
+//
 // Bad input never changes the state: a rejected set*/doStep returns fmi2Error and logs why.
 
+// Pinocchio's Model/Data ask every joint "are you a mimic joint?" with boost::get. Boost's strict
+// get refuses at compile time to ask a variant for a type it cannot hold, which is the case for the
+// one-type joint collection below; the relaxed get (Boost's documented switch) answers nullptr.
+#define BOOST_VARIANT_USE_RELAXED_GET_BY_DEFAULT
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/kinematics.hpp>
@@ -33,8 +43,29 @@ extern "C" {
 
 namespace {
 
+// Every joint of this arm is revolute about its local z (build.py refuses anything else). The
+// Pinocchio model is built from Pinocchio's revolute-unbounded-z joint: the same joint (same
+// placement, motion subspace, calc_aba) whose configuration is (cos q, sin q) instead of q, so one
+// sincos per joint and stage serves both forwardKinematics and aba (the bounded joint would call it
+// in each). The integrator's state stays the angle q; the FMU never used joint limits. And the model
+// is templated on a joint collection holding only that type: its boost::variant has one alternative,
+// so each joint step of forwardKinematics/aba is a direct, inlined call instead of a dispatch over
+// Pinocchio's 25 joint types.
+template <typename S, int O>
+struct RevoluteZCollectionTpl {
+  typedef S Scalar;
+  static constexpr int Options = O;
+  typedef pinocchio::JointModelRevoluteUnboundedTpl<S, O, 2> JointModelRUBZ;
+  typedef pinocchio::JointDataRevoluteUnboundedTpl<S, O, 2> JointDataRUBZ;
+  typedef boost::variant<JointModelRUBZ> JointModelVariant;
+  typedef boost::variant<JointDataRUBZ> JointDataVariant;
+};
+
+using Model = pinocchio::ModelTpl<double, 0, RevoluteZCollectionTpl>;
+using Data = pinocchio::DataTpl<double, 0, RevoluteZCollectionTpl>;
 using Vec3 = Eigen::Vector3d;
 using Vec6 = Eigen::Matrix<double, 6, 1>;
+using Vec12 = Eigen::Matrix<double, 12, 1>;  // (cos q_k, sin q_k), k = 1..6: Pinocchio configuration
 using Mat3 = Eigen::Matrix3d;
 using pinocchio::Force;
 using pinocchio::Inertia;
@@ -70,8 +101,8 @@ struct Instance {
   fmi2Integer iv[N_INTEGER];
   fmi2Boolean bv[N_BOOLEAN];
 
-  pinocchio::Model model;
-  pinocchio::Data data;
+  Model model;
+  Data data;
   Inertia inertia6_base;
   SE3 tool_placement;  // tool frame in joint-6 frame
   pinocchio::container::aligned_vector<Force> fext;
@@ -88,6 +119,7 @@ struct Instance {
 
   Vec6 q, v;      // state
   Vec6 tau_app;   // scratch
+  Vec12 q_cs;     // scratch: Pinocchio configuration of the evaluated q
   bool outputs_valid;
 };
 
@@ -125,14 +157,14 @@ void log_msg(Instance* inst, fmi2Status status, const char* category, const char
 // ---------------------------------------------------------------------------------- model
 
 void build_model(Instance& I) {
-  pinocchio::Model& m = I.model;
+  Model& m = I.model;
   for (int i = 0; i < ARM_NJ; ++i) {
     const JointSpec& js = ARM_JOINTS[i];
     Mat3 R;
     R << js.R[0], js.R[1], js.R[2], js.R[3], js.R[4], js.R[5], js.R[6], js.R[7], js.R[8];
     const SE3 placement(R, Vec3(js.p[0], js.p[1], js.p[2]));
     const auto id = m.addJoint(static_cast<pinocchio::JointIndex>(js.parent),
-                               pinocchio::JointModelRZ(), placement, js.name);
+                               RevoluteZCollectionTpl<double, 0>::JointModelRUBZ(), placement, js.name);
     Mat3 In;
     In << js.I[0], js.I[1], js.I[2], js.I[3], js.I[4], js.I[5], js.I[6], js.I[7], js.I[8];
     // Assigned, not appended: the URDF loader already merged the link's bodies; appending to a
@@ -145,7 +177,7 @@ void build_model(Instance& I) {
       ARM_TOOL_R[6], ARM_TOOL_R[7], ARM_TOOL_R[8];
   I.tool_placement = SE3(Rt, Vec3(ARM_TOOL_P[0], ARM_TOOL_P[1], ARM_TOOL_P[2]));
   I.inertia6_base = m.inertias[ARM_NJ];
-  I.data = pinocchio::Data(m);
+  I.data = Data(m);
   I.fext.assign(static_cast<size_t>(m.njoints), Force::Zero());
 }
 
@@ -214,7 +246,8 @@ fmi2Status apply_parameters(Instance& I, bool set_state) {
 
 // Joint accelerations at (q, v) with the current inputs; fills the contact quantities.
 inline void evaluate(Instance& I, const Vec6& q, const Vec6& v, Vec6& a, Contact& c) {
-  pinocchio::forwardKinematics(I.model, I.data, q, v);
+  for (int k = 0; k < 6; ++k) pinocchio::SINCOS(q[k], &I.q_cs[2 * k + 1], &I.q_cs[2 * k]);
+  pinocchio::forwardKinematics(I.model, I.data, I.q_cs, v);
   const SE3& oM6 = I.data.oMi[ARM_NJ];
   const pinocchio::Motion& v6 = I.data.v[ARM_NJ];  // joint-6 frame
   const Vec3& r = I.tool_placement.translation();
@@ -244,7 +277,9 @@ inline void evaluate(Instance& I, const Vec6& q, const Vec6& v, Vec6& a, Contact
     if (I.has_coulomb) fr += I.fc[k] * std::tanh(v[k] * I.eps_inv);
     I.tau_app[k] = tau[k] - fr;
   }
-  pinocchio::aba(I.model, I.data, q, v, I.tau_app, I.fext);
+  // WORLD convention: the same ABA with its spatial quantities in the world frame; it skips the
+  // per-joint 6x6 articulated-inertia transform of the LOCAL variant (Pinocchio's default).
+  pinocchio::aba(I.model, I.data, I.q_cs, v, I.tau_app, I.fext, pinocchio::Convention::WORLD);
   a = I.data.ddq;
 }
 
@@ -304,8 +339,10 @@ void compute_outputs(Instance& I) {
   I.r[VR_quat_WE_y] = quat.y();
   I.r[VR_quat_WE_z] = quat.z();
   I.r[VR_penetration] = c.dx;
-  I.r[VR_energy_kinetic] = pinocchio::computeKineticEnergy(I.model, I.data, I.q, I.v);
-  I.r[VR_energy_potential] = pinocchio::computePotentialEnergy(I.model, I.data, I.q);
+  // evaluate() left the kinematics of (q, v) in data (oMi and v from forwardKinematics, joint
+  // velocities from aba's joint pass): the energies need no further forwardKinematics.
+  I.r[VR_energy_kinetic] = pinocchio::computeKineticEnergy(I.model, I.data);
+  I.r[VR_energy_potential] = pinocchio::computePotentialEnergy(I.model, I.data);
   I.outputs_valid = true;
 }
 
@@ -352,6 +389,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     I->q.setZero();
     I->v.setZero();
     I->tau_app.setZero();
+    I->q_cs.setZero();
   } catch (const std::exception& e) {
     delete I;
     (void)e;
