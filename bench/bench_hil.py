@@ -4,9 +4,12 @@ For each transport it runs `hil run` (plant + controller processes, recording on
 user runs it) and reads the controller's MCAP back:
 - round trip SYNC -> all feedback (the controller's send until its last TPDO / F/T frame),
   median, p99, p99.9;
-- lock-step speed: simulated seconds per wall second (issue goal >= 3x over Zenoh);
+- lock-step speed: simulated seconds per wall second (issue goal >= 3x over Zenoh), for
+  each placement: both on CPU 0, unpinned, plant CPU 1 / controller CPU 0 without and with
+  PM QoS 0 us (`--cpu-dma-latency-us 0`, what `hil run --cpus auto` picks as root);
 - real-time mode at 1 kHz: wake-up jitter (median, p99, p99.9), overruns and cycles with
-  missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root;
+  missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root, without and
+  with PM QoS;
 - peak RSS and RSS growth of each process.
 Baselines in the same run: the in-process closed loop (no bus at all) for speed, and the
 in-process `virtual` bus (both nodes as threads) for the transport cost.
