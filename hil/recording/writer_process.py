@@ -334,6 +334,10 @@ def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
                 if nice > 0:
                     with contextlib.suppress(OSError):
                         os.setpriority(os.PRIO_PROCESS, 0, nice)
+                if cfg.get("writer_idle"):
+                    # Lowering one's own policy needs no privilege.
+                    with contextlib.suppress(OSError, AttributeError):
+                        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
             elif tag == "X":
                 assert writer is not None, "close before header"
                 _, enq, dropped, high = msg
