@@ -229,3 +229,22 @@ def test_not_an_mcap_file(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="not an MCAP file"):
         open_recording(p)
     assert not os.path.exists(tmp_path / "nothing")
+
+
+def test_writer_process_gives_way_to_the_loops(tmp_path: Path) -> None:
+    """The writer runs SCHED_IDLE at nice 10 (any loop or transport thread preempts it);
+    both can be turned off, and a nice outside 0..19 is refused."""
+    import time
+
+    with Recorder(tmp_path / "w.mcap") as rec:
+        pid = rec._proc.pid
+        deadline = time.monotonic() + 10.0  # applied when the writer reads the header
+        while os.sched_getscheduler(pid) != os.SCHED_IDLE and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+        assert os.getpriority(os.PRIO_PROCESS, pid) == 10
+    with Recorder(tmp_path / "n.mcap", writer_idle=False, writer_nice=0) as rec:
+        time.sleep(0.3)
+        assert os.sched_getscheduler(rec._proc.pid) == os.SCHED_OTHER
+    with pytest.raises(ConfigError, match="writer_nice"):
+        Recorder(tmp_path / "bad.mcap", writer_nice=25)
