@@ -496,6 +496,7 @@ class ControllerNode:
                 self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
         except HilError as exc:
             log.error("safe stop: could not stop the nodes: %s", exc)
+        self._drain_rx()
 
     def finish(self) -> None:
         """End of run: disable the drives (torque off), then NMT stop every node."""
@@ -507,6 +508,19 @@ class ControllerNode:
         self._wait_feedback(time.monotonic_ns() + int(0.5e9))
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
+        self._drain_rx()
+
+    def _drain_rx(self, quiet_s: float = 0.02, max_s: float = 0.2) -> None:
+        """Read (and so record) what is still queued after the last NMT stop: frames that
+        reached the socket after the last feedback, e.g. the drives' heartbeats, were on the
+        bus and belong in the MCAP. Stops after `quiet_s` without a frame, at most `max_s`."""
+        end = time.monotonic() + max_s
+        try:
+            while time.monotonic() < end:
+                if self.buses.recv(quiet_s) is None:
+                    return
+        except (HilError, can.CanError, OSError) as exc:
+            log.warning("after the run: could not read the remaining frames: %s", exc)
 
     # --- the loop -----------------------------------------------------------------------
 
