@@ -88,9 +88,7 @@ def run(quick: bool = False) -> BenchReport:
     step = rt.hold_cpu_dma_latency(0)
     if step.status == "applied":
         stats.append(("after a 500 us sleep, PM QoS 0 us", _time_after(lambda: time.sleep(500e-6), n)))
-        for fd in rt._PM_QOS_FD:
-            os.close(fd)
-        rt._PM_QOS_FD.clear()
+        rt.release_cpu_dma_latency()
     os.close(r)
     os.close(w)
     base = stats[0][1]

@@ -20,8 +20,9 @@ frames. The first feedback in which every drive reports OPERATION ENABLED is con
 Lock-step mode sends u_k as soon as it is computed and records the cycle while the plant
 steps, then waits for the feedback (up to `feedback_timeout_s`), so a run is
 deterministic and runs as fast as the machine allows. Real-time mode sends u_k on the next
-period's tick, as a fieldbus master sends SYNC, pacing the sends on absolute deadlines (`hil.rt.FixedPeriodLoop`), counts late or missing feedback, and stops
-the arm when it is missing for `watchdog_cycles` cycles. Any error ends in a safe stop:
+period's tick, as a fieldbus master sends SYNC, paced on absolute deadlines
+(`hil.rt.FixedPeriodLoop`); it counts late or missing feedback and stops the arm when it
+is missing for `watchdog_cycles` cycles. Any error ends in a safe stop:
 quick stop controlword and zero torque to every drive, then the error is raised.
 """
 
@@ -584,6 +585,10 @@ class ControllerNode:
         progress_every = max(1, n_cycles // 50)
         overruns = 0
         sent_ns = cycle_sync_ns = 0
+        # Every drive is enabled: from now on every command frame says "enable operation"
+        # (safe_stop / finish replace it).
+        for c in self.cycles:
+            self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
         t_start = time.perf_counter()
         k = 0
         try:
@@ -636,8 +641,6 @@ class ControllerNode:
                 u_prev = u
                 cmd = self.sensors.encode_command(u)
                 compute_ns = time.monotonic_ns() - c0
-                for c in self.cycles:
-                    self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
                 if not pacing:
                     # Lock-step: the command goes out now and the plant steps while this
                     # process records the cycle (recording is off the round trip).

@@ -46,6 +46,7 @@ from hil.fieldbus.ftsensor import FtSensorEmulator
 from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import JointState, PlantCycle, Wrench
+from hil.rt import make_sleep_until
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
 
@@ -142,11 +143,11 @@ class PlantNode:
         # Bus timing model (opt-in): each reply frame leaves when a real bus would have
         # delivered it (see `_release_times`), instead of at once as vcan / Zenoh do.
         self.bus_timing = bus_timing
-        self._bus_cfg = {b.name: b for b in layout.buses}
         self._time_models = {b.name: BusTimeModel(b) for b in layout.buses}
         self._cmd_bus_ns: dict[str, float] = {b.name: 0.0 for b in layout.buses}
         self._sync_rx_ns: dict[str, int] = {b.name: 0 for b in layout.buses}
         self._sync_cmd_ns: dict[str, float] = {b.name: 0.0 for b in layout.buses}
+        self._sleep_until = make_sleep_until() if bus_timing else None
         self.k = -1  # control cycle index; -1 until every drive is enabled
         self.syncs = 0
         self._y: Any = None
@@ -225,10 +226,11 @@ class PlantNode:
 
     def _send_timed(self, out: Mapping[str, list[can.Message]]) -> None:
         """Send each reply at its modelled delivery time (sleep, then spin the last 150 us)."""
+        sleep_until = self._sleep_until
+        assert sleep_until is not None
         for t_ns, name, msg in self._release_times(out):
-            left = t_ns - time.monotonic_ns()
-            if left > 300_000:
-                time.sleep((left - 150_000) * 1e-9)
+            if t_ns - time.monotonic_ns() > 300_000:
+                sleep_until(t_ns - 150_000)
             while time.monotonic_ns() < t_ns:
                 pass
             self.buses.send_all(name, [msg])
@@ -286,7 +288,7 @@ class PlantNode:
                 continue
             host = bus_host
             if self.bus_timing:
-                self._cmd_bus_ns[bus_name] += self._bus_cfg[bus_name].message_time_ns(msg)
+                self._cmd_bus_ns[bus_name] += self._time_models[bus_name].bus.message_time_ns(msg)
             if host.is_sync(msg):
                 if self.bus_timing:
                     self._sync_rx_ns[bus_name] = time.monotonic_ns()

@@ -270,6 +270,13 @@ def hold_cpu_dma_latency(latency_us: int, path: Path = PM_QOS_PATH) -> RtStep:
                                    f"(idle CPUs {'poll' if latency_us == 0 else 'stay in shallow states'})")
 
 
+def release_cpu_dma_latency() -> None:
+    """Drop this process's PM QoS request (closing the device ends it)."""
+    for fd in _PM_QOS_FD:
+        os.close(fd)
+    _PM_QOS_FD.clear()
+
+
 def _apply_pm_qos(cfg: RtConfig) -> RtStep:
     if cfg.cpu_dma_latency_us is None:
         return RtStep("cpu_dma_latency", "not requested", "CPU idle states as the kernel chooses")

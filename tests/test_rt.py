@@ -407,6 +407,4 @@ def test_pm_qos_request_is_written_held_and_refused_clearly(tmp_path: Path) -> N
     assert missing.status == "failed" and "PM QoS" in missing.message
     with pytest.raises(ConfigError):
         RtConfig(cpu_dma_latency_us=-1)
-    for fd in rt._PM_QOS_FD:
-        os.close(fd)
-    rt._PM_QOS_FD.clear()
+    rt.release_cpu_dma_latency()
