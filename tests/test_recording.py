@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import can
@@ -156,6 +157,26 @@ def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
     ovf = [e for e in r.events() if e.kind == "queue_overflow"]
     assert sum(e.count for e in ovf) == rec.dropped
     assert r.recorder_stats()[-1].dropped == rec.dropped
+
+
+def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
+    """A writer that keeps up: the recorded in-flight high-water mark stays near one
+    cycle's records, far below what was enqueued in all (it used to track the total)."""
+    path = tmp_path / "hw.mcap"
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+    with Recorder(path, ship_interval_ms=5) as rec:
+        ch = rec.frame_channel("can0", "rx", "controller")
+        rec.frame(ch, msg, 0, T0_WALL)
+        deadline = time.monotonic() + 30
+        while rec.written < 1 and time.monotonic() < deadline:  # the writer process is up
+            time.sleep(0.01)
+        for k in range(200):
+            for j in range(10):
+                rec.frame(ch, msg, 10 * k + j, T0_WALL + 10 * k + j)
+            time.sleep(0.002)  # a 2 ms "cycle": the writer has time to keep up
+    stats = open_recording(path, strict=True).recorder_stats()
+    assert stats[-1].enqueued == 2001 and stats[-1].written == 2001
+    assert stats[-1].queue_high_water < 1000
 
 
 def test_bad_options_are_refused(tmp_path: Path) -> None:

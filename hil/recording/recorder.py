@@ -363,6 +363,9 @@ class Recorder:
             m = min(n, self._batch_n)
             records = [popleft() for _ in range(m)]
             n -= m
+            # The child's count, read here (every ship) and not only when the bound is near:
+            # the in-flight figure and its high-water mark are the real backlog.
+            self._written_seen = self._read_status()[0]
             in_flight = self.enqueued - self._written_seen
             if in_flight > self.queue_high_water:
                 self.queue_high_water = in_flight
