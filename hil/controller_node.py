@@ -51,7 +51,7 @@ from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_c
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, Wrench
-from hil.rt import FixedPeriodLoop, RtConfig
+from hil.rt import GC_MODES, FixedPeriodLoop, GcMode, GcPause, RtConfig
 from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
 
@@ -207,9 +207,11 @@ class ControllerNode:
                  progress: Callable[[int, int], None] | None = None,
                  safety: SafetyLimits | None = None, heartbeat_ms: int = 0,
                  consumer_heartbeat_ms: int = 0, sdo_timeout_s: float = 2.0,
-                 keep_wire_log: bool = False) -> None:
+                 keep_wire_log: bool = False, gc_mode: GcMode = "pause") -> None:
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
+        if gc_mode not in GC_MODES:
+            raise ConfigError(f"gc_mode {gc_mode!r}: choose one of {GC_MODES}")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
         if missing:
             raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
@@ -238,6 +240,9 @@ class ControllerNode:
         self.heartbeat_ns = heartbeat_ms * 1_000_000
         self.consumer_heartbeat_ms = consumer_heartbeat_ms
         self.sdo_timeout_s = sdo_timeout_s
+        # The cyclic GC is paused over the control loop (hil.rt.GcPause): its passes were
+        # 0.1-35 ms stalls inside cycles. Reference counting still frees the loop's objects.
+        self.gc = GcPause(enabled=gc_mode == "pause")
         self.keep_wire_log = keep_wire_log
         self._next_heartbeat_ns = 0
         self._task_keys: tuple[str, ...] = ()
@@ -591,82 +596,85 @@ class ControllerNode:
             self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
         t_start = time.perf_counter()
         k = 0
+        gc_pause = self.gc
         try:
-            for timing in loop.cycles(n_cycles):
-                k = timing.index
-                fb_ns: int | None = time.monotonic_ns()
-                due = 1 << 62  # cycle 0's sample came with the enable sequence: never late
-                if k > 0:
-                    if pacing:
-                        self._send_cycle(cmd)  # the command of cycle k-1, on the period's tick
-                        # Due before the next deadline (minus compute headroom). Later feedback
-                        # is still this cycle's sample (the plant's time advances per SYNC): use
-                        # it, count it late (the loop then overruns and skips a slot), and stop
-                        # only when it is missing for the watchdog's cycles. Computing on a stale
-                        # or skipped sample would feed the TDE a false acceleration.
-                        due = timing.scheduled_ns + self.period_ns - self.rt.spin_margin_ns
-                        limit = timing.scheduled_ns + self.period_ns * self.safety.watchdog_cycles
-                    else:
-                        due = limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
-                    complete = self._wait_feedback(limit)
-                    if not complete:
+            with gc_pause:
+                for timing in loop.cycles(n_cycles):
+                    k = timing.index
+                    fb_ns: int | None = time.monotonic_ns()
+                    due = 1 << 62  # cycle 0's sample came with the enable sequence: never late
+                    if k > 0:
+                        if pacing:
+                            self._send_cycle(cmd)  # the command of cycle k-1, on the period's tick
+                            # Due before the next deadline (minus compute headroom). Later feedback
+                            # is still this cycle's sample (the plant's time advances per SYNC): use
+                            # it, count it late (the loop then overruns and skips a slot), and stop
+                            # only when it is missing for the watchdog's cycles. Computing on a stale
+                            # or skipped sample would feed the TDE a false acceleration.
+                            due = timing.scheduled_ns + self.period_ns - self.rt.spin_margin_ns
+                            limit = timing.scheduled_ns + self.period_ns * self.safety.watchdog_cycles
+                        else:
+                            due = limit = time.monotonic_ns() + int(self.feedback_timeout_s * 1e9)
+                        complete = self._wait_feedback(limit)
+                        if not complete:
+                            if self._bus_fault is not None:
+                                raise SafetyStop(f"cycle {k}: {self._bus_fault}")
+                            what = (f"{self.feedback_timeout_s} s" if not pacing else
+                                    f"{self.safety.watchdog_cycles} cycles (watchdog)")
+                            raise SafetyStop(
+                                f"cycle {k}: feedback incomplete after {what} "
+                                f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
+                                f"F/T {self.ft.complete})")
+                        fb_ns = time.monotonic_ns()
+                        if fb_ns > due:
+                            missing_cycles += 1  # late: after the cycle's due time
+                        fb = self._collect()
                         if self._bus_fault is not None:
                             raise SafetyStop(f"cycle {k}: {self._bus_fault}")
-                        what = (f"{self.feedback_timeout_s} s" if not pacing else
-                                f"{self.safety.watchdog_cycles} cycles (watchdog)")
-                        raise SafetyStop(
-                            f"cycle {k}: feedback incomplete after {what} "
-                            f"(drives {[c.codec.feedback.complete for c in self.cycles]}, "
-                            f"F/T {self.ft.complete})")
-                    fb_ns = time.monotonic_ns()
-                    if fb_ns > due:
-                        missing_cycles += 1  # late: after the cycle's due time
-                    fb = self._collect()
-                    if self._bus_fault is not None:
-                        raise SafetyStop(f"cycle {k}: {self._bus_fault}")
-                    if self._emcy:
-                        e = self._emcy[0]
-                        raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
-                    if any(s != State.OPERATION_ENABLED for s in self._states):
-                        raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
-                c0 = time.monotonic_ns()
-                meas = self._measurement(k, fb)
-                u = np.asarray(self.controller.update(meas), dtype=np.float64)
-                if u.shape != (6,) or not np.all(np.isfinite(u)):
-                    raise SafetyStop(f"cycle {k}: controller returned {u}")
-                violation = self.safety.check(k, meas, u, u_prev, self.period_s, q_prev)
-                q_prev = meas.q_rad
-                if violation is not None:
-                    raise SafetyStop(violation)
-                u_prev = u
-                cmd = self.sensors.encode_command(u)
-                compute_ns = time.monotonic_ns() - c0
-                if not pacing:
-                    # Lock-step: the command goes out now and the plant steps while this
-                    # process records the cycle (recording is off the round trip).
-                    sent_ns = time.monotonic_ns()
+                        if self._emcy:
+                            e = self._emcy[0]
+                            raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
+                        if any(s != State.OPERATION_ENABLED for s in self._states):
+                            raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
+                    c0 = time.monotonic_ns()
+                    meas = self._measurement(k, fb)
+                    u = np.asarray(self.controller.update(meas), dtype=np.float64)
+                    if u.shape != (6,) or not np.all(np.isfinite(u)):
+                        raise SafetyStop(f"cycle {k}: controller returned {u}")
+                    violation = self.safety.check(k, meas, u, u_prev, self.period_s, q_prev)
+                    q_prev = meas.q_rad
+                    if violation is not None:
+                        raise SafetyStop(violation)
+                    u_prev = u
+                    cmd = self.sensors.encode_command(u)
+                    compute_ns = time.monotonic_ns() - c0
+                    if not pacing:
+                        # Lock-step: the command goes out now and the plant steps while this
+                        # process records the cycle (recording is off the round trip).
+                        sent_ns = time.monotonic_ns()
+                        self._send_cycle(cmd)
+                    if n_log:
+                        cmd_log[k] = cmd
+                        q_log[k] = fb.position_counts
+                    if timing.overrun:
+                        overruns += 1
+                    self._record(k, meas, u, ControllerCycle(
+                        # Lock-step: the cycle's SYNC left at the end of the previous cycle; its
+                        # time is the "wake" the report measures the round trip from.
+                        k, timing.scheduled_ns, timing.woke_ns if pacing or k == 0 else cycle_sync_ns,
+                        compute_ns, fb_ns, timing.overrun,
+                        overruns, 0, 1 if (pacing and fb_ns is not None and fb_ns > due) else 0))
+                    cycle_sync_ns = sent_ns  # the SYNC of cycle k + 1
+                    self.cycles_done = k + 1
+                    self.missing_cycles_done = missing_cycles
+                    self.overruns_done = overruns
+                    gc_pause.guard()
+                    if self.progress is not None and (k + 1) % progress_every == 0:
+                        self.progress(k + 1, n_cycles)
+                # The last command goes out too, so the plant steps n_cycles times like the closed loop.
+                if pacing:
                     self._send_cycle(cmd)
-                if n_log:
-                    cmd_log[k] = cmd
-                    q_log[k] = fb.position_counts
-                if timing.overrun:
-                    overruns += 1
-                self._record(k, meas, u, ControllerCycle(
-                    # Lock-step: the cycle's SYNC left at the end of the previous cycle; its
-                    # time is the "wake" the report measures the round trip from.
-                    k, timing.scheduled_ns, timing.woke_ns if pacing or k == 0 else cycle_sync_ns,
-                    compute_ns, fb_ns, timing.overrun,
-                    overruns, 0, 1 if (pacing and fb_ns is not None and fb_ns > due) else 0))
-                cycle_sync_ns = sent_ns  # the SYNC of cycle k + 1
-                self.cycles_done = k + 1
-                self.missing_cycles_done = missing_cycles
-                self.overruns_done = overruns
-                if self.progress is not None and (k + 1) % progress_every == 0:
-                    self.progress(k + 1, n_cycles)
-            # The last command goes out too, so the plant steps n_cycles times like the closed loop.
-            if pacing:
-                self._send_cycle(cmd)
-            self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
+                self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
         except BaseException as exc:
             self.safe_stop(f"{type(exc).__name__}: {exc}")
             raise

@@ -46,7 +46,7 @@ from hil.fieldbus.ftsensor import FtSensorEmulator
 from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import JointState, PlantCycle, Wrench
-from hil.rt import make_sleep_until
+from hil.rt import GC_MODES, GcMode, GcPause, make_sleep_until
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
 
@@ -107,8 +107,10 @@ class PlantNode:
     def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet, plant: PlantLike,
                  sensors: SensorSuite, *, recorder: Recorder | None = None,
                  rpdo_timeout_syncs: int = 0, sync_timeout_ms: int = 0,
-                 bus_timing: bool = False) -> None:
+                 bus_timing: bool = False, gc_mode: GcMode = "pause") -> None:
         check_ft_scaling(layout, sensors)
+        if gc_mode not in GC_MODES:
+            raise ConfigError(f"gc_mode {gc_mode!r}: choose one of {GC_MODES}")
         if layout.n_joints != 6:
             raise ConfigError(f"layout {layout.name} has {layout.n_joints} joints; the arm has 6")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -122,6 +124,8 @@ class PlantNode:
         self.recorder = recorder
         self.period_s = scenario.scenario.period_s
         self.period_ns = round(self.period_s * 1e9)
+        # The cyclic GC stays out of the serve loop (hil.rt.GcPause), as in the controller.
+        self.gc = GcPause(enabled=gc_mode == "pause")
         cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs,
                              sync_timeout_ms=sync_timeout_ms)
         self.drives = [EmulatedDrive(cfgs[j]) for j in range(6)]
@@ -256,6 +260,10 @@ class PlantNode:
 
     def run(self, *, idle_timeout_s: float = 10.0, max_syncs: int | None = None) -> PlantResult:
         """Serve the bus until every drive is NMT STOPPED after a run, or SYNCs stop."""
+        with self.gc:
+            return self._serve(idle_timeout_s, max_syncs)
+
+    def _serve(self, idle_timeout_s: float, max_syncs: int | None) -> PlantResult:
         for name, h in self.hosts.items():
             self.buses.send_all(name, h.start())
         last_sync = time.monotonic()
@@ -308,6 +316,7 @@ class PlantNode:
                     self._sync_seen.clear()
                     self.syncs += 1
                     self._on_sync_all()
+                    self.gc.guard()
                     if max_syncs is not None and self.syncs >= max_syncs:
                         reason = f"max_syncs={max_syncs} reached"
                         break

@@ -308,6 +308,101 @@ def apply_process_rt(cfg: RtConfig) -> RtSetupReport:
 
 
 # ---------------------------------------------------------------------------------------
+# The cyclic garbage collector, paused around a loop
+
+GcMode = Literal["pause", "default"]
+GC_MODES: tuple[str, ...] = ("pause", "default")
+# Net new container objects (gc.get_count()[0]) after which a paused loop still collects
+# once: at ~100 B each about 100 MiB, far above what a loop keeps alive between records
+# shipped (a few thousand), so it only fires when something accumulates.
+DEFAULT_GC_GUARD_OBJECTS = 1_000_000
+
+
+class GcPause:
+    """Keep CPython's cyclic garbage collector out of a loop, and say what that cost.
+
+    CPython collects its youngest generation whenever 700 more container objects were
+    made than freed; a loop that keeps its records for a background shipper crosses that
+    every few dozen cycles. Measured in the two HIL processes on this VM: a gen-0 pass
+    130-200 us every ~30 cycles, gen 1 1.2-6.7 ms every ~300, gen 2 18-35 ms. Each of
+    these lands inside some cycle; at 1 kHz the gen-1 passes alone are 0.3 % overruns.
+
+    On entry: one full collection, `gc.freeze()` (everything alive now, the models and the
+    libraries, moves to the permanent generation and is never traversed again) and
+    `gc.disable()`. Objects of the loop are still freed by reference counting; only
+    reference cycles wait. `guard()`, called at a cheap point of the loop, collects once
+    when `guard_objects` net new containers have piled up (counted in `forced`). On exit:
+    the collector is enabled again, and one collection of the young generations measures
+    the cyclic garbage the loop left (`garbage_after`: 0 means pausing lost nothing) and how
+    long it took. `collections` counts the passes that ran inside the window: none while
+    paused (but an explicit `gc.collect()` somewhere); with `enabled=False` (the "default"
+    mode, to compare against) the collector is left alone and its passes are counted."""
+
+    def __init__(self, enabled: bool = True, *, guard_objects: int = DEFAULT_GC_GUARD_OBJECTS) -> None:
+        if guard_objects < 1:
+            raise ConfigError(f"GcPause guard_objects={guard_objects}: must be >= 1")
+        self.enabled = enabled
+        self.guard_objects = guard_objects
+        self.frozen_objects = 0
+        self.collections = 0
+        self.forced = 0
+        self.garbage_after = 0
+        self.final_collect_us = 0.0
+        self._active = False
+        self._was_enabled = True
+
+    def _on_gc(self, phase: str, _info: dict[str, int]) -> None:
+        if phase == "start":
+            self.collections += 1
+
+    def __enter__(self) -> GcPause:
+        import gc
+
+        if self.enabled:
+            self._was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            self.frozen_objects = gc.get_freeze_count()
+            gc.disable()
+        gc.callbacks.append(self._on_gc)
+        self._active = True
+        return self
+
+    def guard(self) -> None:
+        """Collect the young generations once if `guard_objects` containers piled up."""
+        if self._active and self.enabled:
+            import gc
+
+            if gc.get_count()[0] > self.guard_objects:
+                self.forced += 1
+                gc.collect(1)
+
+    def __exit__(self, *_exc: object) -> None:
+        if not self._active:
+            return
+        import gc
+
+        self._active = False
+        gc.callbacks.remove(self._on_gc)
+        if not self.enabled:
+            return
+        t0 = time.perf_counter_ns()
+        self.garbage_after = gc.collect(1)
+        self.final_collect_us = (time.perf_counter_ns() - t0) / 1e3
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
+
+    def summary(self) -> dict[str, object]:
+        """Fields for a run summary (`gc_*`)."""
+        return {"gc_mode": "pause" if self.enabled else "default",
+                "gc_frozen_objects": self.frozen_objects,
+                "gc_collections_in_loop": self.collections, "gc_forced": self.forced,
+                "gc_garbage_after_loop": self.garbage_after,
+                "gc_final_collect_us": round(self.final_collect_us, 1)}
+
+
+# ---------------------------------------------------------------------------------------
 # Sleeping until an absolute monotonic time
 
 

@@ -75,6 +75,12 @@ def test_lockstep_zenoh_two_processes_is_bit_exact(reference: Trace, tmp_path: P
     # Both processes report flat memory and their peaks.
     assert float(outcome.summary["controller_peak_rss_mib"]) > 0  # type: ignore[arg-type]
     assert float(outcome.summary["plant_peak_rss_mib"]) > 0  # type: ignore[arg-type]
+    # The cyclic collector stayed out of both loops and the loops left no cyclic garbage.
+    for prefix in ("", "plant_"):
+        assert outcome.summary[f"{prefix}gc_mode"] == "pause"
+        assert outcome.summary[f"{prefix}gc_collections_in_loop"] == 0
+        assert outcome.summary[f"{prefix}gc_frozen_objects"] > 0  # type: ignore[operator]
+        assert outcome.summary[f"{prefix}gc_garbage_after_loop"] == 0
 
 
 @pytest.mark.zenoh

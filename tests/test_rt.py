@@ -23,6 +23,7 @@ from hil.errors import ConfigError
 from hil.rt import (
     CycleTiming,
     FixedPeriodLoop,
+    GcPause,
     LoopStats,
     RtConfig,
     apply_process_rt,
@@ -408,3 +409,55 @@ def test_pm_qos_request_is_written_held_and_refused_clearly(tmp_path: Path) -> N
     with pytest.raises(ConfigError):
         RtConfig(cpu_dma_latency_us=-1)
     rt.release_cpu_dma_latency()
+
+
+class _Cycle:
+    """A reference cycle: garbage only the cyclic collector can free."""
+
+    def __init__(self) -> None:
+        self.me = self
+
+
+def test_gc_pause_keeps_the_collector_out_and_measures_what_is_left() -> None:
+    import gc
+
+    assert gc.isenabled()
+    pause = GcPause()
+    with pause:
+        assert not gc.isenabled()
+        assert pause.frozen_objects > 0 and gc.get_freeze_count() > 0
+        # Far more container allocations than the 700 that trigger a gen-0 pass.
+        keep = [[i] for i in range(5000)]
+        for _ in range(3):
+            _Cycle()
+        pause.guard()  # below the guard: nothing happens
+        del keep
+    assert gc.isenabled()
+    assert gc.get_freeze_count() == 0
+    assert pause.collections == 0 and pause.forced == 0
+    assert pause.garbage_after >= 3  # the three cycles, found by the collection at the end
+    summary = pause.summary()
+    assert summary["gc_mode"] == "pause"
+    assert summary["gc_collections_in_loop"] == 0
+
+
+def test_gc_guard_collects_once_objects_pile_up_and_default_mode_counts_passes() -> None:
+    import gc
+
+    pause = GcPause(guard_objects=1000)
+    with pause:
+        keep = [[i] for i in range(3000)]
+        pause.guard()
+        assert pause.forced == 1 and pause.collections == 1
+        del keep
+    assert gc.isenabled()
+
+    default = GcPause(enabled=False)
+    with default:
+        assert gc.isenabled()
+        keep = [[i] for i in range(20000)]  # crosses the gen-0 threshold many times
+        del keep
+    assert default.collections > 0  # CPython's own passes, counted
+    assert default.frozen_objects == 0 and default.garbage_after == 0
+    with pytest.raises(ConfigError, match="guard_objects"):
+        GcPause(guard_objects=0)

@@ -27,6 +27,7 @@ from hil.fieldbus.layout import Layout, load_layout
 from hil.model import ArmModel, load_arm
 from hil.recording.provenance import attachment_from_file, collect_provenance
 from hil.recording.recorder import Recorder
+from hil.rt import GC_MODES
 from hil.scenario import Scenario, load_scenario, parse_overrides
 from hil.sensors import SensorSuite
 
@@ -58,6 +59,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
                    help="PM QoS: hold /dev/cpu_dma_latency at US while running (0: idle CPUs "
                         "poll, as cyclictest does; cheap hand-overs between CPUs; needs root)")
+    p.add_argument("--gc", choices=GC_MODES, default="pause",
+                   help="cyclic garbage collector during the loop: 'pause' (default: collect and "
+                        "freeze before, none during, measure what is left after) or 'default' "
+                        "(CPython's automatic passes, 0.1-35 ms each on this VM)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
 

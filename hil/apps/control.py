@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                               safety=SafetyLimits.from_config(safety_cfg, ctrl_arm),
                               heartbeat_ms=args.heartbeat_ms,
                               consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0,
-                              sdo_timeout_s=args.sdo_timeout)
+                              sdo_timeout_s=args.sdo_timeout, gc_mode=args.gc)
         rss = RssSampler(interval_s=0.5).start()
         outcome, reason = "completed", ""
         try:
@@ -129,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         summary = dict(base, outcome=outcome, reason=reason, controller=args.controller,
                        scenario=sc.scenario.name, layout=layout.name, transport=args.transport,
                        anomalies=dict(node.anomalies),
+                       **node.gc.summary(),
                        controller_peak_rss_mib=round(mem.peak_rss_kib / 1024, 1),
                        controller_rss_growth_kib_min=round(mem.growth_kib_per_min, 1))
         if outcome == "completed":

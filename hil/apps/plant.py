@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
                          rpdo_timeout_syncs=args.rpdo_timeout_syncs,
                          sync_timeout_ms=args.sync_timeout_ms,
-                         bus_timing=args.bus_timing == "model")
+                         bus_timing=args.bus_timing == "model", gc_mode=args.gc)
         rss = RssSampler(interval_s=0.5).start()
         try:
             result = node.run(idle_timeout_s=args.idle_timeout)
@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         if args.summary_json:
             Path(args.summary_json).write_text(json.dumps({
                 "plant_cycles": result.cycles, "plant_peak_rss_mib": round(mem.peak_rss_kib / 1024, 1),
-                "plant_rss_growth_kib_min": round(mem.growth_kib_per_min, 1)}))
+                "plant_rss_growth_kib_min": round(mem.growth_kib_per_min, 1),
+                **{f"plant_{k}": v for k, v in node.gc.summary().items()}}))
     except HilError as exc:
         if rec is not None:
             rec.event("plant_error", str(exc), level="error", process="plant")

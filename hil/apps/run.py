@@ -113,6 +113,7 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
         argv += ["--bus-config", args.bus_config]
     if pm_qos_us is not None:
         argv += ["--cpu-dma-latency-us", str(pm_qos_us)]
+    argv += ["--gc", args.gc]
     if args.verbose:
         argv.append("-v")
     return argv
