@@ -562,10 +562,10 @@ class ControllerNode:
             if keys != self._task_keys:
                 self._task_keys = keys
                 self._task_layout = tuple((key, int(np.size(v))) for key, v in ints.items())
-            # One float64 buffer; the writer process splits it into the TaskState.
+            # One float64 buffer, copied into the recorder's ring; the writer process splits
+            # it into the TaskState.
             flat = np.concatenate([np.ravel(v) for v in ints.values()]).astype(np.float64, copy=False)
-            rec.task_state_packed("/controller/task_state", mono, wall, k, self._task_layout,
-                                  flat.tobytes())
+            rec.task_state_packed("/controller/task_state", mono, wall, k, self._task_layout, flat)
 
     def run(self, n_cycles: int) -> ControlResult:
         """Set up, then `n_cycles` control cycles; always ends torque-off (finish or safe stop)."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import can
 import jsonschema
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from recording_samples import T0_WALL, sample_frames
@@ -177,6 +178,69 @@ def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
     stats = open_recording(path, strict=True).recorder_stats()
     assert stats[-1].enqueued == 2001 and stats[-1].written == 2001
     assert stats[-1].queue_high_water < 1000
+
+
+def test_ring_wraps_many_times_and_every_record_comes_back_exact(tmp_path: Path) -> None:
+    """A 64 KiB ring shipped every 2 ms wraps dozens of times; frames of every length, remote
+    frames, hw times, cycles, joint states and packed task states interleave and read back
+    exactly and in order."""
+    path = tmp_path / "ring.mcap"
+    layout = (("X", 6), ("X_c", 6), ("X_d", 6), ("F_d", 6), ("s", 3))
+    n = 3000
+    with Recorder(path, ring_bytes=65536, ship_interval_ms=2, hot_ship_records=100_000) as rec:
+        ch = rec.frame_channel("can0", "tx", "controller")
+        for k in range(n):
+            dlc = [0, 1, 8, 12, 64][k % 5]
+            fd = dlc > 8
+            msg = can.Message(arbitration_id=0x100 + k % 0x600, is_extended_id=False, is_fd=fd,
+                              data=bytes((k + i) & 0xFF for i in range(dlc)),
+                              is_remote_frame=(k % 7 == 0 and not fd), dlc=dlc)
+            assert rec.frame(ch, msg, k, T0_WALL + k, hw_ns=None if k % 2 else 10 * k)
+            if k % 10 == 0:
+                assert rec.controller_cycle(S.ControllerCycle(k, k, k + 1, 5, None if k % 20 else k + 9,
+                                                              k % 3 == 0, k // 3, 0, 1), wall_ns=T0_WALL + k)
+                assert rec.joint_state(S.JointState(k, T0_WALL + k, tuple("abcdef"),
+                                                    tuple(float(k + i) for i in range(6)),
+                                                    tuple(-0.5 * i for i in range(6)),
+                                                    tuple(1e-300 * i for i in range(6))), topic="/j")
+                buf = np.arange(27, dtype=np.float64) + k / 3
+                assert rec.task_state_packed("/t", k, T0_WALL + k, k, layout, buf)
+            if k % 50 == 0:
+                time.sleep(0.003)  # let the timer ship: the ring's write position wraps
+    r = open_recording(path, strict=True)
+    frames = list(r.iter_frames())
+    assert len(frames) == n and rec.dropped == 0
+    for k, f in enumerate(frames):
+        dlc = [0, 1, 8, 12, 64][k % 5]
+        assert f.mono_ns == k and f.wall_ns == T0_WALL + k
+        assert f.hw_ns == (None if k % 2 else 10 * k)
+        assert f.msg.arbitration_id == 0x100 + k % 0x600 and f.msg.dlc == dlc
+        if not f.msg.is_remote_frame:
+            assert bytes(f.msg.data) == bytes((k + i) & 0xFF for i in range(dlc))
+    cycles = list(r.controller_cycles())
+    assert [c.cycle for c in cycles] == list(range(0, n, 10))
+    assert cycles[0].feedback_complete_ns == 9 and cycles[2].feedback_complete_ns == 29
+    assert cycles[1].feedback_complete_ns is None
+    assert cycles[3].overrun and not cycles[1].overrun and cycles[3].overrun_count == 10
+    joints = list(r.iter_records(S.JOINT_STATE))
+    assert joints[-1].position == tuple(float(n - 10 + i) for i in range(6))
+    assert joints[-1].effort[5] == 5e-300
+    tasks = list(r.iter_records(S.TASK_STATE))
+    assert len(tasks) == n // 10
+    assert tasks[-1].X_c == tuple(float(v) for v in np.arange(6, 12) + (n - 10) / 3)
+    assert tasks[-1].internals == {"s": tuple(float(v) for v in np.arange(24, 27) + (n - 10) / 3)}
+
+
+def test_full_ring_drops_and_counts_and_keeps_what_it_took(tmp_path: Path) -> None:
+    path = tmp_path / "full.mcap"
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, is_fd=True, data=bytes(64))
+    with Recorder(path, ring_bytes=65536, ship_interval_ms=1000, hot_ship_records=100_000) as rec:
+        ch = rec.frame_channel("can0", "rx", "plant")
+        accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(2000))  # ~210 KB
+    assert 0 < accepted < 2000 and rec.dropped == 2000 - accepted
+    r = open_recording(path, strict=True)
+    assert [f.mono_ns for f in r.iter_frames()] == list(range(accepted))
+    assert r.recorder_stats()[-1].dropped == rec.dropped
 
 
 def test_bad_options_are_refused(tmp_path: Path) -> None:

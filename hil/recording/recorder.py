@@ -1,4 +1,4 @@
-"""MCAP recorder: the control thread builds tiny tuples, a writer PROCESS encodes and writes.
+"""MCAP recorder: the control thread packs records into a ring, a writer PROCESS encodes and writes.
 
 Why this shape (measured, see ../shared/design/perf-notes.md and bench/bench_recording.py):
 `mcap.Writer.add_message` plus the JSON encoding costs ~5 us per record and finishing a
@@ -7,15 +7,21 @@ another thread of the control process either: such a writer thread held the GIL 
 the time in a lock-step run, and every GIL re-acquisition of the loop thread (after the
 FMU step, a queue wait, a Zenoh put) waited up to the switch interval for it; the loop ran
 at ~0.7x real time with recording against ~1.2x without. So the writer is a child process
-(`hil.recording.writer_process`, its own GIL, pinned to `cpu`), and a record call here
-only appends a tuple of plain values (~0.5-1 us). Every `ship_interval_ms` a small timer
-thread marshals what is pending (in messages of `batch_records`) and writes it to the
-child's stdin pipe with non-blocking `os.write`s, so the loop thread neither marshals nor
-wakes the writer (it does only if `hot_ship_records` pile up); while the pipe is full batches
-wait in a backlog, so a slow writer never blocks the loop. At most `queue_max` records are
-in flight (enqueued, not yet written by the child); beyond that a record is dropped and
-counted (`dropped`), and the writer records a `queue_overflow` Event plus a RecorderStats
-record, so an overflow is never silent.
+(`hil.recording.writer_process`, its own GIL), and a record call here only packs its plain
+values into a preallocated ring buffer (`ring_bytes`, every page touched at start) with
+one `struct.pack_into` under a lock (~1 us); the hot records (frames, cycles, joint state,
+wrench, packed task state) have fixed binary layouts (`writer_process.R_*`), rare ones
+(events, declarations) go in as a marshal blob. Every `ship_interval_ms` a small timer
+thread writes what the ring holds to the child's stdin pipe straight from the ring
+(non-blocking `os.write` of a memoryview: no serialisation, no allocation), so nothing in
+the control process grows per record: the marshal batches this replaced left resident
+memory growing by 0.4-0.7 MiB a minute in 60 s lock-step runs, the ring keeps it flat
+(measured with /proc/<pid>/status, side by side). The loop thread ships itself only if
+`hot_ship_records` pile up. While the pipe is full the records wait in the ring, so a
+slow writer never blocks the loop. At most `queue_max` records are in flight (enqueued,
+not yet written by the child) and at most `ring_bytes` of them; beyond that a record is
+dropped and counted (`dropped`), and the writer records a `queue_overflow` Event plus a
+RecorderStats record, so an overflow is never silent.
 
 Crash safety: the writer gets an unbuffered file, so every finished chunk reaches the
 kernel (the page cache survives a SIGKILL; no fsync needed) the moment it is written.
@@ -32,9 +38,12 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import logging
+import marshal
 import mmap
 import operator
 import os
+import pickle
+import struct
 import subprocess
 import sys
 import threading
@@ -67,6 +76,23 @@ def _getter(cls: type) -> Callable[[Any], tuple[Any, ...]]:
     return operator.attrgetter(*(f.name for f in fields(cls)))
 
 
+_R_FRAME_SIZE = W.R_FRAME.size
+_pack_frame = W.R_FRAME.pack_into
+_R_CTRL = W.R_CTRL
+_R_PLANT = W.R_PLANT
+_R_VEC = W.R_VEC
+_R_OPAQUE = W.R_OPAQUE
+_NO_NS = W.NO_NS
+_FLOATS: dict[int, struct.Struct] = {}
+
+
+def _floats(n: int) -> struct.Struct:
+    st = _FLOATS.get(n)
+    if st is None:
+        st = _FLOATS[n] = struct.Struct(f"<{n}d")
+    return st
+
+
 _CTRL_FIELDS = _getter(S.ControllerCycle)
 _PLANT_FIELDS = _getter(S.PlantCycle)
 _JOINT_FIELDS = _getter(S.JointState)
@@ -92,12 +118,15 @@ class RecorderConfig:
     # woken Zenoh thread could wait out the writer's slice: 1.5-4 ms feedback delays in
     # ~7 % of real-time cycles, 3.6 % with SCHED_IDLE (10 s `hil run --mode realtime`, side by side).
     writer_idle: bool = True
-    batch_records: int = 64  # records per message to the writer (one marshal call each)
+    batch_records: int = 64  # unused since the ring ships raw records (kept for old configs)
     ship_interval_ms: int = 20  # the timer thread ships what is pending this often
     # A record call ships itself only when this many records wait (the timer thread is
     # starved): shipping on the loop thread woke the writer every few cycles and cost
     # the lock-step run ~20 % of its speed (measured, bench/bench_hil.py).
     hot_ship_records: int = 4096
+    # Bytes of the preallocated ring the record calls pack into (touched once at start, so
+    # resident memory does not creep up as it fills); ~6 s of a 1 kHz controller's records.
+    ring_bytes: int = 8 << 20
 
     def __post_init__(self) -> None:
         if self.chunk_size < 1024:
@@ -117,6 +146,8 @@ class RecorderConfig:
                               f"batch_records={self.batch_records}")
         if self.ship_interval_ms < 1:
             raise ConfigError(f"Recorder ship_interval_ms={self.ship_interval_ms}: must be >= 1")
+        if self.ring_bytes < 64 * 1024:
+            raise ConfigError(f"Recorder ring_bytes={self.ring_bytes}: must be >= 65536 bytes")
 
 
 @dataclass(frozen=True)
@@ -186,13 +217,26 @@ class Recorder:
 
         self._frame_channels: list[FrameChannel] = []
         self._channel_lock = threading.Lock()
-        self._pending: deque[tuple[Any, ...]] = deque()
-        self._append = self._pending.append
-        self._batch_n = cfg.batch_records
+        # The ring: records in [tail, head), or [tail, wrap) + [0, head) after a wrap. Record
+        # calls pack into it under _ring_lock; the timer thread ships [tail, ...) straight
+        # from it and moves tail on once the pipe took the bytes.
+        self._ring = bytearray(cfg.ring_bytes)
+        for i in range(0, cfg.ring_bytes, mmap.PAGESIZE):
+            self._ring[i] = 1  # fault every page in now, not mid-run
+        self._ring_view = memoryview(self._ring)
+        self._cap = cfg.ring_bytes
+        self._head = 0
+        self._tail = 0
+        self._wrap: int | None = None
+        self._ring_lock = threading.Lock()
+        self._topic_ids: dict[tuple[Any, ...], int] = {}
+        self._task_bytes: dict[int, int] = {}  # packed task state topic id -> buffer bytes
+        self._shipped_enq = 0  # `enqueued` when the last ship took its snapshot
         self._hot_n = cfg.hot_ship_records
         self._queue_max = cfg.queue_max
         self._ship_lock = threading.Lock()
-        self._out: deque[bytes] = deque()  # shipped batches the pipe has not taken yet
+        # Pieces the pipe has not taken yet: (bytes or a ring view, ring tail once written or -1).
+        self._out: deque[tuple[bytes | memoryview, int]] = deque()
         self._out_off = 0
         self._written_seen = 0
         self.enqueued = 0
@@ -207,7 +251,7 @@ class Recorder:
                                                     "writer_idle")}
         md = {str(n): {str(k): str(v) for k, v in e.items()} for n, e in (metadata or {}).items()}
         att = [(str(n), str(t), bytes(d)) for n, t, d in attachments]
-        self._out.append(W.encode_message(("H", header_cfg, md, att)))
+        self._out.append((W.encode_message(("H", header_cfg, md, att)), -1))
         with self._ship_lock:
             self._drain()
         self._stop = threading.Event()
@@ -261,43 +305,121 @@ class Recorder:
                     return ch
             ch = FrameChannel(len(self._frame_channels), bus, direction, process)
             self._frame_channels.append(ch)
-            self._append((_CHANNEL, ch.index, bus, direction, process))  # declared before use, in order
+            # declared before use, in order; a declaration, not a record (not counted)
+            self._opaque((_CHANNEL, ch.index, bus, direction, process), count=False)
             return ch
 
-    def _full(self) -> bool:
-        """True if this record must be dropped (in-flight bound reached, writer failed, closing)."""
-        if self._error is not None or self._closing:
-            return True
-        self._written_seen = self._read_status()[0]
-        return self.enqueued - self._written_seen >= self._queue_max
+    def _reserve(self, n: int) -> int:
+        """Offset of `n` free ring bytes (caller holds _ring_lock), or -1: the record must be
+        dropped (ring full, too many records in flight, writer failed, closing)."""
+        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
+                or self._closing):
+            if self._error is not None or self._closing:
+                return -1
+            self._written_seen = self._read_status()[0]
+            if self.enqueued - self._written_seen >= self._queue_max:
+                return -1
+        head = self._head
+        if self._wrap is None:
+            if head + n <= self._cap:
+                return head
+            if n < self._tail:  # wrap to the front (head must never catch up with tail)
+                self._wrap = head
+                self._head = 0
+                return 0
+            return -1
+        return head if head + n < self._tail else -1
+
+    def _committed(self) -> None:
+        """After a record went in (caller released _ring_lock): ship from the loop thread
+        only when the timer thread is starved."""
+        if self.enqueued - self._shipped_enq >= self._hot_n:
+            self._ship_nowait()
+
+    def _opaque(self, item: tuple[Any, ...], *, count: bool = True) -> bool:
+        """A rare record (event, generic, declaration) as a marshal / pickle blob."""
+        try:
+            blob = marshal.dumps(item)
+            codec = W.CODEC_MARSHAL
+        except ValueError:
+            blob = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+            codec = W.CODEC_PICKLE
+        n = _R_OPAQUE.size + len(blob)
+        with self._ring_lock:
+            o = self._reserve(n)
+            if o < 0:
+                if count:
+                    self.dropped += 1
+                return False
+            _R_OPAQUE.pack_into(self._ring, o, W.OPAQUE, len(blob), codec)
+            self._ring[o + _R_OPAQUE.size:o + n] = blob
+            self._head = o + n
+            if count:
+                self.enqueued += 1
+        self._committed()
+        return True
 
     def _put(self, item: tuple[Any, ...]) -> bool:
-        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
-                or self._closing) and self._full():
-            self.dropped += 1
-            return False
-        self._append(item)
-        self.enqueued += 1
-        if len(self._pending) >= self._hot_n:
-            self._ship_nowait()
+        return self._opaque(item)
+
+    def _topic_id(self, kind: int, topic: str, extra: Any) -> int:
+        """Id of (kind, topic, extra) for raw records; declared in the stream on first use."""
+        key = (kind, topic, extra)
+        tid = self._topic_ids.get(key)
+        if tid is None:
+            tid = len(self._topic_ids)
+            if tid > 0xFFFF:
+                raise ConfigError(f"recorder {self.path}: more than 65536 record topics")
+            self._topic_ids[key] = tid
+            if kind == _TASK_PACKED:
+                self._task_bytes[tid] = 8 * sum(n for _, n in extra)
+            self._opaque((W.TOPIC, tid, kind, topic, extra), count=False)
+        return tid
+
+    def _vec(self, kind: int, tid: int, mono_ns: int, wall_ns: int, cycle: int,
+             values: Sequence[float] | None, raw: Any = None, n_raw: int = 0) -> bool:
+        """One R_VEC record: float64 `values` (packed here) or `raw` (a float64 buffer)."""
+        n_vals = n_raw if values is None else len(values)
+        n = _R_VEC.size + 8 * n_vals
+        ring = self._ring
+        with self._ring_lock:
+            o = self._reserve(n)
+            if o < 0:
+                self.dropped += 1
+                return False
+            _R_VEC.pack_into(ring, o, kind, tid, mono_ns, wall_ns, cycle, n_vals)
+            if values is None:
+                ring[o + _R_VEC.size:o + n] = raw
+            else:
+                _floats(n_vals).pack_into(ring, o + _R_VEC.size, *values)
+            self._head = o + n
+            self.enqueued += 1
+        self._committed()
         return True
 
     def frame(self, channel: FrameChannel, msg: can.Message, mono_ns: int, wall_ns: int,
               hw_ns: int | None = None) -> bool:
         """Record one frame (its values are copied now). Returns False if it was dropped
         (too many records in flight or writer failed; counted and reported)."""
-        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
-                or self._closing) and self._full():
-            self.dropped += 1
-            return False
         m = msg
         remote = m.is_remote_frame
-        self._append((_FRAME, channel.index, m.arbitration_id,
-                      m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
-                      | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
-                      m.dlc, b"" if remote else bytes(m.data), mono_ns, wall_ns, hw_ns))
-        self.enqueued += 1
-        if len(self._pending) >= self._hot_n:
+        data = b"" if remote else m.data
+        nd = len(data)
+        n = _R_FRAME_SIZE + nd
+        ring = self._ring
+        with self._ring_lock:
+            o = self._reserve(n)
+            if o < 0:
+                self.dropped += 1
+                return False
+            _pack_frame(ring, o, _FRAME, channel.index, m.arbitration_id,
+                        m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
+                        | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
+                        m.dlc, nd, mono_ns, wall_ns, _NO_NS if hw_ns is None else hw_ns)
+            ring[o + _R_FRAME_SIZE:o + n] = data
+            self._head = o + n
+            self.enqueued += 1
+        if self.enqueued - self._shipped_enq >= self._hot_n:
             self._ship_nowait()
         return True
 
@@ -309,27 +431,64 @@ class Recorder:
         return n
 
     def controller_cycle(self, c: S.ControllerCycle, wall_ns: int | None = None) -> bool:
-        return self._put((_CTRL, _CTRL_FIELDS(c), time.time_ns() if wall_ns is None else wall_ns))
+        fb = c.feedback_complete_ns
+        with self._ring_lock:
+            o = self._reserve(_R_CTRL.size)
+            if o < 0:
+                self.dropped += 1
+                return False
+            _R_CTRL.pack_into(self._ring, o, _CTRL, c.cycle, c.scheduled_wake_ns, c.actual_wake_ns,
+                              c.compute_ns, _NO_NS if fb is None else fb, c.overrun, c.overrun_count,
+                              c.missing_frames, c.late_frames,
+                              time.time_ns() if wall_ns is None else wall_ns)
+            self._head = o + _R_CTRL.size
+            self.enqueued += 1
+        self._committed()
+        return True
 
     def plant_cycle(self, p: S.PlantCycle, wall_ns: int | None = None) -> bool:
-        return self._put((_PLANT, _PLANT_FIELDS(p), time.time_ns() if wall_ns is None else wall_ns))
+        with self._ring_lock:
+            o = self._reserve(_R_PLANT.size)
+            if o < 0:
+                self.dropped += 1
+                return False
+            _R_PLANT.pack_into(self._ring, o, _PLANT, p.cycle, p.sync_arrival_ns, p.fmu_step_ns,
+                               time.time_ns() if wall_ns is None else wall_ns)
+            self._head = o + _R_PLANT.size
+            self.enqueued += 1
+        self._committed()
+        return True
 
     def joint_state(self, js: S.JointState, topic: str = "/joint_state") -> bool:
-        return self._put((_JOINT, topic, _JOINT_FIELDS(js)))
+        n = len(js.position)
+        if len(js.velocity) != n or len(js.effort) != n or len(js.name) != n:
+            raise ConfigError(f"joint state on {topic}: {len(js.name)} names, {n} positions, "
+                              f"{len(js.velocity)} velocities, {len(js.effort)} efforts")
+        tid = self._topic_id(_JOINT, topic, tuple(js.name))
+        return self._vec(_JOINT, tid, js.mono_ns, js.wall_ns, 0,
+                         (*js.position, *js.velocity, *js.effort))
 
     def wrench(self, w: S.Wrench, topic: str = "/wrench") -> bool:
-        return self._put((_WRENCH, topic, _WRENCH_FIELDS(w)))
+        if len(w.wrench) != 6:
+            raise ConfigError(f"wrench on {topic}: {len(w.wrench)} values, a wrench has 6")
+        tid = self._topic_id(_WRENCH, topic, w.frame_id)
+        return self._vec(_WRENCH, tid, w.mono_ns, w.wall_ns, 0, w.wrench)
 
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
         return self._put((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
                                          dict(t.internals))))
 
     def task_state_packed(self, topic: str, mono_ns: int, wall_ns: int, cycle: int,
-                          layout: tuple[tuple[str, int], ...], values: bytes) -> bool:
+                          layout: tuple[tuple[str, int], ...], values: Any) -> bool:
         """A TaskState as one float64 buffer (`layout`: each vector's name and length, in
         buffer order; X, X_c, X_d, F_d become the fields, the rest the internals). The
         writer process splits it: the control loop pays one copy, not a tuple per vector."""
-        return self._put((_TASK_PACKED, topic, (mono_ns, wall_ns, cycle, layout, values)))
+        mv = memoryview(values).cast("B")
+        tid = self._topic_id(_TASK_PACKED, topic, layout)
+        if mv.nbytes != self._task_bytes[tid]:
+            raise ConfigError(f"packed task state on {topic}: {mv.nbytes} bytes, the layout "
+                              f"wants {self._task_bytes[tid]}")
+        return self._vec(_TASK_PACKED, tid, mono_ns, wall_ns, cycle, None, mv, mv.nbytes // 8)
 
     def event(self, kind: str, message: str, *, level: str = "info", process: str = "",
               count: int = 1) -> bool:
@@ -352,39 +511,49 @@ class Recorder:
                 self._ship_lock.release()
 
     def _ship(self) -> None:
-        """Move the pending records into messages of at most `batch_records` and push the
-        backlog into the pipe (caller holds _ship_lock). One marshal call holds the GIL
-        throughout, so a big backlog goes in slices: the loop thread gets the GIL back
-        between them."""
-        q = self._pending
-        n = len(q)
-        popleft = q.popleft
-        while n > 0:
-            m = min(n, self._batch_n)
-            records = [popleft() for _ in range(m)]
-            n -= m
-            # The child's count, read here (every ship) and not only when the bound is near:
-            # the in-flight figure and its high-water mark are the real backlog.
+        """Hand what the ring holds to the pipe (caller holds _ship_lock): one raw message per
+        contiguous part, written straight from the ring, no serialisation. The ring bytes are
+        freed (tail moves) only once the pipe took them; while the pipe is full the records
+        wait in the ring, so a slow writer never blocks the loop."""
+        for _ in range(2):  # a wrapped ring is two parts
+            self._drain()
+            if self._out:
+                return  # pipe full: the timer thread retries
+            with self._ring_lock:
+                head, tail, wrap = self._head, self._tail, self._wrap
+                enq, dropped = self.enqueued, self.dropped
+                self._shipped_enq = enq
+            if wrap is not None and tail == wrap:
+                with self._ring_lock:
+                    self._tail, self._wrap = 0, None
+                tail, wrap = 0, None
+            end = head if wrap is None else wrap
+            if end == tail:
+                return
             self._written_seen = self._read_status()[0]
-            in_flight = self.enqueued - self._written_seen
+            in_flight = enq - self._written_seen
             if in_flight > self.queue_high_water:
                 self.queue_high_water = in_flight
-            self._out.append(W.encode_message(("B", self.enqueued, self.dropped,
-                                               self.queue_high_water, records)))
+            head_bytes = W.MSG_HEADER.pack(W.RAW_HEAD.size + end - tail, W.CODEC_RAW) + W.RAW_HEAD.pack(
+                enq, dropped, self.queue_high_water)
+            self._out.append((head_bytes, -1))
+            self._out.append((self._ring_view[tail:end], end))
             self._last_ship_ns = time.monotonic_ns()
-        if self._out:
-            self._drain()
+        self._drain()
 
     def _drain(self) -> None:
         out = self._out
         try:
             while out:
-                buf = out[0]
-                n = os.write(self._fd, memoryview(buf)[self._out_off:])
+                buf, new_tail = out[0]
+                n = os.write(self._fd, buf[self._out_off:])
                 self._out_off += n
                 if self._out_off >= len(buf):
                     out.popleft()
                     self._out_off = 0
+                    if new_tail >= 0:
+                        with self._ring_lock:
+                            self._tail = new_tail
         except BlockingIOError:
             return  # pipe full: the timer thread or the next batch retries
         except OSError as exc:  # BrokenPipe: the writer died
@@ -392,12 +561,13 @@ class Recorder:
             if self._error is None:
                 self._error = RecordingError(f"writer process of {self.path} is gone: {exc}")
             out.clear()
+            self._out_off = 0
             log.error("recorder %s: %s", self.path, self._error)
 
     def _run_timer(self) -> None:
         interval_s = self.config.ship_interval_ms * 1e-3
         while not self._stop.wait(interval_s):
-            if self._pending or self._out:
+            if self._head != self._tail or self._out:
                 with self._ship_lock:
                     self._ship()
             if self._error is None:
@@ -415,8 +585,10 @@ class Recorder:
         with self._ship_lock:
             self._ship()
             if self._error is None:
-                self._out.append(W.encode_message(("X", self.enqueued, self.dropped, self.queue_high_water)))
                 os.set_blocking(self._fd, True)
+                self._ship()  # blocking now: everything left in the ring goes
+                self._out.append((W.encode_message(("X", self.enqueued, self.dropped,
+                                                    self.queue_high_water)), -1))
                 self._drain()
         with contextlib.suppress(OSError):
             self._pipe.close()

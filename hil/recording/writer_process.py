@@ -15,6 +15,14 @@ payload is a tuple whose first element says what it is:
     ("B", enqueued, dropped, high_water, records) a batch of records (tuples, see _write)
     ("X", enqueued, dropped, high_water)          clean close: final stats, finish the file
 
+codec b"R" = raw records: `RAW_HEAD` (enqueued, dropped, high_water), then records packed
+back to back in the layouts below, written by the control loop straight into the
+recorder's preallocated ring and shipped from there without any serialisation call (see
+`hil.recording.recorder`). `RawDecoder` turns them into the same record tuples as a "B"
+batch. Hot kinds have fixed layouts (`R_FRAME` + data bytes, `R_CTRL`, `R_PLANT`, `R_VEC`
++ float64 values); everything rare (channel and topic declarations, events, generic
+records) is an `R_OPAQUE` record holding a codec byte and a marshal / pickle blob.
+
 Status goes back through a small shared memory block (a memfd whose number is argv[2]):
 `STATUS` = written, durable, flushes, bytes, error length, then the error text. The parent
 reads it without any thread. End of stdin without "X" means the control process died
@@ -57,6 +65,22 @@ COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none":
 MSG_HEADER = struct.Struct("<IB")  # payload length, codec
 CODEC_MARSHAL = ord("M")
 CODEC_PICKLE = ord("P")
+CODEC_RAW = ord("R")
+
+# Raw records (little-endian, unaligned). NO_NS stands for None in an optional ns field.
+NO_NS = -(1 << 63)
+RAW_HEAD = struct.Struct("<qqq")  # enqueued, dropped, high_water
+# kind, channel index, can id, flag bits, dlc, data length, mono, wall, hw (NO_NS: none); data
+R_FRAME = struct.Struct("<BHIBBBqqq")
+# kind, the ControllerCycle fields (feedback_complete_ns NO_NS: none), wall ns of the record
+R_CTRL = struct.Struct("<Bqqqqq?qqqq")
+R_PLANT = struct.Struct("<Bqqqq")  # kind, the PlantCycle fields, wall ns
+# kind, topic id, mono, wall, cycle (task state; 0 otherwise), value count; float64 values.
+# JointState: position, velocity, effort; Wrench: force, torque; TaskState: the packed buffer.
+R_VEC = struct.Struct("<BHqqqI")
+R_OPAQUE = struct.Struct("<BIB")  # kind OPAQUE, blob length, codec; blob
+OPAQUE = 255
+TOPIC = "T"  # opaque ("T", topic id, kind, topic, extra): names / frame id / task layout
 STATUS = struct.Struct("<qqqqq")  # written, durable, flushes, bytes written, error text length
 STATUS_SIZE = 4096
 _ERROR_OFFSET = STATUS.size
@@ -276,6 +300,71 @@ def _decode(codec: int, body: bytes) -> Any:
     return marshal.loads(body) if codec == CODEC_MARSHAL else pickle.loads(body)
 
 
+class RawDecoder:
+    """Raw records -> the record tuples `RecordWriter.write_records` takes. Keeps the topic
+    declarations, which come in the same stream before the first record of each topic."""
+
+    def __init__(self) -> None:
+        self._topics: dict[int, tuple[int, str, Any]] = {}
+
+    def decode(self, body: bytes | memoryview) -> tuple[int, int, int, list[tuple[Any, ...]]]:
+        enq, dropped, high = RAW_HEAD.unpack_from(body, 0)
+        out: list[tuple[Any, ...]] = []
+        add = out.append
+        off = RAW_HEAD.size
+        end = len(body)
+        topics = self._topics
+        while off < end:
+            kind = body[off]
+            if kind == FRAME:
+                _, idx, can_id, bits, dlc, n, mono, wall, hw = R_FRAME.unpack_from(body, off)
+                off += R_FRAME.size
+                add((FRAME, idx, can_id, bits, dlc, bytes(body[off:off + n]), mono, wall,
+                     None if hw == NO_NS else hw))
+                off += n
+            elif kind in (JOINT, WRENCH, TASK_PACKED):
+                _, tid, mono, wall, cycle, n = R_VEC.unpack_from(body, off)
+                off += R_VEC.size
+                values = bytes(body[off:off + 8 * n])
+                off += 8 * n
+                tkind, topic, extra = topics[tid]
+                if tkind != kind:
+                    raise ValueError(f"raw record kind {kind} on topic id {tid} declared as {tkind}")
+                if kind == TASK_PACKED:
+                    add((TASK_PACKED, topic, (mono, wall, cycle, extra, values)))
+                    continue
+                v = struct.unpack(f"<{n}d", values)
+                if kind == JOINT:
+                    k = n // 3
+                    add((JOINT, topic, (mono, wall, extra, v[:k], v[k:2 * k], v[2 * k:])))
+                else:
+                    add((WRENCH, topic, (mono, wall, extra, v)))
+            elif kind == CTRL:
+                f = R_CTRL.unpack_from(body, off)
+                off += R_CTRL.size
+                c = list(f[1:10])
+                if c[4] == NO_NS:
+                    c[4] = None
+                add((CTRL, tuple(c), f[10]))
+            elif kind == PLANT:
+                f = R_PLANT.unpack_from(body, off)
+                off += R_PLANT.size
+                add((PLANT, f[1:4], f[4]))
+            elif kind == OPAQUE:
+                _, n, codec = R_OPAQUE.unpack_from(body, off)
+                off += R_OPAQUE.size
+                rec = _decode(codec, bytes(body[off:off + n]))
+                off += n
+                if rec[0] == TOPIC:
+                    _, tid, tkind, topic, extra = rec
+                    topics[tid] = (tkind, topic, extra)
+                else:
+                    add(rec)
+            else:
+                raise ValueError(f"raw record of unknown kind {kind} at byte {off}")
+        return enq, dropped, high, out
+
+
 def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
     """Read messages from `in_fd` until the clean close or end of input; 0 on success."""
     buf = bytearray()
@@ -285,6 +374,7 @@ def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
     last_flush = last_stats = time.monotonic_ns()
     closed = False
     eof = False
+    raw = RawDecoder()
 
     def publish() -> None:
         if writer is not None:
@@ -311,6 +401,16 @@ def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
             end = off + MSG_HEADER.size + length
             if end > len(buf):
                 break
+            if codec == CODEC_RAW:
+                assert writer is not None, "records before header"
+                with memoryview(buf) as mv, mv[off + MSG_HEADER.size:end] as part:
+                    # released before `del buf[:off]` below resizes the buffer
+                    enq, dropped, high, records = raw.decode(part)
+                off = end
+                writer.write_records(records)
+                wrote += len(records)
+                writer.producer_counts(enq, dropped, high)
+                continue
             msg = _decode(codec, bytes(buf[off + MSG_HEADER.size:end]))
             off = end
             tag = msg[0]
