@@ -71,7 +71,7 @@ def run(quick: bool = False) -> BenchReport:
     rows: list[BenchRow] = []
     notes: list[str] = []
     table = ["| run | speed [sim s / wall s] | RTT median [us] | RTT p99 [us] | RTT p99.9 [us] | "
-             "peak RSS ctrl / plant [MiB] | RSS growth ctrl / plant [KiB/min] |", "|---|---|---|---|---|---|---|"]
+             "peak RSS ctrl / plant [MiB] | RSS growth ctrl / plant, 2nd half [KiB/min] |", "|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
         sc = load_scenario("plane_4_1", [("scenario.duration_s", str(dur_ls))])
         t0 = time.perf_counter()

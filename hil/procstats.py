@@ -8,7 +8,9 @@ benchmark parent watch its loop child with zero cost inside the loop. The sample
 fixed-size buffer that halves its resolution when full (every other sample dropped, the
 interval doubled), so a sampler left running for hours holds constant memory. Growth is a
 least-squares line through (time, RSS) in KiB per minute, optionally after a warm-up that
-is excluded because imports, first-touch page faults and caches fill up at the start.
+is excluded because imports, first-touch page faults and caches fill up at the start;
+`steady_growth()` takes the second half of the run as the steady state (the run summaries
+of `hil plant` / `hil control` report that, with the peak).
 """
 
 from __future__ import annotations
@@ -199,6 +201,14 @@ class RssSampler:
         """Copies of (t_ns, rss_kib) of the retained samples."""
         with self._lock:
             return self._t_ns[: self._n].copy(), self._rss[: self._n].copy()
+
+    def steady_growth(self, min_warmup_s: float = 1.0) -> MemoryGrowth:
+        """Growth over the second half of the sampled time (at least `min_warmup_s` skipped):
+        a process that fills its pools and caches early and then stays flat reads ~0 here,
+        while one that keeps growing reads its rate. The run summaries report this."""
+        t, _ = self.samples()
+        span_s = float(t[-1] - t[0]) / 1e9 if t.size else 0.0
+        return self.growth(warmup_s=max(min_warmup_s, span_s / 2))
 
     def growth(self, warmup_s: float = 0.0) -> MemoryGrowth:
         """RSS growth after excluding the first `warmup_s` seconds of samples."""

@@ -76,6 +76,10 @@ def test_sampler_interval_growth_and_warmup() -> None:
     assert g.peak_rss_kib == g.end_rss_kib + 7 == 6227
     assert g.duration_s == pytest.approx(110.0)
     assert "KiB/min" in g.summary()
+    # The second half (60.5 s on) is steady: 2 KiB/s; a warm-up of 10 s was a sixth of it.
+    steady = s.steady_growth()
+    assert steady.growth_kib_per_min == pytest.approx(120.0, rel=0.01)
+    assert steady.n_samples == 61 and steady.duration_s == pytest.approx(60.0)
 
 
 def test_sampler_buffer_is_bounded_and_halves_its_rate() -> None:

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             outcome, reason, rc = "error", f"{type(exc).__name__}: {exc}", 1
         finally:
             rss.stop()
-        mem = rss.growth(warmup_s=1.0)
+        mem = rss.steady_growth()
         base = dict(result_summary(result)) if outcome == "completed" else dict(node.partial_summary())
         summary = dict(base, outcome=outcome, reason=reason, controller=args.controller,
                        scenario=sc.scenario.name, layout=layout.name, transport=args.transport,

@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
             result = node.run(idle_timeout_s=args.idle_timeout)
         finally:
             rss.stop()
-        mem = rss.growth(warmup_s=1.0)
+        mem = rss.steady_growth()
         print(f"plant: {result.cycles} cycles, {result.syncs} SYNCs, t = {result.t_s:.3f} s; "
               f"{result.reason}; {mem.summary()}", file=sys.stderr)
         if args.summary_json:
