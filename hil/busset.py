@@ -64,8 +64,7 @@ class RecordedBus(can.BusABC):
     def send_batch(self, msgs: list[can.Message]) -> None:
         now_m, now_w = time.monotonic_ns(), time.time_ns()
         send_batch(self.inner, msgs)
-        for m in msgs:
-            self._recorder.frame(self._tx, m, now_m, now_w)
+        self._recorder.frames(self._tx, msgs, now_m, now_w)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.inner.recv(timeout)
@@ -78,9 +77,8 @@ class RecordedBus(can.BusABC):
     def record_rx(self, msgs: Sequence[can.Message]) -> None:
         """Record frames received from `inner` past this wrapper (BusSet's batch path)."""
         now_m, now_w = time.monotonic_ns(), time.time_ns()
-        frame, ch = self._recorder.frame, self._rx
-        for msg in msgs:
-            frame(ch, msg, now_m, now_w, int(msg.timestamp * 1e9) if msg.timestamp else None)
+        self._recorder.frames(self._rx, msgs, now_m, now_w,
+                              [int(m.timestamp * 1e9) if m.timestamp else None for m in msgs])
 
     def shutdown(self) -> None:
         super().shutdown()

@@ -229,6 +229,9 @@ class Recorder:
         self._tail = 0
         self._wrap: int | None = None
         self._ring_lock = threading.Lock()
+        # Bound once: `with lock:` costs about twice an acquire() + release() pair.
+        self._lock_acquire = self._ring_lock.acquire
+        self._lock_release = self._ring_lock.release
         self._topic_ids: dict[tuple[Any, ...], int] = {}
         self._task_bytes: dict[int, int] = {}  # packed task state topic id -> buffer bytes
         self._shipped_enq = 0  # `enqueued` when the last ship took its snapshot
@@ -239,6 +242,7 @@ class Recorder:
         self._out: deque[tuple[bytes | memoryview, int]] = deque()
         self._out_off = 0
         self._written_seen = 0
+        self._enq_limit = cfg.queue_max  # records may be enqueued while enqueued < this
         self.enqueued = 0
         self.dropped = 0
         self.queue_high_water = 0
@@ -312,12 +316,12 @@ class Recorder:
     def _reserve(self, n: int) -> int:
         """Offset of `n` free ring bytes (caller holds _ring_lock), or -1: the record must be
         dropped (ring full, too many records in flight, writer failed, closing)."""
-        if (self.enqueued - self._written_seen >= self._queue_max or self._error is not None
-                or self._closing):
-            if self._error is not None or self._closing:
-                return -1
+        if self._error is not None or self._closing:
+            return -1
+        if self.enqueued >= self._enq_limit:
             self._written_seen = self._read_status()[0]
-            if self.enqueued - self._written_seen >= self._queue_max:
+            self._enq_limit = self._written_seen + self._queue_max
+            if self.enqueued >= self._enq_limit:
                 return -1
         head = self._head
         if self._wrap is None:
@@ -345,7 +349,8 @@ class Recorder:
             blob = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
             codec = W.CODEC_PICKLE
         n = _R_OPAQUE.size + len(blob)
-        with self._ring_lock:
+        self._lock_acquire()
+        try:
             o = self._reserve(n)
             if o < 0:
                 if count:
@@ -356,6 +361,8 @@ class Recorder:
             self._head = o + n
             if count:
                 self.enqueued += 1
+        finally:
+            self._lock_release()
         self._committed()
         return True
 
@@ -382,7 +389,8 @@ class Recorder:
         n_vals = n_raw if values is None else len(values)
         n = _R_VEC.size + 8 * n_vals
         ring = self._ring
-        with self._ring_lock:
+        self._lock_acquire()
+        try:
             o = self._reserve(n)
             if o < 0:
                 self.dropped += 1
@@ -394,6 +402,8 @@ class Recorder:
                 _floats(n_vals).pack_into(ring, o + _R_VEC.size, *values)
             self._head = o + n
             self.enqueued += 1
+        finally:
+            self._lock_release()
         self._committed()
         return True
 
@@ -401,38 +411,52 @@ class Recorder:
               hw_ns: int | None = None) -> bool:
         """Record one frame (its values are copied now). Returns False if it was dropped
         (too many records in flight or writer failed; counted and reported)."""
-        m = msg
-        remote = m.is_remote_frame
-        data = b"" if remote else m.data
-        nd = len(data)
-        n = _R_FRAME_SIZE + nd
+        return self.frames(channel, (msg,), mono_ns, wall_ns, None if hw_ns is None else (hw_ns,)) == 1
+
+    def frames(self, channel: FrameChannel, msgs: Sequence[can.Message], mono_ns: int, wall_ns: int,
+               hw_ns: Sequence[int | None] | None = None) -> int:
+        """Record frames with the same times (and `hw_ns[i]` each, if given), under one lock;
+        returns how many were accepted. The hot path of every process: kept inline."""
+        if hw_ns is not None and len(hw_ns) != len(msgs):
+            raise ConfigError(f"frames(): {len(msgs)} frames but {len(hw_ns)} hw times")
+        idx = channel.index
         ring = self._ring
-        with self._ring_lock:
-            o = self._reserve(n)
-            if o < 0:
-                self.dropped += 1
-                return False
-            _pack_frame(ring, o, _FRAME, channel.index, m.arbitration_id,
-                        m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
-                        | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
-                        m.dlc, nd, mono_ns, wall_ns, _NO_NS if hw_ns is None else hw_ns)
-            ring[o + _R_FRAME_SIZE:o + n] = data
-            self._head = o + n
-            self.enqueued += 1
+        cap = self._cap
+        accepted = 0
+        self._lock_acquire()
+        try:
+            for i, m in enumerate(msgs):
+                remote = m.is_remote_frame
+                data = b"" if remote else m.data
+                nd = len(data)
+                n = _R_FRAME_SIZE + nd
+                o = self._head
+                # The common case inline; `_reserve` handles wrap, limits, errors, closing.
+                if not (self._wrap is None and o + n <= cap and self.enqueued < self._enq_limit
+                        and self._error is None and not self._closing):
+                    o = self._reserve(n)
+                    if o < 0:
+                        self.dropped += 1
+                        continue
+                hw = None if hw_ns is None else hw_ns[i]
+                _pack_frame(ring, o, _FRAME, idx, m.arbitration_id,
+                            m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
+                            | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
+                            m.dlc, nd, mono_ns, wall_ns, _NO_NS if hw is None else hw)
+                ring[o + _R_FRAME_SIZE:o + n] = data
+                self._head = o + n
+                self.enqueued += 1
+                accepted += 1
+        finally:
+            self._lock_release()
         if self.enqueued - self._shipped_enq >= self._hot_n:
             self._ship_nowait()
-        return True
-
-    def frames(self, channel: FrameChannel, msgs: Sequence[can.Message], mono_ns: int, wall_ns: int) -> int:
-        """Record several frames with the same times; returns how many were accepted."""
-        n = 0
-        for m in msgs:
-            n += self.frame(channel, m, mono_ns, wall_ns)
-        return n
+        return accepted
 
     def controller_cycle(self, c: S.ControllerCycle, wall_ns: int | None = None) -> bool:
         fb = c.feedback_complete_ns
-        with self._ring_lock:
+        self._lock_acquire()
+        try:
             o = self._reserve(_R_CTRL.size)
             if o < 0:
                 self.dropped += 1
@@ -443,11 +467,14 @@ class Recorder:
                               time.time_ns() if wall_ns is None else wall_ns)
             self._head = o + _R_CTRL.size
             self.enqueued += 1
+        finally:
+            self._lock_release()
         self._committed()
         return True
 
     def plant_cycle(self, p: S.PlantCycle, wall_ns: int | None = None) -> bool:
-        with self._ring_lock:
+        self._lock_acquire()
+        try:
             o = self._reserve(_R_PLANT.size)
             if o < 0:
                 self.dropped += 1
@@ -456,6 +483,8 @@ class Recorder:
                                time.time_ns() if wall_ns is None else wall_ns)
             self._head = o + _R_PLANT.size
             self.enqueued += 1
+        finally:
+            self._lock_release()
         self._committed()
         return True
 
@@ -531,6 +560,7 @@ class Recorder:
             if end == tail:
                 return
             self._written_seen = self._read_status()[0]
+            self._enq_limit = self._written_seen + self._queue_max
             in_flight = enq - self._written_seen
             if in_flight > self.queue_high_water:
                 self.queue_high_water = in_flight
