@@ -9,7 +9,9 @@ FMU step, a queue wait, a Zenoh put) waited up to the switch interval for it; th
 at ~0.7x real time with recording against ~1.2x without. So the writer is a child process
 (`hil.recording.writer_process`, its own GIL), and a record call here only packs its plain
 values into a preallocated ring buffer (`ring_bytes`, every page touched at start) with
-one `struct.pack_into` under a lock (~1 us); the hot records (frames, cycles, joint state,
+one `struct.pack_into` under a lock (a batch of frames under one lock: 1.7-3.5 us a frame
+on a day this VM ran 2.7x slower than usual, the tuple path it replaced 1.6 us in the
+same minute); the hot records (frames, cycles, joint state,
 wrench, packed task state) have fixed binary layouts (`writer_process.R_*`), rare ones
 (events, declarations) go in as a marshal blob. Every `ship_interval_ms` a small timer
 thread writes what the ring holds to the child's stdin pipe straight from the ring
