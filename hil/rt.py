@@ -322,10 +322,12 @@ class GcPause:
     """Keep CPython's cyclic garbage collector out of a loop, and say what that cost.
 
     CPython collects its youngest generation whenever 700 more container objects were
-    made than freed; a loop that keeps its records for a background shipper crosses that
-    every few dozen cycles. Measured in the two HIL processes on this VM: a gen-0 pass
-    130-200 us every ~30 cycles, gen 1 1.2-6.7 ms every ~300, gen 2 18-35 ms. Each of
-    these lands inside some cycle; at 1 kHz the gen-1 passes alone are 0.3 % overruns.
+    made than freed, in whichever thread allocates. Measured in the two HIL processes on
+    this VM: gen-0 passes of 130-200 us, gen 1 1.2-6.7 ms, gen 2 18-115 ms, all in set-up;
+    today's loops free what they allocate and ran none (0 passes in 4000 lock-step and
+    10 000 real-time cycles with the default collector). A pass inside a cycle would be an
+    overrun at 1 kHz; the pause makes sure none can run there, whatever a controller or a
+    long run allocates, and the counts below show it.
 
     On entry: one full collection, `gc.freeze()` (everything alive now, the models and the
     libraries, moves to the permanent generation and is never traversed again) and
@@ -334,7 +336,8 @@ class GcPause:
     when `guard_objects` net new containers have piled up (counted in `forced`). On exit:
     the collector is enabled again, and one collection of the young generations measures
     the cyclic garbage the loop left (`garbage_after`: 0 means pausing lost nothing) and how
-    long it took. `collections` counts the passes that ran inside the window: none while
+    long it took; leaving on an exception skips that collection, so the caller's safe stop
+    is not delayed by it. `collections` counts the passes that ran inside the window: none while
     paused (but an explicit `gc.collect()` somewhere); with `enabled=False` (the "default"
     mode, to compare against) the collector is left alone and its passes are counted."""
 
@@ -377,7 +380,7 @@ class GcPause:
                 self.forced += 1
                 gc.collect(1)
 
-    def __exit__(self, *_exc: object) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *_exc: object) -> None:
         if not self._active:
             return
         import gc
@@ -385,6 +388,12 @@ class GcPause:
         self._active = False
         gc.callbacks.remove(self._on_gc)
         if not self.enabled:
+            return
+        if exc_type is not None:
+            # Leaving on an error: the caller's safe stop comes first, not a collection.
+            gc.unfreeze()
+            if self._was_enabled:
+                gc.enable()
             return
         t0 = time.perf_counter_ns()
         self.garbage_after = gc.collect(1)

@@ -461,3 +461,14 @@ def test_gc_guard_collects_once_objects_pile_up_and_default_mode_counts_passes()
     assert default.frozen_objects == 0 and default.garbage_after == 0
     with pytest.raises(ConfigError, match="guard_objects"):
         GcPause(guard_objects=0)
+
+
+def test_gc_pause_left_by_an_exception_skips_the_final_collection() -> None:
+    import gc
+
+    pause = GcPause()
+    with pytest.raises(RuntimeError), pause:
+        _Cycle()
+        raise RuntimeError("loop failed")
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert pause.final_collect_us == 0.0 and pause.garbage_after == 0
