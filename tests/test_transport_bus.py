@@ -149,3 +149,28 @@ def test_open_zenoh_through_spec() -> None:
         assert got is not None and bytes(got.data) == bytes(range(24))
     with pytest.raises(ConfigError, match="not on loopback"):
         open_bus(BusSpec(interface="zenoh", channel="x", zenoh_connect=("tcp/10.1.2.3:7447",)))
+
+
+def test_grow_receive_buffer_asks_for_a_deep_queue_and_never_raises() -> None:
+    import os
+    import socket
+
+    from hil.transport.bus import SOCKETCAN_RCVBUF_BYTES, grow_receive_buffer
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        before = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        granted = grow_receive_buffer(s)
+        assert granted == s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if os.geteuid() == 0:  # SO_RCVBUFFORCE: past net.core.rmem_max
+            assert granted >= SOCKETCAN_RCVBUF_BYTES
+        else:
+            assert granted >= before
+
+    class Closed:
+        def setsockopt(self, *_a: object) -> None:
+            raise OSError(9, "Bad file descriptor")
+
+        def getsockopt(self, *_a: object) -> int:
+            raise OSError(9, "Bad file descriptor")
+
+    assert grow_receive_buffer(Closed()) == 0

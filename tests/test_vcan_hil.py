@@ -546,7 +546,12 @@ def test_canbusload_agrees_with_project_bus_load(classical_run: HilRun) -> None:
         load_cb = (bits - other_bits) / syncs / (layout.period_ns * 1e-9 * cfg.nominal_bitrate)
         assert load_cb == pytest.approx(loads[bus].load, rel=LOAD_TOLERANCE), (iface, load_cb,
                                                                                loads[bus].load)
-        assert other_bits < 0.5 * bits
+        # What is not cyclic is set-up and supervision only: NMT, SDO requests/answers, EMCY
+        # and heartbeats. (Their share of the bits follows the VM's speed: ~10 % at 1 % of real
+        # time, 55 % on a day it ran at 0.2 %; so no bound on the share.)
+        other_ids = {m.arbitration_id for m in msgs if m.arbitration_id not in cyclic_ids}
+        assert all(i == 0x000 or 0x080 < i < 0x100 or 0x580 <= i < 0x680 or 0x700 <= i < 0x780
+                   for i in other_ids), (iface, sorted(hex(i) for i in other_ids))
 
 
 def test_vcan_recording_round_trip_report_and_replay_check(fd_run: HilRun) -> None:

@@ -201,3 +201,27 @@ def test_receive_filters_in_kernel() -> None:
     finally:
         rx.shutdown()
         tx.shutdown()
+
+
+def test_open_bus_gives_socketcan_a_deep_receive_queue() -> None:
+    """A master that configures its buses one after the other leaves the others unread for
+    a while; the default queue (~170-300 frames) overflowed in the emulated VM. open_bus asks
+    for 4 MiB, forced past rmem_max as root (the kernel reports twice what it keeps)."""
+    from hil.transport.bus import SOCKETCAN_RCVBUF_BYTES, BusSpec, open_bus
+
+    tx = can.Bus(interface="socketcan", channel="vcan1")
+    rx = open_bus(BusSpec(interface="socketcan", channel="vcan1"))
+    try:
+        granted = rx.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # type: ignore[attr-defined]
+        assert granted >= SOCKETCAN_RCVBUF_BYTES if os.geteuid() == 0 else granted > 0
+        # 2000 frames sent while nobody reads: every one is still there, in order.
+        for i in range(2000):
+            tx.send(can.Message(arbitration_id=0x700 + (i % 64), is_extended_id=False,
+                                data=i.to_bytes(2, "little")))
+        for i in range(2000):
+            got = rx.recv(timeout=RECV_TIMEOUT_S)
+            assert got is not None, f"frame {i} of 2000 lost"
+            assert int.from_bytes(got.data, "little") == i
+    finally:
+        tx.shutdown()
+        rx.shutdown()

@@ -159,14 +159,46 @@ def resolve_config(spec: BusSpec, where: str = "bus") -> dict[str, Any]:
     return cfg
 
 
+# Receive queue of a SocketCAN socket. The kernel default (net.core.rmem_default, ~208 KiB)
+# holds only ~170-300 frames: a master that configures its buses one after the other over
+# SDO does not read the others meanwhile, and in the emulated CI VM that took seconds; the
+# queue overflowed and dropped a heartbeat that candump had. 4 MiB holds ~5000 frames.
+SOCKETCAN_RCVBUF_BYTES = 4 << 20
+_SO_RCVBUFFORCE = 33  # Linux: like SO_RCVBUF, past net.core.rmem_max (needs CAP_NET_ADMIN)
+
+
+def grow_receive_buffer(sock: Any, nbytes: int = SOCKETCAN_RCVBUF_BYTES) -> int:
+    """Ask for an `nbytes` receive queue on `sock` (forced past rmem_max when permitted, as
+    candump -r does); returns the size the kernel granted (it reports twice what it keeps
+    for bookkeeping). Never raises: a smaller queue still works."""
+    import socket
+
+    for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            break
+        except OSError:
+            continue
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return 0
+
+
 def open_bus(spec: BusSpec, where: str = "bus") -> can.BusABC:
     """Open the bus a spec describes. Configuration mistakes raise ConfigError; a bus that
-    cannot be opened (no such device, driver missing, port in use) raises TransportError."""
+    cannot be opened (no such device, driver missing, port in use) raises TransportError.
+    A SocketCAN bus gets a 4 MiB receive queue (`grow_receive_buffer`)."""
     cfg = resolve_config(spec, where)
     log.debug("%s: opening python-can bus %s", where, cfg)
     try:
         # ignore_config: resolve_config already merged env vars and files, with our checks.
-        return can.Bus(ignore_config=True, **cfg)
+        bus = can.Bus(ignore_config=True, **cfg)
+        sock = getattr(bus, "socket", None) if cfg.get("interface") == "socketcan" else None
+        if sock is not None:
+            granted = grow_receive_buffer(sock)
+            log.debug("%s: SocketCAN receive queue %d bytes", where, granted)
+        return bus
     except ConfigError:
         raise
     except (can.CanError, OSError, ImportError, NotImplementedError) as exc:
