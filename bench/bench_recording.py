@@ -181,7 +181,7 @@ def run(quick: bool) -> BenchReport:
         f"CPU affinity {sorted(os.sched_getaffinity(0))}, not pinned, default scheduler, timer slack 1 ns",
         f"timer pair overhead subtracted from the enqueue cost: median {timer.median_us * 1e3:.0f} ns",
         "the writer is a child process (its own GIL, pinned to the other CPU): the loop thread only "
-        "builds tuples and ships them in batches through a pipe",
+        "packs records into a preallocated ring that a timer thread writes to a pipe",
         "wake error is scheduled -> actual wake-up of the loop thread; the off-again run shows this "
         "machine's drift within one run (2 vCPUs shared with other jobs)",
     )

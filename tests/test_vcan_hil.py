@@ -62,6 +62,9 @@ LOAD_TOLERANCE = 0.03  # canbusload vs the layout's load per cycle, relative
 # clock; in the emulated guest a lock-step cycle takes ~100 ms of wall time, so the default
 # 50 ms / 500 ms would fault the drives (EMCY 0x8130). Kept on, with VM-sized times.
 MASTER_HEARTBEAT = ("--heartbeat-ms", "1000", "--consumer-heartbeat-ms", "60000")
+# SDO answers in the emulated VM: its speed varies from ~1 % to ~0.2 % of real time, and at
+# the slow end one answer of the classical set-up came after the 2 s default (CI, 2026-12-16).
+SDO_TIMEOUT = ("--sdo-timeout", "30")
 
 
 def _out_root() -> Path:
@@ -181,7 +184,7 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
                                      stdout=plog, stderr=subprocess.STDOUT)
             ctrl = subprocess.Popen(_hil("control", *common, "--controller", "iftc",
                                          "--mode", "lockstep", "--feedback-timeout", "60",
-                                         *MASTER_HEARTBEAT,
+                                         *MASTER_HEARTBEAT, *SDO_TIMEOUT,
                                          "--summary-json", str(out / "summary.json"),
                                          "--record", str(out / "controller.mcap")),
                                     stdout=clog, stderr=subprocess.STDOUT)
