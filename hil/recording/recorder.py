@@ -95,10 +95,6 @@ def _floats(n: int) -> struct.Struct:
     return st
 
 
-_CTRL_FIELDS = _getter(S.ControllerCycle)
-_PLANT_FIELDS = _getter(S.PlantCycle)
-_JOINT_FIELDS = _getter(S.JointState)
-_WRENCH_FIELDS = _getter(S.Wrench)
 _EVENT_FIELDS = _getter(S.Event)
 
 
@@ -368,9 +364,6 @@ class Recorder:
         self._committed()
         return True
 
-    def _put(self, item: tuple[Any, ...]) -> bool:
-        return self._opaque(item)
-
     def _topic_id(self, kind: int, topic: str, extra: Any) -> int:
         """Id of (kind, topic, extra) for raw records; declared in the stream on first use."""
         key = (kind, topic, extra)
@@ -455,40 +448,32 @@ class Recorder:
             self._ship_nowait()
         return accepted
 
-    def controller_cycle(self, c: S.ControllerCycle, wall_ns: int | None = None) -> bool:
-        fb = c.feedback_complete_ns
+    def _fixed(self, st: struct.Struct, *values: Any) -> bool:
+        """One fixed-layout record (`values` in `st`'s order, the kind first)."""
         self._lock_acquire()
         try:
-            o = self._reserve(_R_CTRL.size)
+            o = self._reserve(st.size)
             if o < 0:
                 self.dropped += 1
                 return False
-            _R_CTRL.pack_into(self._ring, o, _CTRL, c.cycle, c.scheduled_wake_ns, c.actual_wake_ns,
-                              c.compute_ns, _NO_NS if fb is None else fb, c.overrun, c.overrun_count,
-                              c.missing_frames, c.late_frames,
-                              time.time_ns() if wall_ns is None else wall_ns)
-            self._head = o + _R_CTRL.size
+            st.pack_into(self._ring, o, *values)
+            self._head = o + st.size
             self.enqueued += 1
         finally:
             self._lock_release()
         self._committed()
         return True
 
+    def controller_cycle(self, c: S.ControllerCycle, wall_ns: int | None = None) -> bool:
+        fb = c.feedback_complete_ns
+        return self._fixed(_R_CTRL, _CTRL, c.cycle, c.scheduled_wake_ns, c.actual_wake_ns,
+                           c.compute_ns, _NO_NS if fb is None else fb, c.overrun, c.overrun_count,
+                           c.missing_frames, c.late_frames,
+                           time.time_ns() if wall_ns is None else wall_ns)
+
     def plant_cycle(self, p: S.PlantCycle, wall_ns: int | None = None) -> bool:
-        self._lock_acquire()
-        try:
-            o = self._reserve(_R_PLANT.size)
-            if o < 0:
-                self.dropped += 1
-                return False
-            _R_PLANT.pack_into(self._ring, o, _PLANT, p.cycle, p.sync_arrival_ns, p.fmu_step_ns,
-                               time.time_ns() if wall_ns is None else wall_ns)
-            self._head = o + _R_PLANT.size
-            self.enqueued += 1
-        finally:
-            self._lock_release()
-        self._committed()
-        return True
+        return self._fixed(_R_PLANT, _PLANT, p.cycle, p.sync_arrival_ns, p.fmu_step_ns,
+                           time.time_ns() if wall_ns is None else wall_ns)
 
     def joint_state(self, js: S.JointState, topic: str = "/joint_state") -> bool:
         n = len(js.position)
@@ -506,7 +491,7 @@ class Recorder:
         return self._vec(_WRENCH, tid, w.mono_ns, w.wall_ns, 0, w.wrench)
 
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
-        return self._put((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
+        return self._opaque((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
                                          dict(t.internals))))
 
     def task_state_packed(self, topic: str, mono_ns: int, wall_ns: int, cycle: int,
@@ -524,14 +509,14 @@ class Recorder:
     def event(self, kind: str, message: str, *, level: str = "info", process: str = "",
               count: int = 1) -> bool:
         ev = S.Event(time.monotonic_ns(), time.time_ns(), kind, level, process, message, count)
-        return self._put((_EVENT, _EVENT_FIELDS(ev)))
+        return self._opaque((_EVENT, _EVENT_FIELDS(ev)))
 
     def generic(self, topic: str, schema_name: str, obj: Mapping[str, Any], log_time_ns: int) -> bool:
         """Any JSON object on `topic` with a schema of `schemas.SCHEMAS` (encoded here: such
         records are rare, and a bad object then fails in the caller, not in the writer)."""
         if schema_name not in S.SCHEMAS:
             raise ConfigError(f"generic record on {topic}: unknown schema {schema_name!r}")
-        return self._put((_GENERIC, topic, schema_name, S.encode_json(obj), log_time_ns))
+        return self._opaque((_GENERIC, topic, schema_name, S.encode_json(obj), log_time_ns))
 
     # ------------------------------------------------------------------ shipping
     def _ship_nowait(self) -> None:
