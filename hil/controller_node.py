@@ -571,6 +571,15 @@ class ControllerNode:
         """Set up, then `n_cycles` control cycles; always ends torque-off (finish or safe stop)."""
         if n_cycles <= 0:
             raise ConfigError(f"n_cycles = {n_cycles}: must be > 0")
+        # The GC's full pass before the loop took up to 115 ms: do it before the first
+        # heartbeat, which starts the drives' consumer timeout (hil.rt.GcPause.prepare).
+        self.gc.prepare()
+        try:
+            return self._run(n_cycles)
+        finally:
+            self.gc.release()
+
+    def _run(self, n_cycles: int) -> ControlResult:
         self.wait_for_boot()
         self.configure()
         fb = self.enable()

@@ -331,7 +331,11 @@ class GcPause:
 
     On entry: one full collection, `gc.freeze()` (everything alive now, the models and the
     libraries, moves to the permanent generation and is never traversed again) and
-    `gc.disable()`. Objects of the loop are still freed by reference counting; only
+    `gc.disable()`. The full collection is the slow part (18-115 ms): `prepare()` does it
+    ahead of time, before a process starts producing heartbeats, and entry then only
+    freezes what was made since (microseconds). Without that, the controller's heartbeat
+    paused 60-88 ms at the loop's entry in every run, and a drive with a 100 ms consumer
+    heartbeat timeout now and then faulted there (EMCY 0x8130). Objects of the loop are still freed by reference counting; only
     reference cycles wait. `guard()`, called at a cheap point of the loop, collects once
     when `guard_objects` net new containers have piled up (counted in `forced`). On exit:
     the collector is enabled again, and one collection of the young generations measures
@@ -353,6 +357,25 @@ class GcPause:
         self.final_collect_us = 0.0
         self._active = False
         self._was_enabled = True
+        self._prepared = False
+
+    def prepare(self) -> None:
+        """The full collection and freeze of entry, done now (the collector keeps running
+        until entry; its passes then traverse only what was made since)."""
+        if self.enabled and not self._prepared:
+            import gc
+
+            gc.collect()
+            gc.freeze()
+            self._prepared = True
+
+    def release(self) -> None:
+        """Undo a `prepare()` that no loop entered (set-up failed): unfreeze."""
+        if self._prepared and not self._active:
+            import gc
+
+            gc.unfreeze()
+            self._prepared = False
 
     def _on_gc(self, phase: str, _info: dict[str, int]) -> None:
         if phase == "start":
@@ -363,7 +386,8 @@ class GcPause:
 
         if self.enabled:
             self._was_enabled = gc.isenabled()
-            gc.collect()
+            if not self._prepared:
+                gc.collect()
             gc.freeze()
             self.frozen_objects = gc.get_freeze_count()
             gc.disable()
@@ -386,6 +410,7 @@ class GcPause:
         import gc
 
         self._active = False
+        self._prepared = False
         gc.callbacks.remove(self._on_gc)
         if not self.enabled:
             return

@@ -463,6 +463,37 @@ def test_gc_guard_collects_once_objects_pile_up_and_default_mode_counts_passes()
         GcPause(guard_objects=0)
 
 
+def test_gc_pause_prepared_ahead_enters_without_a_collection() -> None:
+    import gc
+
+    pause = GcPause()
+    passes: list[int] = []
+
+    def count(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            passes.append(info["generation"])
+
+    gc.callbacks.append(count)
+    try:
+        pause.prepare()  # the full pass happens here, ahead of the loop
+        assert passes == [2] and gc.isenabled() and gc.get_freeze_count() > 0
+        made_since = [[i] for i in range(100)]
+        passes.clear()
+        with pause:
+            assert passes == []  # entry only froze: no pass, no stall at the loop's start
+            assert not gc.isenabled() and pause.frozen_objects >= gc.get_freeze_count() > 0
+        del made_since
+    finally:
+        gc.callbacks.remove(count)
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    # A prepare() that no loop entered (set-up failed) is undone by release().
+    pause.prepare()
+    pause.release()
+    assert gc.get_freeze_count() == 0 and gc.isenabled()
+    GcPause(enabled=False).prepare()  # the "default" mode never touches the collector
+    assert gc.get_freeze_count() == 0
+
+
 def test_gc_pause_left_by_an_exception_skips_the_final_collection() -> None:
     import gc
 
