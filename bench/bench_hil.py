@@ -6,7 +6,8 @@ user runs it) and reads the controller's MCAP back:
   median, p99, p99.9;
 - lock-step speed: simulated seconds per wall second (issue goal >= 3x over Zenoh), for
   each placement: both on CPU 0, unpinned, plant CPU 1 / controller CPU 0 without and with
-  PM QoS 0 us (`--cpu-dma-latency-us 0`, what `hil run --cpus auto` picks as root);
+  PM QoS 0 us (`--cpu-dma-latency-us 0`, what `hil run --cpus auto` picks as root), and
+  the last with Zenoh's universal transport instead of the default lowlatency one;
 - real-time mode at 1 kHz: wake-up jitter (median, p99, p99.9), overruns and cycles with
   missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root, without and
   with PM QoS;
@@ -35,6 +36,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
+
+UNIVERSAL = "zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us, Zenoh universal transport"
 
 
 def _run(out: Path, *argv: str, allow_stop: bool = False) -> tuple[dict[str, object], Path]:
@@ -86,6 +89,8 @@ def run(quick: bool = False) -> BenchReport:
             ("zenoh, plant CPU 1 / controller CPU 0", ("--transport", "zenoh", "--cpus", "1,0")),
             ("zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us",
              ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0")),
+            (UNIVERSAL, ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0",
+                         "--zenoh-transport", "universal")),
         ):
             s, mcap = _run(Path(tmp) / f"ls{len(speeds)}", "--set", f"scenario.duration_s={dur_ls}", *argv)
             rtt, _ = _cycle_stats(mcap)
@@ -95,11 +100,16 @@ def run(quick: bool = False) -> BenchReport:
                          f"{rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
                          f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
                          f"{s.get('plant_rss_growth_kib_min', '')} |")
-        best_name = max((n for n in speeds if n.startswith("zenoh")), key=lambda n: speeds[n])
+        best_name = max((n for n in speeds if n.startswith("zenoh") and n != UNIVERSAL),
+                        key=lambda n: speeds[n])
         best = speeds[best_name]
         rows.append(BenchRow(f"lock-step over Zenoh ({best_name[7:]}), sim s per wall s", best, "x real time",
                              baseline=ref_speed, baseline_name="in-process closed loop", goal=">= 3",
                              met=best >= 3.0))
+        pm = speeds["zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us"]
+        rows.append(BenchRow("lock-step over Zenoh, lowlatency transport (default), CPU 1 / 0, PM QoS",
+                             pm, "x real time", baseline=speeds[UNIVERSAL],
+                             baseline_name="Zenoh's universal transport, same placement"))
         # Real time: plant and controller on their own CPUs; a late sample is used (and
         # counted), the run stops only after 20 cycles without feedback. Side by side: the
         # kernel's idle states as they are, and PM QoS 0 us (idle CPUs poll, as cyclictest

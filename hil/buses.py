@@ -28,6 +28,7 @@ from hil.transport.bus import BusSpec, open_bus
 
 TransportKind = Literal["zenoh", "socketcan", "virtual", "config"]
 TRANSPORTS: tuple[str, ...] = ("zenoh", "socketcan", "virtual", "config")
+ZENOH_TRANSPORTS: tuple[str, ...] = ("lowlatency", "universal")  # hil.transport.zenoh_config
 Role = Literal["plant", "controller"]
 
 
@@ -36,6 +37,8 @@ class TransportConfig:
     kind: TransportKind = "zenoh"
     zenoh_endpoint: str = "tcp/127.0.0.1:7447"  # the plant listens here, the controller connects
     zenoh_config: str | None = None  # a user Zenoh json5 file (replaces the endpoint)
+    # Zenoh's lowlatency unicast transport; None: on, or the user file's setting
+    zenoh_lowlatency: bool | None = None
     key_prefix: str = "hil/can"  # Zenoh key prefix; a run id keeps parallel runs apart
     socketcan_channels: tuple[tuple[str, str], ...] = ()  # layout bus -> interface; default vcanN
     bus_config: str | None = None  # TOML with [buses.<name>] tables (kind "config")
@@ -72,12 +75,13 @@ def open_layout_buses(layout: Layout, tc: TransportConfig, role: Role
         from hil.transport.zenoh_bus import ZenohBus
         from hil.transport.zenoh_config import zenoh_config
 
+        ll = tc.zenoh_lowlatency
         if tc.zenoh_config:
-            cfg = zenoh_config(config_file=tc.zenoh_config)
+            cfg = zenoh_config(config_file=tc.zenoh_config, lowlatency=ll)
         elif role == "plant":
-            cfg = zenoh_config(listen=[tc.zenoh_endpoint])
+            cfg = zenoh_config(listen=[tc.zenoh_endpoint], lowlatency=ll)
         else:
-            cfg = zenoh_config(connect=[tc.zenoh_endpoint])
+            cfg = zenoh_config(connect=[tc.zenoh_endpoint], lowlatency=ll)
         session = zenoh.open(cfg)
         for b in layout.buses:
             buses[b.name] = ZenohBus(channel=b.name, session=session, key_prefix=tc.key_prefix,

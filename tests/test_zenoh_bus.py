@@ -160,6 +160,39 @@ def test_fd_policy_and_sequence_counters(pair: tuple[zb.ZenohBus, zb.ZenohBus, i
 
 
 @pytest.mark.zenoh
+@pytest.mark.parametrize("ll_a, ll_b", [(True, True), (True, False), (False, False)])
+def test_large_batches_arrive_whole_on_either_transport(ll_a: bool, ll_b: bool) -> None:
+    """Bursts of big batches, on the lowlatency transport, on Zenoh's default one, and with
+    one peer of each (the link negotiates down). Zenoh 1.10's lowlatency link lost every
+    sample of such a burst from the first of ~56 kB on: send_batch must split them."""
+    port = free_tcp_port()
+    with zb.ZenohBus("big", listen=[tcp_endpoint(port)], fd=True, lowlatency=ll_a) as a, \
+            zb.ZenohBus("big", connect=[tcp_endpoint(port)], fd=True, lowlatency=ll_b) as b:
+        assert a.wait_for_peer(5) and b.wait_for_peer(5)
+        n_batches, per_batch = 5, 2000  # 2000 FD frames of 64 B: ~184 kB per batch
+        for i in range(n_batches):
+            b.send_batch([can.Message(arbitration_id=0x100 + (j % 0x600), is_extended_id=False,
+                                      is_fd=True, data=(i * per_batch + j).to_bytes(4, "little") * 16)
+                          for j in range(per_batch)])
+        got: list[int] = []
+        deadline = time.monotonic() + 30
+        while len(got) < n_batches * per_batch and time.monotonic() < deadline:
+            got += [int.from_bytes(bytes(m.data[:4]), "little") for m in a.recv_batch(1.0)]
+        assert got == list(range(n_batches * per_batch))  # complete, in order
+        assert a.stats().rx_lost == 0 and b.stats().tx_frames == n_batches * per_batch
+
+
+def test_batches_are_split_below_the_sample_limit() -> None:
+    frame = zb.encode_frame(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True,
+                                        data=bytes(64)), 7, 0, 0)
+    parts = [frame] * 1000
+    chunks = zb._chunks(parts)
+    assert len(chunks) > 1 and [p for c in chunks for p in c] == parts
+    assert all(len(zb.encode_batch(c)) <= zb.MAX_SAMPLE_BYTES for c in chunks)
+    assert zb._chunks(parts[:10]) == [parts[:10]]  # a cycle's frames stay one sample
+
+
+@pytest.mark.zenoh
 def test_shared_session_buses_see_each_other_not_themselves() -> None:
     session = zenoh.open(zenoh_config())
     try:

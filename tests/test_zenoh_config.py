@@ -27,7 +27,24 @@ from hil.transport.zenoh_config import (
 def test_defaults_are_loopback_and_silent() -> None:
     s = config_summary(zenoh_config(listen=[tcp_endpoint(7001)], connect="tcp/127.0.0.1:7002"))
     assert s == {"mode": "peer", "listen": ["tcp/127.0.0.1:7001"],
-                 "connect": ["tcp/127.0.0.1:7002"], "multicast": False, "gossip": False}
+                 "connect": ["tcp/127.0.0.1:7002"], "multicast": False, "gossip": False,
+                 "lowlatency": True, "qos": False}
+
+
+def test_lowlatency_transport_default_and_choice(tmp_path: Path) -> None:
+    # Our own configs take the lowlatency transport (Zenoh refuses it with QoS on).
+    universal = config_summary(zenoh_config(lowlatency=False))
+    assert (universal["lowlatency"], universal["qos"]) == (False, True)
+    # A user file keeps its own transport unless asked; Zenoh's default is universal.
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer" }')
+    s = config_summary(zenoh_config(config_file=f))
+    assert (s["lowlatency"], s["qos"]) == (False, True)
+    f.write_text('{ transport: { unicast: { lowlatency: true, qos: { enabled: false } } } }')
+    s = config_summary(zenoh_config(config_file=f))
+    assert (s["lowlatency"], s["qos"]) == (True, False)
+    s = config_summary(zenoh_config(config_file=f, lowlatency=False))
+    assert (s["lowlatency"], s["qos"]) == (False, True)
 
 
 def test_no_endpoints_replaces_zenohs_wildcard_listener() -> None:

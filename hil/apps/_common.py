@@ -20,7 +20,7 @@ from pathlib import Path
 
 import can
 
-from hil.buses import TRANSPORTS, TransportConfig, parse_channel_map
+from hil.buses import TRANSPORTS, ZENOH_TRANSPORTS, TransportConfig, parse_channel_map
 from hil.errors import ConfigError
 from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.layout import Layout, load_layout
@@ -47,6 +47,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint: the plant listens, the controller connects (loopback)")
     p.add_argument("--zenoh-config", default=None, help="your own Zenoh json5 config (routers, TLS)")
     p.add_argument("--key-prefix", default="hil/can", help="Zenoh key prefix of the buses")
+    p.add_argument("--zenoh-transport", choices=ZENOH_TRANSPORTS, default=None,
+                   help="Zenoh unicast transport: 'lowlatency' (default without --zenoh-config: "
+                        "put() writes to the socket itself, 1.2x faster lock-step here) or "
+                        "'universal' (Zenoh's default: batching pipeline, QoS priorities); with "
+                        "--zenoh-config the file decides unless this is given")
     p.add_argument("--channels", default=None,
                    help="socketcan: layout bus -> interface, e.g. can0=vcan0,can1=vcan1 (default vcanN)")
     p.add_argument("--bus-config", default=None,
@@ -91,8 +96,10 @@ def layout_of(args: argparse.Namespace, sc: Scenario) -> Layout:
 
 
 def transport_of(args: argparse.Namespace) -> TransportConfig:
+    zt = args.zenoh_transport
     return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint,
                            zenoh_config=args.zenoh_config, key_prefix=args.key_prefix,
+                           zenoh_lowlatency=None if zt is None else zt == "lowlatency",
                            socketcan_channels=parse_channel_map(args.channels),
                            bus_config=args.bus_config)
 

@@ -105,6 +105,8 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
              "--key-prefix", key_prefix]
     if args.zenoh_config:
         argv += ["--zenoh-config", args.zenoh_config]
+    if args.zenoh_transport:
+        argv += ["--zenoh-transport", args.zenoh_transport]
     if args.faults:
         argv += ["--faults", str(args.faults)]
     if args.channels:

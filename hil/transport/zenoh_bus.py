@@ -17,6 +17,8 @@ A sender may also put several frames in one sample (`send_batch`, used for the f
 node sends back to back in one control cycle): u8 version (2), u8 reserved, u16 count, then
 `count` version-1 frames as above, each self-delimiting by its data length. They arrive
 as separate frames, in order; one sample instead of N saves N-1 puts and callback wake-ups.
+A batch larger than `MAX_SAMPLE_BYTES` goes out as several samples (see
+`zenoh_config`: the lowlatency transport loses bursts of large samples).
 
 Received samples are validated (size, version, flags, python-can's own `Message` checks,
 CAN FD lengths); a malformed one is counted (`stats().rx_malformed`) and logged, never raised.
@@ -174,6 +176,9 @@ def encode_frame(msg: can.Message, sender_id: int, seq: int, timestamp_ns: int) 
 
 BATCH_VERSION = 2
 BATCH_HEADER = struct.Struct("<BBH")
+# Largest sample send_batch builds: ~180 CAN FD frames, far below the 48 kB that Zenoh's
+# lowlatency transport still carried in a burst (56 kB broke the link).
+MAX_SAMPLE_BYTES = 16 * 1024
 
 
 def encode_batch(frames: list[bytes]) -> bytes:
@@ -181,6 +186,34 @@ def encode_batch(frames: list[bytes]) -> bytes:
     if not 0 < len(frames) <= 0xFFFF:
         raise FrameError(f"a batch holds 1..65535 frames, got {len(frames)}")
     return BATCH_HEADER.pack(BATCH_VERSION, 0, len(frames)) + b"".join(frames)
+
+
+def _chunks(parts: list[bytes]) -> list[list[bytes]]:
+    """Consecutive runs of encoded frames whose batch stays within MAX_SAMPLE_BYTES."""
+    total = BATCH_HEADER.size + sum(map(len, parts))
+    if total <= MAX_SAMPLE_BYTES and len(parts) <= 0xFFFF:
+        return [parts]
+    out: list[list[bytes]] = [[]]
+    size = BATCH_HEADER.size
+    for part in parts:
+        if out[-1] and (size + len(part) > MAX_SAMPLE_BYTES or len(out[-1]) == 0xFFFF):
+            out.append([])
+            size = BATCH_HEADER.size
+        out[-1].append(part)
+        size += len(part)
+    return out
+
+
+def _as_bool_option(value: object) -> bool | None:
+    """A bus option from python-can's config (a string there, a bool in code)."""
+    if value is None or isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("1", "true", "yes", "on"):
+        return True
+    if text in ("0", "false", "no", "off"):
+        return False
+    raise ConfigError(f"ZenohBus lowlatency={value!r}: expected true or false")
 
 
 def split_batch(payload: bytes) -> list[bytes]:
@@ -271,6 +304,8 @@ class ZenohBus(can.BusABC):
     :param rx_queue_size: receive queue bound; frames beyond it are dropped and counted.
     :param express: Zenoh express (no batching). Off: measured 10x lower throughput, no
         latency gain.
+    :param lowlatency: Zenoh's lowlatency unicast transport for a session this bus opens
+        (None: on, unless `zenoh_config` is given; see `hil.transport.zenoh_config`).
     """
 
     def __init__(
@@ -290,6 +325,7 @@ class ZenohBus(can.BusABC):
         fd: bool = False,
         rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
         express: bool = False,
+        lowlatency: bool | None = None,
         **kwargs: Any,
     ) -> None:
         self._closed = True  # until fully open, so shutdown() after a failed init is safe
@@ -342,7 +378,8 @@ class ZenohBus(can.BusABC):
                 eps = zc.default_endpoints()
                 listen, connect = eps.listen, eps.connect
             cfg = zc.zenoh_config(mode=mode, listen=listen, connect=connect,
-                                  config_file=zenoh_config, allow_remote=allow_remote)
+                                  config_file=zenoh_config, allow_remote=allow_remote,
+                                  lowlatency=_as_bool_option(lowlatency))
             self._endpoints = f"listen={zc.config_summary(cfg)['listen']} connect={zc.config_summary(cfg)['connect']}"
             try:
                 session = zenoh.open(cfg)
@@ -560,11 +597,13 @@ class ZenohBus(can.BusABC):
                 parts.append(encode_frame(msg, self.sender_id, seq, ts_ns))
                 seq = (seq + 1) & 0xFFFFFFFF
             try:
-                self._publisher.put(encode_batch(parts))
+                for chunk in _chunks(parts):
+                    self._publisher.put(encode_batch(chunk) if len(chunk) > 1 else chunk[0])
+                    self._tx_frames += len(chunk)
             except zenoh.ZError as exc:
                 raise can.CanOperationError(f"ZenohBus {self.key_expr}: put failed: {exc}") from exc
-            self._seq = seq
-            self._tx_frames += len(msgs)
+            finally:
+                self._seq = seq
         if self.receive_own_messages:
             for part in parts:
                 own = decode_frame(part)

@@ -10,11 +10,23 @@ only, so `zenoh_config()` starts from an empty `zenoh.Config` and sets, explicit
   and `connect/endpoints`, each `tcp/127.0.0.1:<port>`, `tcp/[::1]:<port>`,
   `tcp/localhost:<port>` or `unixsock-stream/<path>`.
 
+- `transport/unicast/lowlatency = true` with `transport/unicast/qos/enabled = false`
+  (Zenoh requires QoS off for it): `put()` writes the sample to the socket on the caller's
+  thread instead of handing it to Zenoh's batching pipeline and its transmit thread. On
+  this VM that halved `put()` (160 -> 83 us median) and made lock-step 1.2x faster
+  (docs/performance.md, 2026-12-16). The mode is negotiated per link: a peer without it
+  falls back to Zenoh's default ("universal") transport, and frames still flow. It drops
+  Zenoh priorities, which nothing here uses. Zenoh 1.10's lowlatency link lost a sample of
+  56 kB or more sent back to back with others, and every sample after it in the burst
+  (48 kB passed), so ZenohBus keeps every sample under `zenoh_bus.MAX_SAMPLE_BYTES`. `lowlatency=False` gives
+  Zenoh's default transport (`--zenoh-transport universal`).
+
 A user may pass a Zenoh config file (json5; routers, TLS, access control: the TLS issue
 builds on this). Then the file is the configuration and our defaults are *not* applied,
 except one: multicast scouting (and gossip) are switched off unless the file sets them
 explicitly (`scouting/multicast/enabled: true` is honoured, a missing key is not a yes).
-Endpoints passed next to a file replace the file's. Non-loopback endpoints are refused
+Endpoints passed next to a file replace the file's; the file's
+transport mode is kept unless `lowlatency` is passed explicitly. Non-loopback endpoints are refused
 unless `allow_remote=True` (the "bridge to a SocketCAN bus on another host" case).
 
 TLS and access control (docs/security.md): `tls_root_ca` (the CA that signs the peers),
@@ -207,6 +219,7 @@ def zenoh_config(
     mtls: bool = False,
     tls_verify_name: bool = True,
     access_control: Mapping[str, object] | None = None,
+    lowlatency: bool | None = None,
 ) -> zenoh.Config:
     """A `zenoh.Config` for one session, loopback-only by default (see the module docstring).
 
@@ -216,6 +229,8 @@ def zenoh_config(
     `tls_*`, `mtls`, `access_control`: see the module docstring and docs/security.md;
     `tls_verify_name` checks the listener's certificate names the host it was reached at
     (127.0.0.1 / localhost in the certificate's subjectAltName).
+    `lowlatency`: Zenoh's lowlatency unicast transport (None: on without a file, the file's
+    setting with one).
     """
     if mode is not None and mode not in MODES:
         raise ConfigError(f"zenoh mode {mode!r} is not one of {MODES}")
@@ -244,6 +259,12 @@ def zenoh_config(
         _insert(cfg, "scouting/gossip/enabled", False)
         listen_t = listen_t if listen_t is not None else ()
         connect_t = connect_t if connect_t is not None else ()
+        if lowlatency is None:
+            lowlatency = True
+    if lowlatency is not None:
+        _insert(cfg, "transport/unicast/lowlatency", bool(lowlatency))
+        # Zenoh refuses lowlatency with QoS on; universal keeps Zenoh's default (QoS on).
+        _insert(cfg, "transport/unicast/qos/enabled", not lowlatency)
     if config_file is not None and mode is not None:
         _insert(cfg, "mode", mode)
     if listen_t is not None:
@@ -281,6 +302,8 @@ def config_summary(cfg: zenoh.Config) -> dict[str, object]:
         "connect": _get(cfg, "connect/endpoints"),
         "multicast": _get(cfg, "scouting/multicast/enabled"),
         "gossip": _get(cfg, "scouting/gossip/enabled"),
+        "lowlatency": _get(cfg, "transport/unicast/lowlatency"),
+        "qos": _get(cfg, "transport/unicast/qos/enabled"),
     }
 
 
