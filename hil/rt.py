@@ -335,8 +335,8 @@ class GcPause:
     ahead of time, before a process starts producing heartbeats, and entry then only
     freezes what was made since (microseconds). Without that, the controller's heartbeat
     paused 60-88 ms at the loop's entry in every run, and a drive with a 100 ms consumer
-    heartbeat timeout now and then faulted there (EMCY 0x8130). Objects of the loop are still freed by reference counting; only
-    reference cycles wait. `guard()`, called at a cheap point of the loop, collects once
+    heartbeat timeout now and then faulted there (EMCY 0x8130). Objects of the loop are
+    still freed by reference counting; only reference cycles wait. `guard()`, called at a cheap point of the loop, collects once
     when `guard_objects` net new containers have piled up (counted in `forced`). On exit:
     the collector is enabled again, and one collection of the young generations measures
     the cyclic garbage the loop left (`garbage_after`: 0 means pausing lost nothing) and how

@@ -222,6 +222,14 @@ def test_entry_point_and_python_can_config(monkeypatch: pytest.MonkeyPatch) -> N
         assert f"127.0.0.1:{port}" in bus.channel_info
 
 
+def test_lowlatency_option_from_python_can_config_strings() -> None:
+    # CAN_CONFIG / can.conf hand options over as strings.
+    assert [zb._as_bool_option(v) for v in (None, True, "false", "On", "0")] == \
+        [None, True, False, True, False]
+    with pytest.raises(ConfigError, match="lowlatency"):
+        zb._as_bool_option("fast")
+
+
 def test_bad_channel_and_endpoint() -> None:
     with pytest.raises(ConfigError, match="wildcards"):
         zb.ZenohBus("a/*", listen=[])

@@ -18,16 +18,16 @@ only, so `zenoh_config()` starts from an empty `zenoh.Config` and sets, explicit
   falls back to Zenoh's default ("universal") transport, and frames still flow. It drops
   Zenoh priorities, which nothing here uses. Zenoh 1.10's lowlatency link lost a sample of
   56 kB or more sent back to back with others, and every sample after it in the burst
-  (48 kB passed), so ZenohBus keeps every sample under `zenoh_bus.MAX_SAMPLE_BYTES`. `lowlatency=False` gives
-  Zenoh's default transport (`--zenoh-transport universal`).
+  (48 kB passed), so ZenohBus keeps every sample under `zenoh_bus.MAX_SAMPLE_BYTES`.
+  `lowlatency=False` gives Zenoh's default transport (`--zenoh-transport universal`).
 
 A user may pass a Zenoh config file (json5; routers, TLS, access control: the TLS issue
 builds on this). Then the file is the configuration and our defaults are *not* applied,
 except one: multicast scouting (and gossip) are switched off unless the file sets them
 explicitly (`scouting/multicast/enabled: true` is honoured, a missing key is not a yes).
-Endpoints passed next to a file replace the file's; the file's
-transport mode is kept unless `lowlatency` is passed explicitly. Non-loopback endpoints are refused
-unless `allow_remote=True` (the "bridge to a SocketCAN bus on another host" case).
+Endpoints passed next to a file replace the file's; the file's transport mode is kept
+unless `lowlatency` is passed explicitly. Non-loopback endpoints are refused unless
+`allow_remote=True` (the "bridge to a SocketCAN bus on another host" case).
 
 TLS and access control (docs/security.md): `tls_root_ca` (the CA that signs the peers),
 `tls_cert` / `tls_key` (this session's certificate and key, used both to listen and, with
