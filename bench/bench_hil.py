@@ -37,6 +37,9 @@ if str(REPO) not in sys.path:
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
 
+# "Flat": under 16 pages a minute over the second half of the 60 s real-time run (session 3
+# measured 0 there); a process that keeps allocating per cycle grows by MiB a minute.
+FLAT_KIB_MIN = 64.0
 UNIVERSAL = "zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us, Zenoh universal transport"
 
 
@@ -131,6 +134,12 @@ def run(quick: bool = False) -> BenchReport:
                                  met=(overruns / max(cycles, 1) < 0.001) if goal else None))
             rows.append(BenchRow(f"real time 1 kHz, {label}: cycles with late feedback (used, counted)",
                                  100.0 * missing / max(cycles, 1), "% of cycles"))
+            if goal:
+                growth = max(float(s.get("controller_rss_growth_kib_min", 0.0)),  # type: ignore[arg-type]
+                             float(s.get("plant_rss_growth_kib_min", 0.0)))  # type: ignore[arg-type]
+                rows.append(BenchRow(f"real time 1 kHz, {label}: RSS growth over the run's 2nd half, "
+                                     "larger of controller / plant", growth, "KiB/min",
+                                     goal=f"flat (< {FLAT_KIB_MIN:g})", met=growth < FLAT_KIB_MIN))
             table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, plant CPU 1 / controller CPU 0, {label}, "
                          f"{dur_rt:g} s | | {rtt.median_us:.0f} | "
                          f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "

@@ -60,7 +60,8 @@ def _hil_run(out: Path, transport: str, duration_s: float) -> dict[str, Any]:
                                  stdout=plog, stderr=subprocess.STDOUT)
         ctrl = subprocess.Popen([*exe, "control", *common, "--mode", "lockstep",
                                  "--feedback-timeout", "60", "--heartbeat-ms", "1000",
-                                 "--consumer-heartbeat-ms", "60000", "--summary-json",
+                                 "--consumer-heartbeat-ms", "60000", "--sdo-timeout", "30",
+                                 "--boot-timeout", "240", "--summary-json",
                                  str(out / "summary.json"), "--record", str(out / "controller.mcap")],
                                 stdout=clog, stderr=subprocess.STDOUT)
         try:

@@ -212,6 +212,8 @@ class ControllerNode:
             raise ConfigError(f"mode {mode!r}: choose 'lockstep' or 'realtime'")
         if gc_mode not in GC_MODES:
             raise ConfigError(f"gc_mode {gc_mode!r}: choose one of {GC_MODES}")
+        if not boot_timeout_s > 0:
+            raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
         if missing:
             raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")

@@ -86,3 +86,11 @@ def test_cli_exit_code_and_one_line_message(tmp_path: Path) -> None:
     assert r.returncode == 2
     assert "material_side" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("flag", ["--boot-timeout", "--sdo-timeout", "--feedback-timeout"])
+def test_controller_timeouts_must_be_positive(flag: str) -> None:
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "control", "plane_4_1", "--transport", "virtual",
+                        flag, "0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert f"{flag} 0: must be > 0 s" in r.stderr and "Traceback" not in r.stderr

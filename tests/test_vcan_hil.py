@@ -65,6 +65,9 @@ MASTER_HEARTBEAT = ("--heartbeat-ms", "1000", "--consumer-heartbeat-ms", "60000"
 # SDO answers in the emulated VM: its speed varies from ~1 % to ~0.2 % of real time, and at
 # the slow end one answer of the classical set-up came after the 2 s default (CI, 2026-12-16).
 SDO_TIMEOUT = ("--sdo-timeout", "30")
+# The plant's start-up (FMU, EDS, Pinocchio) took 38 s of wall time in the guest once
+# (CI, 2026-12-16, later): the controller had given up on its boot-ups after the 30 s default.
+BOOT_TIMEOUT = ("--boot-timeout", "240")
 
 
 def _out_root() -> Path:
@@ -184,7 +187,7 @@ def run_hil(name: str, layout: str, transport: str, *, channels: dict[str, str] 
                                      stdout=plog, stderr=subprocess.STDOUT)
             ctrl = subprocess.Popen(_hil("control", *common, "--controller", "iftc",
                                          "--mode", "lockstep", "--feedback-timeout", "60",
-                                         *MASTER_HEARTBEAT, *SDO_TIMEOUT,
+                                         *MASTER_HEARTBEAT, *SDO_TIMEOUT, *BOOT_TIMEOUT,
                                          "--summary-json", str(out / "summary.json"),
                                          "--record", str(out / "controller.mcap")),
                                     stdout=clog, stderr=subprocess.STDOUT)

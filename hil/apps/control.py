@@ -33,7 +33,7 @@ from hil.apps._common import (
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
 from hil.controller_node import ControllerNode, SafetyLimits, result_summary
-from hil.errors import HilError, SafetyStop
+from hil.errors import ConfigError, HilError, SafetyStop
 from hil.procstats import RssSampler
 from hil.rt import RtConfig, apply_process_rt
 
@@ -61,6 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sdo-timeout", type=float, default=2.0,
                         help="SDO answer timeout during set-up, s (default 2; real drives answer in ms, "
                              "an emulated plant on a loaded or emulated machine can take longer)")
+    parser.add_argument("--boot-timeout", type=float, default=30.0,
+                        help="how long to wait for every drive's boot-up and then for OPERATION "
+                             "ENABLED, s (default 30; drives whose firmware boots slowly, or an "
+                             "emulated plant that starts slowly, need more)")
     parser.add_argument("--summary-json", default=None, help="write the run summary as JSON here")
 
 
@@ -73,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     from controller import make_controller
 
     setup_logging(args.verbose)
+    for flag, value in (("--boot-timeout", args.boot_timeout), ("--sdo-timeout", args.sdo_timeout),
+                        ("--feedback-timeout", args.feedback_timeout)):
+        if not value > 0:
+            raise ConfigError(f"{flag} {value:g}: must be > 0 s")
     tune_interpreter()
     pin_cpu(args.cpu)
     hold_pm_qos(args.cpu_dma_latency_us)
@@ -113,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
                               safety=SafetyLimits.from_config(safety_cfg, ctrl_arm),
                               heartbeat_ms=args.heartbeat_ms,
                               consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0,
-                              sdo_timeout_s=args.sdo_timeout, gc_mode=args.gc)
+                              sdo_timeout_s=args.sdo_timeout, boot_timeout_s=args.boot_timeout,
+                              gc_mode=args.gc)
         rss = RssSampler(interval_s=0.5).start()
         outcome, reason = "completed", ""
         try:
