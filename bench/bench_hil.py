@@ -58,6 +58,16 @@ def _run(out: Path, *argv: str, allow_stop: bool = False) -> tuple[dict[str, obj
     return outcome.summary, outcome.out_dir / "controller.mcap"
 
 
+def _growth(s: dict[str, object]) -> str:
+    """Both processes' 2nd-half RSS slopes, with the change and window behind them (a short
+    run's slope extrapolates its warm-up)."""
+    parts = []
+    for who in ("controller", "plant"):
+        parts.append(f"{s.get(f'{who}_rss_growth_kib_min', '')} ({s.get(f'{who}_rss_change_kib', '')} / "
+                     f"{s.get(f'{who}_rss_window_s', '')})")
+    return " / ".join(parts)
+
+
 def _cycle_stats(mcap: Path) -> tuple[LatencyStats, LatencyStats]:
     from hil.recording.reader import open_recording
 
@@ -77,7 +87,7 @@ def run(quick: bool = False) -> BenchReport:
     rows: list[BenchRow] = []
     notes: list[str] = []
     table = ["| run | speed [sim s / wall s] | RTT median [us] | RTT p99 [us] | RTT p99.9 [us] | "
-             "peak RSS ctrl / plant [MiB] | RSS growth ctrl / plant, 2nd half [KiB/min] |", "|---|---|---|---|---|---|---|"]
+             "peak RSS ctrl / plant [MiB] | RSS growth ctrl / plant, 2nd half [KiB/min] (change [KiB] / window [s]) |", "|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
         sc = load_scenario("plane_4_1", [("scenario.duration_s", str(dur_ls))])
         t0 = time.perf_counter()
@@ -101,8 +111,7 @@ def run(quick: bool = False) -> BenchReport:
             speeds[name] = speed
             table.append(f"| lock-step, {name} | {speed:.2f} | {rtt.median_us:.0f} | {rtt.p99_us:.0f} | "
                          f"{rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
-                         f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
-                         f"{s.get('plant_rss_growth_kib_min', '')} |")
+                         f"{s.get('plant_peak_rss_mib', '')} | {_growth(s)} |")
         best_name = max((n for n in speeds if n.startswith("zenoh") and n != UNIVERSAL),
                         key=lambda n: speeds[n])
         best = speeds[best_name]
@@ -143,8 +152,7 @@ def run(quick: bool = False) -> BenchReport:
             table.append(f"| real time 1 kHz, zenoh, SCHED_FIFO, plant CPU 1 / controller CPU 0, {label}, "
                          f"{dur_rt:g} s | | {rtt.median_us:.0f} | "
                          f"{rtt.p99_us:.0f} | {rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
-                         f"{s.get('plant_peak_rss_mib', '')} | {s.get('controller_rss_growth_kib_min', '')} / "
-                         f"{s.get('plant_rss_growth_kib_min', '')} |")
+                         f"{s.get('plant_peak_rss_mib', '')} | {_growth(s)} |")
             if s.get("outcome") != "completed":
                 notes.append(f"the real-time run ({label}) ended early: {s.get('outcome')}: {s.get('reason')}")
             notes.append(f"real-time jitter ({label}): median {jit.median_us:.1f} us, p99 {jit.p99_us:.1f} us, "

@@ -75,6 +75,9 @@ def test_lockstep_zenoh_two_processes_is_bit_exact(reference: Trace, tmp_path: P
     # Both processes report flat memory and their peaks.
     assert float(outcome.summary["controller_peak_rss_mib"]) > 0  # type: ignore[arg-type]
     assert float(outcome.summary["plant_peak_rss_mib"]) > 0  # type: ignore[arg-type]
+    for who in ("controller", "plant"):  # the slope comes with its window and total change
+        assert float(outcome.summary[f"{who}_rss_window_s"]) > 0  # type: ignore[arg-type]
+        assert isinstance(outcome.summary[f"{who}_rss_change_kib"], int)
     # The cyclic collector stayed out of both loops and the loops left no cyclic garbage.
     for prefix in ("", "plant_"):
         assert outcome.summary[f"{prefix}gc_mode"] == "pause"

@@ -140,7 +140,11 @@ def run(args: argparse.Namespace) -> int:
                        anomalies=dict(node.anomalies),
                        **node.gc.summary(),
                        controller_peak_rss_mib=round(mem.peak_rss_kib / 1024, 1),
-                       controller_rss_growth_kib_min=round(mem.growth_kib_per_min, 1))
+                       controller_rss_growth_kib_min=round(mem.growth_kib_per_min, 1),
+                       # The slope of a short run extrapolates its warm-up: say over what
+                       # window, and by how much in all, RSS actually changed.
+                       controller_rss_change_kib=mem.end_rss_kib - mem.start_rss_kib,
+                       controller_rss_window_s=round(mem.duration_s, 1))
         if outcome == "completed":
             print("control: " + ", ".join(f"{k}={v}" for k, v in summary.items()), file=sys.stderr)
         elif outcome == "safe_stop":

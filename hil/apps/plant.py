@@ -108,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
             Path(args.summary_json).write_text(json.dumps({
                 "plant_cycles": result.cycles, "plant_peak_rss_mib": round(mem.peak_rss_kib / 1024, 1),
                 "plant_rss_growth_kib_min": round(mem.growth_kib_per_min, 1),
+                "plant_rss_change_kib": mem.end_rss_kib - mem.start_rss_kib,
+                "plant_rss_window_s": round(mem.duration_s, 1),
                 **{f"plant_{k}": v for k, v in node.gc.summary().items()}}))
     except HilError as exc:
         if rec is not None:
