@@ -37,7 +37,7 @@ def _spin_ns(ns: int) -> None:
 
 
 def _time_after(gap: Callable[[], None] | None, n: int) -> LatencyStats:
-    from bench_controller import _measurements  # type: ignore[import-not-found]
+    from bench_controller import _measurements
 
     from controller import make_controller
     from hil.model import load_arm

@@ -162,7 +162,9 @@ def test_configure_rejects_non_cia402(channel: str) -> None:
     net = canopen.Network(peer)
     net.notifier = can.Notifier(peer, net.listeners, 0.05)
     net.add_node(node)
-    node.sdo[0x1000].raw = 0x00000191  # CiA 401 I/O module
+    device_type = node.sdo[0x1000]
+    assert isinstance(device_type, canopen.sdo.SdoVariable)
+    device_type.raw = 0x00000191  # CiA 401 I/O module
     try:
         with pytest.raises(ProtocolError, match="not CiA 402"):
             configure_drives(bus, [9])

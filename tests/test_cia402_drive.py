@@ -5,19 +5,29 @@ from __future__ import annotations
 import can
 import canopen
 import pytest
+from canopen.objectdictionary import ODRecord, ODVariable
 
 from hil.errors import ConfigError
 from hil.fieldbus import pdo
 from hil.fieldbus.drive import EDS_PATH, DriveConfig, EmulatedDrive, JointSample
 
 
+def _record(od: canopen.ObjectDictionary, index: int) -> ODRecord:
+    obj = od[index]
+    assert isinstance(obj, ODRecord), f"object {index:#06x} is a {type(obj).__name__}"
+    return obj
+
+
 def test_eds_loads_with_cia402_objects() -> None:
     od = canopen.import_od(str(EDS_PATH), node_id=7)
-    assert od[0x1000].default == 0x00020192
-    assert od[0x1800][1].default == 0x187 and od[0x1400][1].default == 0x207
-    assert [od[0x1A00][i].default for i in (1, 2, 3)] == [0x60410010, 0x60640020, 0x60770010]
-    assert [od[0x1A01][i].default for i in (1, 2, 3)] == [0x606C0020, 0x603F0010, 0x60610008]
-    assert [od[0x1600][i].default for i in (1, 2)] == [0x60400010, 0x60710010]
+    device_type = od[0x1000]
+    assert isinstance(device_type, ODVariable)
+    assert device_type.default == 0x00020192
+    assert _record(od, 0x1800)[1].default == 0x187 and _record(od, 0x1400)[1].default == 0x207
+    tpdo1_map, tpdo2_map, rpdo1_map = _record(od, 0x1A00), _record(od, 0x1A01), _record(od, 0x1600)
+    assert [tpdo1_map[i].default for i in (1, 2, 3)] == [0x60410010, 0x60640020, 0x60770010]
+    assert [tpdo2_map[i].default for i in (1, 2, 3)] == [0x606C0020, 0x603F0010, 0x60610008]
+    assert [rpdo1_map[i].default for i in (1, 2)] == [0x60400010, 0x60710010]
     for idx in (
         0x6040,
         0x6041,

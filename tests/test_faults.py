@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import uuid
 from collections import deque
+from collections.abc import Sequence
 
 import can
 import pytest
@@ -32,8 +33,13 @@ def rpdo(node: int, value: int = 0) -> can.Message:
     return pdo.encode_rpdo1(node, 0x0F, value)
 
 
-def ids(frames: list[can.Message]) -> list[int]:
-    return [m.arbitration_id for m in frames]
+def ids(frames: Sequence[can.Message | None]) -> list[int]:
+    """Arbitration ids of received frames; a missing frame (recv timed out) fails the test."""
+    out = []
+    for m in frames:
+        assert m is not None, f"expected a frame, got None in {frames!r}"
+        out.append(m.arbitration_id)
+    return out
 
 
 def faulty(*rules: FaultRule, seed: int = 1) -> tuple[FaultyBus, ListBus, list[FaultEvent]]:

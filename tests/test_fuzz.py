@@ -11,6 +11,7 @@ counts are set so the whole module stays well under a minute on the 2-vCPU runne
 from __future__ import annotations
 
 import contextlib
+import functools
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -69,7 +70,7 @@ _DECODERS: list[Callable[[can.Message], Any]] = [
 @given(frames())
 def test_pdo_and_ft_decoders_raise_only_frame_errors(msg: can.Message) -> None:
     for dec in _DECODERS:
-        _only_hil_errors(lambda dec=dec: dec(msg))
+        _only_hil_errors(functools.partial(dec, msg))
 
 
 @FAST
@@ -79,9 +80,9 @@ def test_controller_side_collectors(msgs: list[can.Message]) -> None:
     fbs = [Feedback([1, 2], fd_packed=False, velocity_tpdo=True),
            Feedback([1, 2, 3, 4, 5, 6], fd_packed=True, velocity_tpdo=False)]
     for m in msgs:
-        _only_hil_errors(lambda m=m: ft.on_frame(m))
+        _only_hil_errors(functools.partial(ft.on_frame, m))
         for fb in fbs:
-            _only_hil_errors(lambda m=m, fb=fb: fb.on_frame(m))
+            _only_hil_errors(functools.partial(fb.on_frame, m))
     for fb in fbs:
         assert all(isinstance(s, State) for s in fb.states())
 
@@ -118,7 +119,7 @@ def test_zenoh_wire_decoders_raise_only_frame_errors(payload: bytes) -> None:
 
     def batch() -> None:
         for part in zb.split_batch(payload):
-            _only_hil_errors(lambda part=part: zb.decode_frame(part))
+            _only_hil_errors(functools.partial(zb.decode_frame, part))
 
     _only_hil_errors(batch)
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import can
 import pytest
+from can.interfaces.socketcan import SocketcanBus
 
 from hil.transport.zenoh_bus import ZenohBus
 from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
@@ -50,6 +51,7 @@ def _open(transport: str, role: str, ctx: dict[str, Any], **kw: Any) -> can.BusA
     if transport == "socketcan":
         bus = can.Bus(interface="socketcan", channel=os.environ.get("HIL_VCAN_CHANNEL", "vcan0"),
                       ignore_config=True, fd=True, **kw)
+        assert isinstance(bus, SocketcanBus)
         # vcan drops frames when a socket's receive buffer is full (measured: 88 of a 1000-frame
         # burst inside the emulated VM); give the test's sockets room, as a logger would.
         bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
