@@ -62,5 +62,12 @@ class TruncatedRecordingError(RecordingError):
     """A recording ends or is corrupt part-way; `readable_until` says where."""
 
 
+class Terminated(HilError):
+    """A process was told to stop (the supervisor's SIGTERM). Deliberately not an OSError:
+    the signal handler raises it wherever the process is, often inside a bus's send, and
+    python-can's SocketCAN send wraps any OSError (HilTimeoutError is one) into
+    "Failed to transmit: None", which hid why the plant stopped."""
+
+
 class SafetyStop(HilError):
     """The controller stopped the arm (watchdog, limit, drive fault); the reason is the message."""

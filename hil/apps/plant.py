@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from hil.apps._common import (
     add_run_arguments,
@@ -30,7 +30,7 @@ from hil.apps._common import (
 )
 from hil.buses import open_layout_buses
 from hil.busset import BusSet
-from hil.errors import HilError, HilTimeoutError
+from hil.errors import HilError, Terminated
 from hil.model import ArmModel
 from hil.plant_node import PlantNode
 from hil.procstats import RssSampler
@@ -70,6 +70,12 @@ def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
                   dq0_rad_s=np.array(sc.start.dq_rad_s))
 
 
+def on_sigterm(_sig: int, _frame: object) -> NoReturn:
+    """The supervisor's stop: raise once (later SIGTERMs must not interrupt the clean-up)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Terminated("plant stopped by SIGTERM (supervisor)")
+
+
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     tune_interpreter()
@@ -85,12 +91,7 @@ def run(args: argparse.Namespace) -> int:
     raw, release = open_layout_buses(layout, transport_of(args), "plant")
     buses = BusSet(wrap_faults(raw, args.faults, "plant", rec), recorder=rec, process="plant")
     rc = 0
-
-    def _on_term(_sig: int, _frame: object) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        raise HilTimeoutError("plant stopped by SIGTERM (supervisor)")
-
-    signal.signal(signal.SIGTERM, _on_term)
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
                          rpdo_timeout_syncs=args.rpdo_timeout_syncs,
