@@ -18,10 +18,10 @@ import pytest
 
 from hil.analysis.busload import bus_load
 from hil.analysis.stats import distribution
-from hil.analysis.timing import controller_timing
+from hil.analysis.timing import controller_timing, is_feedback_id, plant_timing
 from hil.fieldbus.layout import load_layout
 from hil.recording.reader import FrameRecord
-from hil.recording.schemas import ControllerCycle
+from hil.recording.schemas import ControllerCycle, PlantCycle
 
 PERIOD_NS = 1_000_000
 
@@ -64,6 +64,20 @@ def test_controller_timing_lockstep_inferred() -> None:
     fb: list[int | None] = [w + 1 for w in woke]
     ct = controller_timing(_cycles(sched, woke, fb), PERIOD_NS)
     assert ct.mode == "lockstep"
+
+
+def test_plant_turnaround_is_the_last_feedback_frame_before_the_next_sync() -> None:
+    # SYNCs taken up at 0, 1000, 2000, 3000 us; feedback sent 300/310, 450, none, 200 us later.
+    syncs = [0, 1_000_000, 2_000_000, 3_000_000]
+    cycles = [PlantCycle(k, t, 100_000) for k, t in enumerate(syncs)]
+    tx = [310_000, 300_000, 1_450_000, 3_200_000]  # unsorted on purpose
+    pt = plant_timing(cycles, tx)
+    # The cycle without feedback has no turnaround; the last cycle has no upper bound: out.
+    np.testing.assert_array_equal(pt.turnaround_ns, [310_000, 450_000])
+    assert pt.turnaround.n == 2 and pt.turnaround.median == pytest.approx(380.0)
+    assert plant_timing(cycles).turnaround.n == 0  # no frames given: nothing claimed
+    assert [is_feedback_id(i) for i in (0x181, 0x25, 0x4FF, 0x081, 0x581, 0x701)] == \
+        [True, True, True, False, False, False]
 
 
 def _frames_of_layout(layout_name: str, n_cycles: int) -> tuple[list[list[FrameRecord]], object]:
@@ -170,9 +184,17 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
 def test_report_finds_plant_beside_controller(zenoh_run: Path) -> None:
     from hil.analysis.report import build_report
 
+    from hil.analysis.report import text_summary
+
     rep = build_report(zenoh_run / "controller.mcap")
     assert rep.plant is not None and rep.plant.n_cycles >= round(DURATION_S / 1e-3)
     assert rep.plant.fmu_step.median > 0
+    # The plant's turnaround holds its FMU step and is part of the controller's round trip.
+    assert rep.plant.turnaround.n >= round(DURATION_S / 1e-3) - 1
+    assert rep.plant.fmu_step.median < rep.plant.turnaround.median
+    assert rep.controller is not None
+    assert rep.plant.turnaround.median < rep.controller.latency.median
+    assert "round trip split (medians)" in text_summary(rep)
 
 
 @pytest.mark.slow

@@ -23,7 +23,13 @@ import numpy as np
 from hil.analysis.busload import BusLoadStats, bus_loads
 from hil.analysis.context import RunInfo, run_info
 from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
-from hil.analysis.timing import ControllerTiming, PlantTiming, controller_timing, plant_timing
+from hil.analysis.timing import (
+    ControllerTiming,
+    PlantTiming,
+    controller_timing,
+    is_feedback_id,
+    plant_timing,
+)
 from hil.closed_loop import Trace
 from hil.errors import HilError
 from hil.metrics import RunMetrics
@@ -90,16 +96,20 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     pt: PlantTiming | None = None
     pcycles = list(rec.plant_cycles())
     plant_read: ReadReport | None = None
+    prec_of = rec if pcycles else None
     pp = Path(plant_path) if plant_path is not None else (_plant_sibling(path) if find_plant else None)
     if pp is not None and not pcycles:
         say(f"reading {pp}")
         prec = open_recording(pp)
         plant_read = prec.report
         pcycles = list(prec.plant_cycles())
+        prec_of = prec
         if not prec.report.complete:
             notes.append(f"plant recording is incomplete: {prec.report.describe()}")
-    if pcycles:
-        pt = plant_timing(pcycles)
+    if pcycles and prec_of is not None:
+        fb_tx = [f.mono_ns for f in prec_of.iter_frames(direction="tx", process="plant")
+                 if is_feedback_id(f.msg.arbitration_id)]
+        pt = plant_timing(pcycles, fb_tx)
     say("bus load")
     # Control window: from cycle 0's wake-up to the last cycle's feedback (its SYNC goes out
     # after its wake-up); the enable sequence before and the disable after stay out.
@@ -156,12 +166,26 @@ TIMING_HEAD = ("[us]", "n", "median", "p99", "p99.9", "max")
 BUS_HEAD = ("bus", "frames/cycle", "layout", "time/cycle [us]", "layout [us]", "load", "max load")
 
 
+def round_trip_split(r: Report) -> str | None:
+    """Where the median round trip goes: the plant's turnaround and the rest (transport both
+    ways and the controller's receive path); each measured on one process's own clock."""
+    if r.controller is None or r.plant is None or not r.plant.turnaround.n \
+            or not r.controller.latency.n:
+        return None
+    lat, turn = r.controller.latency.median, r.plant.turnaround.median
+    return (f"round trip split (medians): SYNC -> feedback {lat:.0f} us = plant turnaround "
+            f"{turn:.0f} us (FMU step {r.plant.fmu_step.median:.0f} us) + transport both ways "
+            f"and receive {lat - turn:.0f} us")
+
+
 def timing_rows(r: Report) -> list[tuple[str, ...]]:
     rows: list[tuple[str, ...]] = []
     if r.controller is not None:
         rows += [d.row() for d in r.controller.distributions()]
     if r.plant is not None:
         rows += [r.plant.sync_interval.row(), r.plant.fmu_step.row()]
+        if r.plant.turnaround.n:
+            rows.append(r.plant.turnaround.row())
     return rows
 
 
@@ -214,6 +238,9 @@ def text_summary(r: Report) -> str:
     rows = timing_rows(r)
     if rows:
         out += ["", *_table(TIMING_HEAD, rows)]
+    split = round_trip_split(r)
+    if split:
+        out.append(split)
     if r.buses:
         out += ["", *_table(BUS_HEAD, bus_rows(r))]
     mr = metric_rows(r)

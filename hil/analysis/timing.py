@@ -10,6 +10,12 @@ From the controller's `/controller/cycle` records (hil.recording.schemas.Control
 - latency: feedback_complete - actual wake: the controller sends SYNC right after it
   wakes, so this is SYNC -> last feedback frame received (bus, plant step, transport).
 - compute: the control law's update, from the record.
+From the plant's `/plant/cycle` records and its sent frames:
+- plant turnaround: the plant took up a SYNC (`sync_arrival_ns`) -> its last feedback
+  frame of that cycle (TPDOs, F/T) was handed to the bus. Both ends are on the plant's
+  clock and the SYNC latency on the controller's, so `SYNC -> feedback` minus the
+  turnaround is the transport both ways (plus each side's receive path) even when the
+  two processes run on different hosts with unsynchronised clocks.
 The mode is inferred from the schedule: a paced loop's scheduled wake-ups lie on a grid of
 exactly one period. Cycle indices that are absent (a recorder overflow or a truncated
 file) are reported as gaps, never silently joined.
@@ -60,8 +66,20 @@ class PlantTiming:
     n_cycles: int
     sync_interval: Distribution  # between successive SYNC arrivals
     fmu_step: Distribution
+    turnaround: Distribution  # SYNC taken up -> last feedback frame to the bus (n = 0: no frames)
     sync_interval_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
     fmu_step_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    turnaround_ns: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+
+
+# Frames a plant sends that are not a cycle's feedback: EMCY 0x081-0x0FF, SDO responses
+# 0x580-0x5FF, NMT error control (heartbeat, boot-up) 0x700-0x77F.
+_NOT_FEEDBACK = ((0x081, 0x0FF), (0x580, 0x5FF), (0x700, 0x77F))
+
+
+def is_feedback_id(can_id: int) -> bool:
+    """A frame the plant sends in answer to a SYNC (TPDO or F/T sensor frame)."""
+    return not any(lo <= can_id <= hi for lo, hi in _NOT_FEEDBACK)
 
 
 def _gaps(idx: np.ndarray) -> tuple[tuple[int, int], ...]:
@@ -120,10 +138,24 @@ def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int,
     )
 
 
-def plant_timing(cycles: Iterable[PlantCycle]) -> PlantTiming:
-    recs = sorted(cycles, key=lambda c: c.cycle)
+def plant_timing(cycles: Iterable[PlantCycle], feedback_tx_ns: Sequence[int] | None = None) -> PlantTiming:
+    """`feedback_tx_ns`: monotonic send stamps of the plant's feedback frames (`is_feedback_id`);
+    without them the turnaround is empty."""
+    recs = sorted(cycles, key=lambda c: c.sync_arrival_ns)
     arr = np.array([c.sync_arrival_ns for c in recs], dtype=np.int64)
     step = np.array([c.fmu_step_ns for c in recs], dtype=np.int64)
     interval = np.diff(arr) if arr.size > 1 else np.zeros(0, np.int64)
+    turn = np.zeros(0, np.int64)
+    if feedback_tx_ns is not None and arr.size > 1:
+        tx = np.sort(np.asarray(feedback_tx_ns, dtype=np.int64))
+        # A cycle's frames are those sent before the next SYNC was taken up; the last cycle
+        # has no such bound (what follows is the end of the run) and is left out.
+        start, end = arr[:-1], arr[1:]
+        lo = np.searchsorted(tx, start, side="left")
+        hi = np.searchsorted(tx, end, side="left")
+        has = hi > lo
+        turn = tx[hi[has] - 1] - start[has]
     return PlantTiming(len(recs), distribution("SYNC arrival interval", interval),
-                       distribution("FMU step", step), interval, step)
+                       distribution("FMU step", step),
+                       distribution("plant turnaround (SYNC -> feedback sent)", turn),
+                       interval, step, turn)
