@@ -182,9 +182,7 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
 @pytest.mark.zenoh
 @pytest.mark.fmu
 def test_report_finds_plant_beside_controller(zenoh_run: Path) -> None:
-    from hil.analysis.report import build_report
-
-    from hil.analysis.report import text_summary
+    from hil.analysis.report import build_report, text_summary
 
     rep = build_report(zenoh_run / "controller.mcap")
     assert rep.plant is not None and rep.plant.n_cycles >= round(DURATION_S / 1e-3)
