@@ -48,6 +48,7 @@ from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
+from hil.fieldbus.pdo_map import pdo_objects
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, Wrench
@@ -313,9 +314,14 @@ class ControllerNode:
     def configure(self) -> None:
         """SDO set-up of every drive; the drives' torque scaling must be the scenario's."""
         consumer = (MASTER_NODE_ID, self.consumer_heartbeat_ms) if self.consumer_heartbeat_ms > 0 else None
+        bus_cfg = {b.name: b for b in self.layout.buses}
         for c in self.cycles:
+            # The PDO configuration the hand-packed cyclic frames assume, checked on every drive.
+            pdos = {n: pdo_objects(n, **bus_cfg[c.name].drive_profile(n))  # type: ignore[arg-type]
+                    for n in c.node_ids}
             infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
-                                     consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s)
+                                     consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s,
+                                     pdo_config=pdos)
             self.drive_infos.update(infos)
             for j, nid in zip(c.joints, c.node_ids, strict=True):
                 info = infos[nid]

@@ -7,12 +7,14 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import canopen
 import pytest
+from canopen.objectdictionary import ODRecord
 
-from hil.errors import ProtocolError
+from hil.errors import ConfigError, ProtocolError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
 from hil.fieldbus.drive import EDS_PATH, DriveConfig, DriveHost, EmulatedDrive, JointSample
@@ -20,9 +22,12 @@ from hil.fieldbus.master import (
     CyclicCodec,
     configure_drives,
     enable_operation,
+    ensure_pdo_config,
     next_controlword,
     nmt_start,
+    read_pdo_differences,
 )
+from hil.fieldbus.pdo_map import COB_ID_INVALID, DUMMY_U16, PdoEntry, pdo_objects
 
 
 class DriveServer:
@@ -195,3 +200,102 @@ def test_fd_packed_drive_cycle() -> None:
         cws = [next_controlword(s, c) for s, c in zip(codec.feedback.states(), cws, strict=True)]
     assert [d.applied_torque_permille for d in drives] == [100, -200, 300]
     assert codec.feedback.velocity_counts_s == [6, 6, 6]
+
+
+# --- PDO configuration: the master checks it, remaps where it may, refuses where it may not ---
+
+
+def _mapped_bytes(entries: tuple[PdoEntry, ...], mapping_index: int) -> list[int]:
+    """Byte widths of a PDO's mapped objects, in order."""
+    count = next(e.value for e in entries if (e.index, e.subindex) == (mapping_index, 0))
+    return [next(e.value for e in entries if (e.index, e.subindex) == (mapping_index, i)) & 0xFF
+            for i in range(1, count + 1)]
+
+
+def test_pdo_objects_describe_the_hand_packed_frames() -> None:
+    classical = pdo_objects(3)
+    # Field widths of the precompiled structs, in order (pdo.RPDO1 "<Hh", TPDO1 "<Hih", TPDO2 "<iHb").
+    assert [b // 8 for b in _mapped_bytes(classical, 0x1600)] == [2, 2]
+    assert [b // 8 for b in _mapped_bytes(classical, 0x1A00)] == [2, 4, 2]
+    assert [b // 8 for b in _mapped_bytes(classical, 0x1A01)] == [4, 2, 1]
+    assert sum(_mapped_bytes(classical, 0x1A00)) // 8 == pdo.TPDO1_LEN
+    assert sum(_mapped_bytes(classical, 0x1A01)) // 8 == pdo.TPDO2_LEN
+    cob = {e.name: e.value for e in classical if e.subindex == 1 and e.index in (0x1400, 0x1800, 0x1801)}
+    assert cob == {"0x1400:1": 0x203, "0x1800:1": 0x183, "0x1801:1": 0x283}
+    no_vel = {e.name: e.value for e in pdo_objects(3, velocity_tpdo=False)}
+    assert no_vel["0x1801:1"] == COB_ID_INVALID | 0x283 and "0x1A01:0" not in no_vel
+    fd = pdo_objects(4, fd_slot=2, fd_slots=6)
+    # Slot 2 of the command frame: 4 dummy u16 (8 bytes) before its controlword and torque.
+    assert _mapped_bytes(fd, 0x1600) == [16] * 6 and sum(_mapped_bytes(fd, 0x1600)) // 8 == 4 * 2 + 4
+    assert [e.value for e in fd if e.index == 0x1600 and 1 <= e.subindex <= 4] == [DUMMY_U16] * 4
+    assert sum(_mapped_bytes(fd, 0x1A00)) // 8 == pdo.FD_TPDO_LEN
+    assert {e.name: e.value for e in fd}["0x1400:1"] == pdo.FD_COMMAND_ID
+
+
+@pytest.mark.parametrize("profile", [{}, {"velocity_tpdo": False}, {"fd_slot": 1, "fd_slots": 2}])
+def test_emulated_drives_serve_the_pdo_configuration_the_master_expects(
+        channel: str, profile: dict[str, Any]) -> None:
+    drives = [EmulatedDrive(DriveConfig(node_id=n, **profile)) for n in (1, 2)]
+    srv = DriveServer(channel, drives)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        srv.start()
+        expected = {n: pdo_objects(n, **profile) for n in (1, 2)}
+        infos = configure_drives(bus, [1, 2], pdo_config=expected)  # reads every object back
+        assert set(infos) == {1, 2}
+        # The same drives against a layout they do not speak: every difference is named.
+        other = {"fd_slot": None} if profile.get("fd_slot") is not None else {"fd_slot": 0, "fd_slots": 2}
+        wrong = {n: pdo_objects(n, **{**profile, **other}) for n in (1, 2)}
+        with pytest.raises(ConfigError, match=r"node 1: .*refused to be remapped.*0x1400:1") as exc:
+            configure_drives(bus, [1, 2], pdo_config=wrong)
+        assert "0x1A00:0 TPDO1 number of mapped objects is 0x0" in str(exc.value)
+    finally:
+        srv.close()
+        bus.shutdown()
+
+
+def test_a_drive_with_writable_pdos_is_remapped_in_cia301_order(channel: str) -> None:
+    """A drive whose defaults differ (TPDO1 maps 0x6078 current, TPDO2 on, event-driven) and
+    whose PDO objects are writable (dynamic mapping, as most servo drives): remapped."""
+    od = canopen.import_od(str(EDS_PATH), 9)
+    for index in (0x1400, 0x1600, 0x1800, 0x1801, 0x1A00, 0x1A01):
+        record = od[index]
+        assert isinstance(record, ODRecord)
+        for sub in record.values():
+            sub.access_type = "rw"
+    node = canopen.LocalNode(9, od)
+    node.set_data(0x1A00, 3, (0x6078_0010).to_bytes(4, "little"))
+    node.set_data(0x1800, 2, bytes([255]))
+    writes: list[tuple[int, int, int]] = []
+    node.add_write_callback(lambda index, subindex, od, data: writes.append(
+        (index, subindex, int.from_bytes(data, "little"))))
+    peer = can.Bus(interface="virtual", channel=channel)
+    server_net = canopen.Network(peer)
+    server_net.notifier = can.Notifier(peer, server_net.listeners, 0.05)
+    server_net.add_node(node)
+    bus = can.Bus(interface="virtual", channel=channel)
+    net = canopen.Network(bus)
+    net.notifier = can.Notifier(bus, net.listeners, 0.05)
+    try:
+        remote = canopen.RemoteNode(9, str(EDS_PATH))
+        net.add_node(remote)
+        expected = pdo_objects(9, velocity_tpdo=False)
+        assert read_pdo_differences(remote, expected) == [
+            "0x1800:2 TPDO1 transmission type is 0xFF, the layout needs 0x01",
+            "0x1A00:3 TPDO1 mapped object 3 is 0x60780010, the layout needs 0x60770010",
+            "0x1801:1 TPDO2 COB-ID (not valid) is 0x00000289, the layout needs 0x80000289"]
+        ensure_pdo_config(remote, expected)
+        assert read_pdo_differences(remote, expected) == []
+        # CiA 301: a PDO is switched off (COB-ID bit 31) before its mapping changes, the
+        # mapping count is 0 while entries are written, and the COB-ID comes back last.
+        tpdo1 = [w for w in writes if w[0] in (0x1800, 0x1A00)]
+        assert tpdo1[0] == (0x1800, 1, COB_ID_INVALID | 0x189)
+        assert tpdo1[1] == (0x1A00, 0, 0)
+        assert tpdo1[-1] == (0x1800, 1, 0x189)
+        assert (0x1A00, 0, 3) in tpdo1 and tpdo1.index((0x1A00, 0, 3)) > tpdo1.index((0x1A00, 3, 0x6077_0010))
+        assert (0x1801, 1, COB_ID_INVALID | 0x289) in writes  # TPDO2 off: the layout has no velocity
+    finally:
+        net.notifier.stop(0.5)
+        server_net.notifier.stop(0.5)
+        bus.shutdown()
+        peer.shutdown()

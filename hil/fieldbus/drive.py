@@ -52,6 +52,7 @@ from canopen.sdo import SdoAbortedError
 from hil.errors import ConfigError, FrameError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import Cia402StateMachine, State
+from hil.fieldbus.pdo_map import PdoEntry, pdo_objects
 
 log = logging.getLogger(__name__)
 
@@ -172,6 +173,12 @@ class EmulatedDrive:
         # thread); the heartbeat here is produced by tick() instead.
         self._node._write_callbacks.clear()
         _add_consumer_heartbeat_object(self._node.object_dictionary)
+        # The PDO configuration this drive's frames really have (static mapping: read-only);
+        # an FD slot's dummy entries and TPDO1's fourth entry are not in the shipped EDS.
+        self.pdo_config = pdo_objects(config.node_id, velocity_tpdo=config.velocity_tpdo,
+                                      fd_slot=config.fd_slot, fd_slots=config.fd_slots,
+                                      fd_command_id=config.fd_command_id)
+        _add_pdo_entries(self._node.object_dictionary, self.pdo_config)
         self._node.sdo.network = self._net  # type: ignore[assignment]
         self._node.add_read_callback(self._on_sdo_read)
         self._node.add_write_callback(self._on_sdo_write)
@@ -199,6 +206,8 @@ class EmulatedDrive:
         self._store(0x608F, 1, c.encoder_increments)
         self._store(0x608F, 2, c.encoder_revolutions)
         self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
+        for e in self.pdo_config:
+            self._store(e.index, e.subindex, e.value)
         self.mode = 0
         self.max_torque_permille = c.max_torque_permille
         self.rated_torque_mnm = c.rated_torque_mnm
@@ -634,3 +643,15 @@ def _add_consumer_heartbeat_object(od: Any) -> None:
     arr.add_member(count)
     arr.add_member(entry)
     od.add_object(arr)
+
+
+def _add_pdo_entries(od: Any, entries: tuple[PdoEntry, ...]) -> None:
+    """Sub-indices of the PDO objects that the shipped EDS does not list (read-only)."""
+    for e in entries:
+        obj = od[e.index]
+        if e.subindex in obj:
+            continue
+        var = ODVariable(f"Mapped object {e.subindex}", e.index, e.subindex)
+        var.data_type = UNSIGNED8 if e.size == 1 else UNSIGNED32
+        var.access_type, var.default = "ro", 0
+        obj.add_member(var)

@@ -36,6 +36,7 @@ from hil.fieldbus.cia402 import (
     state_from_statusword,
 )
 from hil.fieldbus.drive import DEVICE_TYPE, EDS_PATH, MODE_CST
+from hil.fieldbus.pdo_map import COB_ID_INVALID, PdoEntry
 
 
 @dataclass(frozen=True)
@@ -63,8 +64,14 @@ def configure_drives(
     sdo_timeout_s: float = 0.5,
     max_torque_permille: Mapping[int, int] | None = None,
     consumer_heartbeat: tuple[int, int] | None = None,
+    pdo_config: Mapping[int, Sequence[PdoEntry]] | None = None,
 ) -> dict[int, DriveInfo]:
     """SDO setup of each drive: check 0x1000, read 0x1018, write 0x6060 = 10 and check 0x6061.
+
+    `pdo_config` (node id -> `hil.fieldbus.pdo_map.pdo_objects`): the PDO configuration the
+    cyclic frames need. Each object is read back; where a drive differs it is remapped by
+    the CiA 301 sequence (`remap_pdos`), and a drive that refuses (static mapping) stops
+    the set-up with a ConfigError that lists every difference.
 
     `max_torque_permille` (node id -> value) writes 0x6072 before reading it back.
     `consumer_heartbeat` = (master node id, time ms) writes 0x1016:1 so each drive faults
@@ -94,6 +101,8 @@ def configure_drives(
                 if consumer_heartbeat is not None:
                     master, ms = consumer_heartbeat
                     node.sdo.download(0x1016, 1, ((master & 0xFF) << 16 | (ms & 0xFFFF)).to_bytes(4, "little"))
+                if pdo_config is not None and node_id in pdo_config:
+                    ensure_pdo_config(node, pdo_config[node_id])
                 node.sdo[0x6060].raw = MODE_CST
                 mode = node.sdo[0x6061].raw
                 if mode != MODE_CST:
@@ -125,6 +134,66 @@ def configure_drives(
     finally:
         network.notifier.stop(0.5)
         network.notifier = None
+
+
+def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list[str]:
+    """Each PDO object that reads back other than `expected` (or not at all), described."""
+    diffs = []
+    for e in expected:
+        try:
+            got: int | None = int.from_bytes(node.sdo.upload(e.index, e.subindex)[:e.size], "little")
+        except canopen.SdoAbortedError as exc:
+            diffs.append(f"{e.name} {e.what}: cannot be read ({exc}); the layout needs "
+                         f"0x{e.value:0{2 * e.size}X}")
+            continue
+        if got != e.value:
+            diffs.append(f"{e.name} {e.what} is 0x{got:0{2 * e.size}X}, the layout needs "
+                         f"0x{e.value:0{2 * e.size}X}")
+    return diffs
+
+
+def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
+    """Write `expected` by CiA 301's sequence, per PDO: COB-ID not valid, mapping count 0,
+    the entries, the count, transmission type, then the COB-ID (valid or not as expected).
+    Raises canopen.SdoAbortedError where the drive refuses."""
+    comm: dict[int, list[PdoEntry]] = {}  # communication index (0x14xx / 0x18xx) -> its objects
+    for e in expected:
+        is_mapping = 0x1600 <= e.index < 0x1800 or 0x1A00 <= e.index < 0x1C00
+        comm.setdefault(e.index - 0x200 if is_mapping else e.index, []).append(e)
+    for index in sorted(comm):
+        entries = comm[index]
+        cob = next((e for e in entries if e.index == index and e.subindex == 1), None)
+        if cob is not None:
+            node.sdo.download(index, 1, (cob.value | COB_ID_INVALID).to_bytes(4, "little"))
+        mapped = [e for e in entries if e.index == index + 0x200]
+        if mapped:
+            node.sdo.download(index + 0x200, 0, bytes([0]))
+            for e in mapped[1:]:
+                node.sdo.download(e.index, e.subindex, e.value.to_bytes(4, "little"))
+            node.sdo.download(index + 0x200, 0, bytes([mapped[0].value]))
+        for e in entries:
+            if e.index == index and e.subindex == 2:
+                node.sdo.download(index, 2, bytes([e.value]))
+        if cob is not None:
+            node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
+
+
+def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
+    """Check the drive's PDO configuration against `expected`; remap it if it differs."""
+    diffs = read_pdo_differences(node, expected)
+    if not diffs:
+        return
+    try:
+        remap_pdos(node, expected)
+    except canopen.SdoAbortedError as exc:
+        raise ConfigError(
+            f"node {node.id}: its PDO configuration does not match the layout and it refused "
+            f"to be remapped ({exc}): " + "; ".join(diffs) + ". Configure the drive's PDOs "
+            "to the layout (docs/fieldbus.md, 'PDO configuration') or pick the layout that matches the drive") from None
+    left = read_pdo_differences(node, expected)
+    if left:
+        raise ConfigError(f"node {node.id}: PDO configuration still differs after remapping: "
+                          + "; ".join(left))
 
 
 def nmt_start(bus: can.BusABC, node_id: int = 0) -> None:
