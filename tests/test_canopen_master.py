@@ -299,3 +299,27 @@ def test_a_drive_with_writable_pdos_is_remapped_in_cia301_order(channel: str) ->
         server_net.notifier.stop(0.5)
         bus.shutdown()
         peer.shutdown()
+
+
+def test_third_party_master_reads_the_fd_packed_mapping_through_the_eds(channel: str) -> None:
+    """canopen reads an FD slot's PDOs with the shipped EDS: the command frame's COB-ID, the
+    dummy entries that skip the earlier slots, TPDO1's four objects, TPDO2 off. (canopen
+    warns that 80 / 96 bits exceed a classical PDO; CAN FD carries up to 64 bytes.)"""
+    drives = [EmulatedDrive(DriveConfig(node_id=n, fd_slot=n - 1, fd_slots=3)) for n in (1, 2, 3)]
+    srv = DriveServer(channel, drives)
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    try:
+        srv.start()
+        node = network.add_node(3, str(EDS_PATH))
+        node.tpdo.read()
+        node.rpdo.read()
+        assert [v.name for v in node.tpdo[1].map] == [
+            "Statusword", "Position actual value", "Velocity actual value", "Torque actual value"]
+        assert sum(v.length for v in node.tpdo[1].map) // 8 == pdo.FD_TPDO_LEN
+        assert node.tpdo[1].cob_id == 0x183 and not node.tpdo[2].enabled
+        assert [v.name for v in node.rpdo[1].map] == ["Dummy0006"] * 4 + ["Controlword", "Target torque"]
+        assert node.rpdo[1].cob_id == pdo.FD_COMMAND_ID
+    finally:
+        network.disconnect()
+        srv.close()
