@@ -64,6 +64,8 @@ def test_controller_timing_lockstep_inferred() -> None:
     fb: list[int | None] = [w + 1 for w in woke]
     ct = controller_timing(_cycles(sched, woke, fb), PERIOD_NS)
     assert ct.mode == "lockstep"
+    assert ct.wake_error.n == 0  # no schedule in lock-step: nothing to err against
+    assert ct.interval_error.n == 49 and ct.latency.n == 49
 
 
 def test_plant_turnaround_is_the_last_feedback_frame_before_the_next_sync() -> None:

@@ -1,9 +1,10 @@
 """Per-cycle timing of a recording: wake-up jitter, SYNC -> feedback latency, compute time.
 
 From the controller's `/controller/cycle` records (hil.recording.schemas.ControllerCycle):
-- wake error: actual wake-up minus the scheduled one. In real-time mode the schedule is
-  the absolute deadline grid; in lock-step mode it is the end of the previous cycle
-  (hil.rt's unpaced loop), so the error is the loop's own overhead.
+- wake error: actual wake-up minus the scheduled one, against the absolute deadline grid
+  (real-time mode). Lock-step has no schedule: its "wake-up" is when the cycle's SYNC went
+  out, which is before the previous cycle's recording ends, so the difference was negative
+  and meant nothing; it is left empty (n = 0) there.
 - interval error: time between successive wake-ups minus the period (real-time mode; in
   lock-step the interval is the whole cycle and its "error" is how far from real time
   the run was, reported but not a jitter).
@@ -110,7 +111,8 @@ def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int,
     comp = np.array([c.compute_ns for c in recs], dtype=np.int64)
     fb_ok = np.array([c.feedback_complete_ns is not None for c in recs], dtype=bool)
     fb = np.array([c.feedback_complete_ns or 0 for c in recs], dtype=np.int64)
-    wake_err = woke - sched
+    mode = mode if mode in ("lockstep", "realtime") else infer_mode(sched, period_ns)
+    wake_err = woke - sched if mode != "lockstep" else np.zeros(0, np.int64)
     # Successive wake-ups only across consecutive cycle indices (a gap is not an interval).
     consecutive = np.diff(idx) == 1 if idx.size > 1 else np.zeros(0, bool)
     interval_err = (np.diff(woke) - period_ns)[consecutive] if idx.size > 1 else np.zeros(0, np.int64)
@@ -121,7 +123,7 @@ def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int,
         n_cycles=int(idx.size),
         first_cycle=int(idx[0]) if idx.size else 0,
         last_cycle=int(idx[-1]) if idx.size else -1,
-        mode=mode if mode in ("lockstep", "realtime") else infer_mode(sched, period_ns),
+        mode=mode,
         period_ns=period_ns,
         wake_error=distribution("wake-up error vs schedule", wake_err),
         interval_error=distribution("wake-up interval - period", interval_err),
