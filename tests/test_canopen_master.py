@@ -323,3 +323,12 @@ def test_third_party_master_reads_the_fd_packed_mapping_through_the_eds(channel:
     finally:
         network.disconnect()
         srv.close()
+
+
+def test_the_shipped_eds_defaults_are_the_classical_pdo_configuration() -> None:
+    """A master that configures from the EDS alone (defaults) gets the classical layout."""
+    od = canopen.import_od(str(EDS_PATH), 7)
+    for e in pdo_objects(7):
+        obj = od[e.index]
+        assert isinstance(obj, ODRecord)
+        assert obj[e.subindex].default == e.value, e.name
