@@ -17,6 +17,7 @@ went wrong and what to do, exit code 2.
      +-- RecordingError                  MCAP could not be written or read
      |    +-- TruncatedRecordingError    a file ends or breaks mid-record
      +-- SafetyStop                      the controller commanded a safe stop
+Outside it, a BaseException like KeyboardInterrupt: Terminated (a supervisor's SIGTERM).
 """
 
 from __future__ import annotations
@@ -62,11 +63,13 @@ class TruncatedRecordingError(RecordingError):
     """A recording ends or is corrupt part-way; `readable_until` says where."""
 
 
-class Terminated(HilError):
-    """A process was told to stop (the supervisor's SIGTERM). Deliberately not an OSError:
-    the signal handler raises it wherever the process is, often inside a bus's send, and
-    python-can's SocketCAN send wraps any OSError (HilTimeoutError is one) into
-    "Failed to transmit: None", which hid why the plant stopped."""
+class Terminated(BaseException):
+    """A process was told to stop (the supervisor's SIGTERM), raised by its signal handler
+    wherever the process is. Like KeyboardInterrupt it is a BaseException, deliberately
+    outside the HilError tree: python-can's SocketCAN send turned an OSError raised there
+    (HilTimeoutError is one) into "Failed to transmit: None", and canopen's SDO server logs
+    and drops any Exception raised while it serves a request, so the plant went on after a
+    SIGTERM it then ignored. The program's top level catches it by name."""
 
 
 class SafetyStop(HilError):

@@ -102,3 +102,22 @@ def test_sigterm_of_a_waiting_plant_exits_1_with_the_reason_and_a_finished_mcap(
     assert rec.finished
     errors = [e for e in rec.events() if e.kind == "plant_error"]
     assert [e.message for e in errors] == ["plant stopped by SIGTERM (supervisor)"]
+
+
+def test_sigterm_while_the_drive_serves_an_sdo_request_is_not_swallowed() -> None:
+    """canopen's SDO server catches any Exception of a request and only logs it: the stop
+    must pass through it (Terminated is a BaseException)."""
+    from hil.fieldbus import pdo
+    from hil.fieldbus.drive import DriveConfig, EmulatedDrive
+
+    drive = EmulatedDrive(DriveConfig(node_id=1))
+    drive.start()
+    previous = signal.getsignal(signal.SIGTERM)
+    # An SDO upload of 0x6041 (statusword) runs the drive's read callback: the signal lands there.
+    drive._node._read_callbacks.insert(0, lambda **kw: on_sigterm(signal.SIGTERM, None))
+    try:
+        with pytest.raises(Terminated):
+            drive.on_frame(can.Message(arbitration_id=pdo.SDO_RX_BASE + 1, is_extended_id=False,
+                                       data=bytes([0x40, 0x41, 0x60, 0, 0, 0, 0, 0])))
+    finally:
+        signal.signal(signal.SIGTERM, previous)

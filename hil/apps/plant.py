@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                 "plant_rss_change_kib": mem.end_rss_kib - mem.start_rss_kib,
                 "plant_rss_window_s": round(mem.duration_s, 1),
                 **{f"plant_{k}": v for k, v in node.gc.summary().items()}}))
-    except HilError as exc:
+    except (HilError, Terminated) as exc:
         if rec is not None:
             rec.event("plant_error", str(exc), level="error", process="plant")
         print(f"hil plant: error: {exc}", file=sys.stderr)
