@@ -225,9 +225,13 @@ def test_pdo_objects_describe_the_hand_packed_frames() -> None:
     no_vel = {e.name: e.value for e in pdo_objects(3, velocity_tpdo=False)}
     assert no_vel["0x1801:1"] == COB_ID_INVALID | 0x283 and "0x1A01:0" not in no_vel
     fd = pdo_objects(4, fd_slot=2, fd_slots=6)
-    # Slot 2 of the command frame: 4 dummy u16 (8 bytes) before its controlword and torque.
-    assert _mapped_bytes(fd, 0x1600) == [16] * 6 and sum(_mapped_bytes(fd, 0x1600)) // 8 == 4 * 2 + 4
-    assert [e.value for e in fd if e.index == 0x1600 and 1 <= e.subindex <= 4] == [DUMMY_U16] * 4
+    # Slot 2 of the 24-byte command frame: 4 dummy u16 (8 bytes) before its controlword and
+    # torque, 6 after (slots 3-5): the mapping is as long as the frame.
+    rpdo = [e.value for e in fd if e.index == 0x1600 and e.subindex >= 1]
+    assert rpdo == [DUMMY_U16] * 4 + [0x6040_0010, 0x6071_0010] + [DUMMY_U16] * 6
+    assert sum(_mapped_bytes(fd, 0x1600)) // 8 == pdo.fd_command_length(6) == 24
+    # 16 slots fill a 64-byte frame: 32 entries, the most the EDS lists.
+    assert len([e for e in pdo_objects(1, fd_slot=0, fd_slots=16) if e.index == 0x1600]) == 1 + 32
     assert sum(_mapped_bytes(fd, 0x1A00)) // 8 == pdo.FD_TPDO_LEN
     assert {e.name: e.value for e in fd}["0x1400:1"] == pdo.FD_COMMAND_ID
 
@@ -248,57 +252,124 @@ def test_emulated_drives_serve_the_pdo_configuration_the_master_expects(
         wrong = {n: pdo_objects(n, **{**profile, **other}) for n in (1, 2)}
         with pytest.raises(ConfigError, match=r"node 1: .*refused to be remapped.*0x1400:1") as exc:
             configure_drives(bus, [1, 2], pdo_config=wrong)
-        assert "0x1A00:0 TPDO1 number of mapped objects is 0x0" in str(exc.value)
+        have, need = (4, 3) if profile.get("fd_slot") is not None else (3, 4)
+        assert (f"0x1A00:0 TPDO1 number of mapped objects is 0x{have:02X}, the layout needs "
+                f"0x{need:02X}") in str(exc.value)
     finally:
         srv.close()
         bus.shutdown()
 
 
+class _PdoDrive:
+    """A canopen LocalNode from the shipped EDS on a virtual bus, with chosen PDO objects
+    writable (dynamic mapping, as most servo drives) and some values preset; every SDO
+    write it receives is logged in order. `remote` is the master's view of it."""
+
+    def __init__(self, channel: str, writable: tuple[int, ...], preset: dict[tuple[int, int], bytes],
+                 *, absent: tuple[int, ...] = ()) -> None:
+        od = canopen.import_od(str(EDS_PATH), 9)
+        for index in writable:
+            record = od[index]
+            assert isinstance(record, ODRecord)
+            for sub in record.values():
+                sub.access_type = "rw"
+        for index in absent:
+            del od[index]
+        self.node = canopen.LocalNode(9, od)
+        for (index, sub), data in preset.items():
+            self.node.set_data(index, sub, data)
+        self.writes: list[tuple[int, int, int]] = []
+        self.node.add_write_callback(lambda index, subindex, od, data: self.writes.append(
+            (index, subindex, int.from_bytes(data, "little"))))
+        self._peer = can.Bus(interface="virtual", channel=channel)
+        self._server = canopen.Network(self._peer)
+        self._server.notifier = can.Notifier(self._peer, self._server.listeners, 0.05)
+        self._server.add_node(self.node)
+        self._bus = can.Bus(interface="virtual", channel=channel)
+        self._net = canopen.Network(self._bus)
+        self._net.notifier = can.Notifier(self._bus, self._net.listeners, 0.05)
+        self.remote = canopen.RemoteNode(9, str(EDS_PATH))
+        self._net.add_node(self.remote)
+
+    def close(self) -> None:
+        for net in (self._net, self._server):
+            assert net.notifier is not None
+            net.notifier.stop(0.5)
+        self._bus.shutdown()
+        self._peer.shutdown()
+
+
+ALL_PDOS = (0x1400, 0x1600, 0x1800, 0x1801, 0x1A00, 0x1A01)
+
+
+def _u32(v: int) -> bytes:
+    return v.to_bytes(4, "little")
+
+
 def test_a_drive_with_writable_pdos_is_remapped_in_cia301_order(channel: str) -> None:
-    """A drive whose defaults differ (TPDO1 maps 0x6078 current, TPDO2 on, event-driven) and
-    whose PDO objects are writable (dynamic mapping, as most servo drives): remapped."""
-    od = canopen.import_od(str(EDS_PATH), 9)
-    for index in (0x1400, 0x1600, 0x1800, 0x1801, 0x1A00, 0x1A01):
-        record = od[index]
-        assert isinstance(record, ODRecord)
-        for sub in record.values():
-            sub.access_type = "rw"
-    node = canopen.LocalNode(9, od)
-    node.set_data(0x1A00, 3, (0x6078_0010).to_bytes(4, "little"))
-    node.set_data(0x1800, 2, bytes([255]))
-    writes: list[tuple[int, int, int]] = []
-    node.add_write_callback(lambda index, subindex, od, data: writes.append(
-        (index, subindex, int.from_bytes(data, "little"))))
-    peer = can.Bus(interface="virtual", channel=channel)
-    server_net = canopen.Network(peer)
-    server_net.notifier = can.Notifier(peer, server_net.listeners, 0.05)
-    server_net.add_node(node)
-    bus = can.Bus(interface="virtual", channel=channel)
-    net = canopen.Network(bus)
-    net.notifier = can.Notifier(bus, net.listeners, 0.05)
+    """A drive whose defaults differ (TPDO1 maps 0x6078 current, TPDO2 on, event-driven): remapped."""
+    d = _PdoDrive(channel, ALL_PDOS, {(0x1A00, 3): _u32(0x6078_0010), (0x1800, 2): bytes([255])})
     try:
-        remote = canopen.RemoteNode(9, str(EDS_PATH))
-        net.add_node(remote)
         expected = pdo_objects(9, velocity_tpdo=False)
-        assert read_pdo_differences(remote, expected) == [
+        assert read_pdo_differences(d.remote, expected) == [
             "0x1800:2 TPDO1 transmission type is 0xFF, the layout needs 0x01",
             "0x1A00:3 TPDO1 mapped object 3 is 0x60780010, the layout needs 0x60770010",
             "0x1801:1 TPDO2 COB-ID (not valid) is 0x00000289, the layout needs 0x80000289"]
-        ensure_pdo_config(remote, expected)
-        assert read_pdo_differences(remote, expected) == []
+        ensure_pdo_config(d.remote, expected)
+        assert read_pdo_differences(d.remote, expected) == []
         # CiA 301: a PDO is switched off (COB-ID bit 31) before its mapping changes, the
         # mapping count is 0 while entries are written, and the COB-ID comes back last.
-        tpdo1 = [w for w in writes if w[0] in (0x1800, 0x1A00)]
+        tpdo1 = [w for w in d.writes if w[0] in (0x1800, 0x1A00)]
         assert tpdo1[0] == (0x1800, 1, COB_ID_INVALID | 0x189)
         assert tpdo1[1] == (0x1A00, 0, 0)
         assert tpdo1[-1] == (0x1800, 1, 0x189)
-        assert (0x1A00, 0, 3) in tpdo1 and tpdo1.index((0x1A00, 0, 3)) > tpdo1.index((0x1A00, 3, 0x6077_0010))
-        assert (0x1801, 1, COB_ID_INVALID | 0x289) in writes  # TPDO2 off: the layout has no velocity
+        assert tpdo1.index((0x1A00, 0, 3)) > tpdo1.index((0x1A00, 3, 0x6077_0010))
+        # TPDO2 must be off: switched off, nothing else written to it.
+        assert [w for w in d.writes if w[0] in (0x1801, 0x1A01)] == [(0x1801, 1, COB_ID_INVALID | 0x289)]
+        assert not [w for w in d.writes if w[0] in (0x1400, 0x1600)]  # RPDO1 was right: untouched
     finally:
-        net.notifier.stop(0.5)
-        server_net.notifier.stop(0.5)
-        bus.shutdown()
-        peer.shutdown()
+        d.close()
+
+
+def test_a_new_can_id_is_set_only_while_the_pdo_is_off(channel: str) -> None:
+    """Classical defaults remapped to CAN FD slot 0 of 2: RPDO1 moves from 0x209 to the
+    command frame 0x110; it is switched off under its old ID first (bits 0-29 may not change
+    while it is valid), and its mapping covers the whole 8-byte frame (2 trailing dummies)."""
+    d = _PdoDrive(channel, ALL_PDOS, {})
+    try:
+        expected = pdo_objects(9, fd_slot=0, fd_slots=2)
+        ensure_pdo_config(d.remote, expected)
+        assert read_pdo_differences(d.remote, expected) == []
+        rpdo1 = [w for w in d.writes if w[0] in (0x1400, 0x1600)]
+        assert rpdo1[0] == (0x1400, 1, COB_ID_INVALID | 0x209)
+        assert rpdo1[-1] == (0x1400, 1, pdo.FD_COMMAND_ID)
+        assert (0x1600, 0, 4) in rpdo1 and (0x1600, 4, DUMMY_U16) in rpdo1
+    finally:
+        d.close()
+
+
+def test_only_the_differing_pdo_is_written_and_bit_30_and_absent_pdos_are_no_difference(
+        channel: str) -> None:
+    """RPDO1 and TPDO1 read-only and right (TPDO1 reports bit 30, RTR not allowed, as many
+    stacks do); only TPDO2, writable and on, differs: it alone is written, so the read-only
+    PDOs never see a write they would refuse. A drive without TPDO2 at all needs nothing."""
+    d = _PdoDrive(channel, (0x1801, 0x1A01), {(0x1800, 1): _u32(0x4000_0189)})
+    try:
+        expected = pdo_objects(9, velocity_tpdo=False)
+        ensure_pdo_config(d.remote, expected)
+        assert d.writes == [(0x1801, 1, COB_ID_INVALID | 0x289)]
+        assert read_pdo_differences(d.remote, expected) == []
+    finally:
+        d.close()
+    d = _PdoDrive(channel, (), {}, absent=(0x1801, 0x1A01))
+    try:
+        ensure_pdo_config(d.remote, pdo_objects(9, velocity_tpdo=False))
+        assert d.writes == []
+        # ... but a PDO the layout needs cannot be absent.
+        with pytest.raises(ConfigError, match=r"0x1801:1 TPDO2 COB-ID is absent, the layout needs 0x00000289"):
+            ensure_pdo_config(d.remote, pdo_objects(9))
+    finally:
+        d.close()
 
 
 def test_third_party_master_reads_the_fd_packed_mapping_through_the_eds(channel: str) -> None:

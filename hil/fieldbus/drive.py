@@ -174,7 +174,7 @@ class EmulatedDrive:
         self._node._write_callbacks.clear()
         _add_consumer_heartbeat_object(self._node.object_dictionary)
         # The PDO configuration this drive's frames really have (static mapping: read-only);
-        # an FD slot's dummy entries and TPDO1's fourth entry are not in the shipped EDS.
+        # sub-indices a user's EDS may lack are added (the shipped one lists them all).
         self.pdo_config = pdo_objects(config.node_id, velocity_tpdo=config.velocity_tpdo,
                                       fd_slot=config.fd_slot, fd_slots=config.fd_slots,
                                       fd_command_id=config.fd_command_id)

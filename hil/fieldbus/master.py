@@ -136,60 +136,109 @@ def configure_drives(
         network.notifier = None
 
 
-def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list[str]:
-    """Each PDO object that reads back other than `expected` (or not at all), described."""
-    diffs = []
+# SDO abort codes of an object or sub-index that does not exist (CiA 301 table 22).
+_ABSENT = (0x0602_0000, 0x0609_0011)
+_RTR_NOT_ALLOWED = 0x4000_0000  # COB-ID bit 30: the drive's business, not the layout's
+
+
+def _matches(e: PdoEntry, got: int | None) -> bool:
+    """Whether a read-back value is what `e` needs. COB-IDs: a PDO that must be off only
+    needs bit 31 (or no such object at all); a valid one needs bit 31 clear and the same
+    CAN-ID and frame type, whatever bit 30 (RTR allowed) says."""
+    is_cob = e.subindex == 1 and (0x1400 <= e.index < 0x1600 or 0x1800 <= e.index < 0x1A00)
+    if is_cob and e.value & COB_ID_INVALID:
+        return got is None or bool(got & COB_ID_INVALID)
+    if got is None:
+        return False
+    if is_cob:
+        return got & ~_RTR_NOT_ALLOWED == e.value
+    return got == e.value
+
+
+def _read(node: canopen.RemoteNode, e: PdoEntry) -> int | None:
+    """The object's value; None when the drive has no such object (other aborts raise)."""
+    try:
+        return int.from_bytes(node.sdo.upload(e.index, e.subindex)[:e.size], "little")
+    except canopen.SdoAbortedError as exc:
+        if exc.code in _ABSENT:
+            return None
+        raise
+
+
+def _differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list[tuple[PdoEntry, str]]:
+    out = []
     for e in expected:
         try:
-            got: int | None = int.from_bytes(node.sdo.upload(e.index, e.subindex)[:e.size], "little")
+            got = _read(node, e)
         except canopen.SdoAbortedError as exc:
-            diffs.append(f"{e.name} {e.what}: cannot be read ({exc}); the layout needs "
-                         f"0x{e.value:0{2 * e.size}X}")
+            out.append((e, f"{e.name} {e.what}: cannot be read ({exc}); the layout needs "
+                           f"0x{e.value:0{2 * e.size}X}"))
             continue
-        if got != e.value:
-            diffs.append(f"{e.name} {e.what} is 0x{got:0{2 * e.size}X}, the layout needs "
-                         f"0x{e.value:0{2 * e.size}X}")
-    return diffs
+        if not _matches(e, got):
+            have = "absent" if got is None else f"0x{got:0{2 * e.size}X}"
+            out.append((e, f"{e.name} {e.what} is {have}, the layout needs 0x{e.value:0{2 * e.size}X}"))
+    return out
+
+
+def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list[str]:
+    """Each PDO object that reads back other than `expected` (or not at all), described."""
+    return [text for _, text in _differences(node, expected)]
+
+
+def _comm_index(index: int) -> int:
+    """The communication object (0x14xx / 0x18xx) of a PDO's mapping object (0x16xx / 0x1Axx)."""
+    return index - 0x200 if 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00 else index
 
 
 def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
-    """Write `expected` by CiA 301's sequence, per PDO: COB-ID not valid, mapping count 0,
-    the entries, the count, transmission type, then the COB-ID (valid or not as expected).
-    Raises canopen.SdoAbortedError where the drive refuses."""
-    comm: dict[int, list[PdoEntry]] = {}  # communication index (0x14xx / 0x18xx) -> its objects
+    """Write `expected` by CiA 301's sequence, PDO by PDO: switch the PDO off (its current
+    COB-ID with bit 31: the CAN-ID may only change while it is off), mapping count 0, the
+    entries, the count, transmission type, then the new COB-ID. A PDO that must be off is
+    only switched off. Raises canopen.SdoAbortedError where the drive refuses."""
+    pdos: dict[int, list[PdoEntry]] = {}
     for e in expected:
-        is_mapping = 0x1600 <= e.index < 0x1800 or 0x1A00 <= e.index < 0x1C00
-        comm.setdefault(e.index - 0x200 if is_mapping else e.index, []).append(e)
-    for index in sorted(comm):
-        entries = comm[index]
-        cob = next((e for e in entries if e.index == index and e.subindex == 1), None)
+        pdos.setdefault(_comm_index(e.index), []).append(e)
+    for index in sorted(pdos):
+        entries = pdos[index]
+        cob = next((e for e in entries if (e.index, e.subindex) == (index, 1)), None)
         if cob is not None:
-            node.sdo.download(index, 1, (cob.value | COB_ID_INVALID).to_bytes(4, "little"))
-        mapped = [e for e in entries if e.index == index + 0x200]
-        if mapped:
-            node.sdo.download(index + 0x200, 0, bytes([0]))
-            for e in mapped[1:]:
-                node.sdo.download(e.index, e.subindex, e.value.to_bytes(4, "little"))
-            node.sdo.download(index + 0x200, 0, bytes([mapped[0].value]))
+            current = _read(node, cob)
+            if current is None:
+                if cob.value & COB_ID_INVALID:
+                    continue  # no such PDO: it is off
+            elif not current & COB_ID_INVALID:
+                node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
+            if cob.value & COB_ID_INVALID:
+                continue
+        mapping = index + 0x200
+        count = next((e for e in entries if (e.index, e.subindex) == (mapping, 0)), None)
+        if count is not None:
+            node.sdo.download(mapping, 0, bytes([0]))
+            for e in entries:
+                if e.index == mapping and e.subindex > 0:
+                    node.sdo.download(mapping, e.subindex, e.value.to_bytes(4, "little"))
+            node.sdo.download(mapping, 0, bytes([count.value]))
         for e in entries:
-            if e.index == index and e.subindex == 2:
+            if (e.index, e.subindex) == (index, 2):
                 node.sdo.download(index, 2, bytes([e.value]))
         if cob is not None:
             node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
 
 
 def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
-    """Check the drive's PDO configuration against `expected`; remap it if it differs."""
-    diffs = read_pdo_differences(node, expected)
+    """Check the drive's PDO configuration against `expected`; remap the PDOs that differ."""
+    diffs = _differences(node, expected)
     if not diffs:
         return
+    differing = {_comm_index(e.index) for e, _ in diffs}
     try:
-        remap_pdos(node, expected)
+        remap_pdos(node, [e for e in expected if _comm_index(e.index) in differing])
     except canopen.SdoAbortedError as exc:
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
-            f"to be remapped ({exc}): " + "; ".join(diffs) + ". Configure the drive's PDOs "
-            "to the layout (docs/fieldbus.md, 'PDO configuration') or pick the layout that matches the drive") from None
+            f"to be remapped ({exc}): " + "; ".join(t for _, t in diffs) + ". Configure the "
+            "drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') or pick the "
+            "layout that matches the drive") from None
     left = read_pdo_differences(node, expected)
     if left:
         raise ConfigError(f"node {node.id}: PDO configuration still differs after remapping: "

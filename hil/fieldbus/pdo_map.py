@@ -8,10 +8,13 @@ SYNC) and mapping (0x1600 / 0x1A00: sub 0 = number of entries, then (index << 16
 - classical: RPDO1 0x200+id <- controlword, target torque; TPDO1 0x180+id -> statusword,
   position actual, torque actual; TPDO2 0x280+id -> velocity actual, error code, mode
   display, or TPDO2 not valid when the layout has no velocity TPDO;
-- CAN FD packed: RPDO1 is the broadcast command frame (`fd_command_id`): the slots before
-  the drive's own are mapped to dummy UNSIGNED16 entries (object 0x0006, CiA 301 7.4.7.1),
-  so the drive takes its 4 bytes at offset 4 x slot; TPDO1 -> statusword, position,
-  velocity, torque actual (12 bytes); TPDO2 not valid.
+- CAN FD packed: RPDO1 is the broadcast command frame (`fd_command_id`): the other slots
+  and the padding are mapped to dummy UNSIGNED16 entries (object 0x0006, CiA 301 7.4.7.1),
+  so the drive takes its 4 bytes at offset 4 x slot and its mapping is as long as the
+  frame (a drive may answer a longer RPDO than mapped with EMCY 0x8220); TPDO1 ->
+  statusword, position, velocity, torque actual (12 bytes); TPDO2 not valid. The command
+  frame also stands in for SYNC, which a standard drive does not do (its SYNC COB-ID 0x1005
+  would have to be the same frame): the profile is the project's own.
 The master checks these over SDO before it enables a drive (`hil.fieldbus.master`); the
 emulated drive serves the same values (`hil.fieldbus.drive`), so both sides come from
 this one list.
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hil.errors import ConfigError
 from hil.fieldbus import pdo
 
 COB_ID_INVALID = 0x8000_0000  # bit 31 of a PDO COB-ID: the PDO does not exist / is off
@@ -71,7 +75,12 @@ def pdo_objects(node_id: int, *, velocity_tpdo: bool = True, fd_slot: int | None
     """The PDO objects drive `node_id` needs (arguments as `BusConfig.drive_profile` gives)."""
     out: list[PdoEntry] = []
     if fd_slot is not None:
-        rpdo_map = [DUMMY_U16, DUMMY_U16] * fd_slot + [CONTROLWORD, TARGET_TORQUE]
+        frame_len = pdo.fd_command_length(max(fd_slots, fd_slot + 1))
+        after = (frame_len - 4 * (fd_slot + 1)) // 2
+        rpdo_map = [DUMMY_U16, DUMMY_U16] * fd_slot + [CONTROLWORD, TARGET_TORQUE] + [DUMMY_U16] * after
+        if len(rpdo_map) > MAX_MAPPED:
+            raise ConfigError(f"node {node_id}: an RPDO of {len(rpdo_map)} entries exceeds the "
+                              f"{MAX_MAPPED} CiA 301 allows")
         out += _comm(0x1400, fd_command_id, "RPDO1 (FD command frame)")
         out += _mapping(0x1600, rpdo_map, "RPDO1")
         out += _comm(0x1800, pdo.TPDO1_BASE + node_id, "TPDO1")
