@@ -334,18 +334,6 @@ class ControllerNode:
                         f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
                         f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
                         "max_permille to the drive's values")
-                # 0x608F (increments per revolution, joint side here) must be the scenario's
-                # encoder, or every position would be decoded with the wrong scale.
-                enc = self.sensors.encoder
-                want = round(abs(enc.counts_per_rad[j]) * 2.0 * math.pi)
-                have = info.encoder_increments / max(info.encoder_revolutions, 1)
-                if not enc.ideal and abs(have - want) > 0.5:
-                    raise ConfigError(
-                        f"drive {nid} (joint {j + 1}) reports 0x608F encoder resolution "
-                        f"{info.encoder_increments} increments / {info.encoder_revolutions} "
-                        f"revolution(s) = {have:.6g} counts per revolution, the scenario decodes "
-                        f"positions with {want}; set sensors.encoder.counts_per_rev / side to "
-                        "the drive's encoder")
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))
 

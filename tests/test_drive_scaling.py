@@ -1,9 +1,10 @@
-"""The controller refuses drives whose scaling is not its scenario's, before any torque.
+"""The controller refuses drives whose torque scaling is not its scenario's, before any torque.
 
-A real drive reports its torque scaling (0x6076 rated torque, 0x6072 max) and its encoder
-resolution (0x608F) over SDO. A controller that scaled torques or decoded positions
-differently would command the wrong torque or see the arm where it is not; `configure()`
-stops with a ConfigError that names the object, both values and the setting to change.
+A real drive reports its torque scaling (0x6076 rated torque, 0x6072 max) over SDO. A
+controller that scaled torques differently would command the wrong torque; `configure()`
+stops with a ConfigError that names the objects, both values and the setting to change.
+(The encoder is not checked: CiA 402 gives 0x608F per motor revolution and the position
+unit through 0x6091 / 0x6092, which the emulated drive does not model.)
 """
 
 from __future__ import annotations
@@ -53,16 +54,11 @@ def test_drives_scaled_like_the_scenario_are_accepted() -> None:
     _configure([], [])
 
 
-G1 = abs(load_arm().drives[0].gear_ratio)  # joint 1's gear: the encoder is on the motor
-
-
 @pytest.mark.parametrize("key, value, match", [
-    ("sensors.encoder.counts_per_rev", "4096", r"drive 1 \(joint 1\) reports 0x608F encoder "
-     rf"resolution {round(131072 * G1)} increments / 1 revolution\(s\) .* positions with "
-     rf"{round(4096 * G1)}; set sensors.encoder.counts_per_rev"),
-    ("sensors.encoder.side", "joint", r"0x608F .* positions with 131072;"),
     ("sensors.torque.max_permille", "[800, 1000, 1000, 1000, 1000, 1000]",
      r"drive 1 \(joint 1\) reports 0x6076 rated torque .* 0x6072 max 1000 per-mille.*/ 800"),
+    ("sensors.torque.rated_nm", "[97.6, 186.4, 89.4, 24.2, 20.1, 21.3]",
+     r"drive 1 \(joint 1\) reports 0x6076 rated torque \d+ mN.m .* scales torques with 97600 mN.m"),
 ])
 def test_drives_scaled_otherwise_are_refused_with_the_object_and_both_values(
         key: str, value: str, match: str) -> None:
