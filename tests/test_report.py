@@ -69,12 +69,14 @@ def test_controller_timing_lockstep_inferred() -> None:
 
 
 def test_plant_turnaround_is_the_last_feedback_frame_before_the_next_sync() -> None:
-    # SYNCs taken up at 0, 1000, 2000, 3000 us; feedback sent 300/310, 450, none, 200 us later.
-    syncs = [0, 1_000_000, 2_000_000, 3_000_000]
-    cycles = [PlantCycle(k, t, 100_000) for k, t in enumerate(syncs)]
-    tx = [310_000, 300_000, 1_450_000, 3_200_000]  # unsorted on purpose
+    # SYNCs taken up at 0..4000 us; cycle 0 is the enable sequence (no FMU step). Feedback
+    # sent 50 us (cycle 0), 300/310 us (cycle 1), 450 us (cycle 2), none (3), 200 us (4) later.
+    syncs = [0, 1_000_000, 2_000_000, 3_000_000, 4_000_000]
+    cycles = [PlantCycle(k, t, 0 if k == 0 else 100_000) for k, t in enumerate(syncs)]
+    tx = [50_000, 1_310_000, 1_300_000, 2_450_000, 4_200_000]  # unsorted on purpose
     pt = plant_timing(cycles, tx)
-    # The cycle without feedback has no turnaround; the last cycle has no upper bound: out.
+    # Only control cycles count; the one without feedback has no turnaround; the last has no
+    # upper bound.
     np.testing.assert_array_equal(pt.turnaround_ns, [310_000, 450_000])
     assert pt.turnaround.n == 2 and pt.turnaround.median == pytest.approx(380.0)
     assert plant_timing(cycles).turnaround.n == 0  # no frames given: nothing claimed

@@ -22,7 +22,14 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def render(r: Report, images: Sequence[tuple[str, str]]) -> str:
-    from hil.analysis.report import BUS_HEAD, TIMING_HEAD, bus_rows, metric_rows, timing_rows
+    from hil.analysis.report import (
+        BUS_HEAD,
+        TIMING_HEAD,
+        bus_rows,
+        metric_rows,
+        round_trip_split,
+        timing_rows,
+    )
 
     i = r.info
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>hil report: "
@@ -50,6 +57,9 @@ def render(r: Report, images: Sequence[tuple[str, str]]) -> str:
     rows = timing_rows(r)
     if rows:
         parts.append(_table(TIMING_HEAD, rows))
+    split = round_trip_split(r)
+    if split:
+        parts.append(f"<p>{_h.escape(split)}</p>")
     if r.buses:
         parts.append("<h2>Bus load</h2><p>Sum of worst-case frame times per cycle (stuffing "
                      "included) over the period, from the recorded frames; 'layout' is what the "

@@ -107,6 +107,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
         if not prec.report.complete:
             notes.append(f"plant recording is incomplete: {prec.report.describe()}")
     if pcycles and prec_of is not None:
+        say("plant turnaround")
         fb_tx = [f.mono_ns for f in prec_of.iter_frames(direction="tx", process="plant")
                  if is_feedback_id(f.msg.arbitration_id)]
         pt = plant_timing(pcycles, fb_tx)
@@ -174,8 +175,8 @@ def round_trip_split(r: Report) -> str | None:
         return None
     lat, turn = r.controller.latency.median, r.plant.turnaround.median
     return (f"round trip split (medians): SYNC -> feedback {lat:.0f} us = plant turnaround "
-            f"{turn:.0f} us (FMU step {r.plant.fmu_step.median:.0f} us) + transport both ways "
-            f"and receive {lat - turn:.0f} us")
+            f"{turn:.0f} us (FMU step {r.plant.fmu_step.median:.0f} us) + transport both ways, "
+            f"with each side's send and receive, {lat - turn:.0f} us")
 
 
 def timing_rows(r: Report) -> list[tuple[str, ...]]:

@@ -13,10 +13,12 @@ From the controller's `/controller/cycle` records (hil.recording.schemas.Control
 - compute: the control law's update, from the record.
 From the plant's `/plant/cycle` records and its sent frames:
 - plant turnaround: the plant took up a SYNC (`sync_arrival_ns`) -> its last feedback
-  frame of that cycle (TPDOs, F/T) was handed to the bus. Both ends are on the plant's
-  clock and the SYNC latency on the controller's, so `SYNC -> feedback` minus the
-  turnaround is the transport both ways (plus each side's receive path) even when the
-  two processes run on different hosts with unsynchronised clocks.
+  frame of that cycle (TPDOs, F/T) was handed to the bus (the recorder stamps a batch just
+  before it is sent), over the cycles that stepped the FMU (control cycles, as the SYNC
+  latency counts). Both ends are on the plant's clock and the SYNC latency on the
+  controller's, so `SYNC -> feedback` minus the turnaround is the transport both ways
+  with each side's send and receive, even when the two processes run on different hosts
+  with unsynchronised clocks.
 The mode is inferred from the schedule: a paced loop's scheduled wake-ups lie on a grid of
 exactly one period. Cycle indices that are absent (a recorder overflow or a truncated
 file) are reported as gaps, never silently joined.
@@ -152,7 +154,8 @@ def plant_timing(cycles: Iterable[PlantCycle], feedback_tx_ns: Sequence[int] | N
         tx = np.sort(np.asarray(feedback_tx_ns, dtype=np.int64))
         # A cycle's frames are those sent before the next SYNC was taken up; the last cycle
         # has no such bound (what follows is the end of the run) and is left out.
-        start, end = arr[:-1], arr[1:]
+        stepped = step[:-1] > 0  # enable / braked cycles do not step the FMU: not control cycles
+        start, end = arr[:-1][stepped], arr[1:][stepped]
         lo = np.searchsorted(tx, start, side="left")
         hi = np.searchsorted(tx, end, side="left")
         has = hi > lo
