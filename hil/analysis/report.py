@@ -96,19 +96,18 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     pt: PlantTiming | None = None
     pcycles = list(rec.plant_cycles())
     plant_read: ReadReport | None = None
-    prec_of = rec if pcycles else None
+    prec = rec  # the recording that holds the plant's cycles and frames
     pp = Path(plant_path) if plant_path is not None else (_plant_sibling(path) if find_plant else None)
     if pp is not None and not pcycles:
         say(f"reading {pp}")
         prec = open_recording(pp)
         plant_read = prec.report
         pcycles = list(prec.plant_cycles())
-        prec_of = prec
         if not prec.report.complete:
             notes.append(f"plant recording is incomplete: {prec.report.describe()}")
-    if pcycles and prec_of is not None:
+    if pcycles:
         say("plant turnaround")
-        fb_tx = [f.mono_ns for f in prec_of.iter_frames(direction="tx", process="plant")
+        fb_tx = [f.mono_ns for f in prec.iter_frames(direction="tx", process="plant")
                  if is_feedback_id(f.msg.arbitration_id)]
         pt = plant_timing(pcycles, fb_tx)
     say("bus load")

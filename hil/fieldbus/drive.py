@@ -646,7 +646,8 @@ def _add_consumer_heartbeat_object(od: Any) -> None:
 
 
 def _add_pdo_entries(od: Any, entries: tuple[PdoEntry, ...]) -> None:
-    """Sub-indices of the PDO objects that the shipped EDS does not list (read-only)."""
+    """Sub-indices of the PDO objects that the drive's EDS does not list (read-only): the
+    shipped one lists them all, a user's EDS may not."""
     for e in entries:
         obj = od[e.index]
         if e.subindex in obj:

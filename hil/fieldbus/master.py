@@ -145,12 +145,11 @@ def _matches(e: PdoEntry, got: int | None) -> bool:
     """Whether a read-back value is what `e` needs. COB-IDs: a PDO that must be off only
     needs bit 31 (or no such object at all); a valid one needs bit 31 clear and the same
     CAN-ID and frame type, whatever bit 30 (RTR allowed) says."""
-    is_cob = e.subindex == 1 and (0x1400 <= e.index < 0x1600 or 0x1800 <= e.index < 0x1A00)
-    if is_cob and e.value & COB_ID_INVALID:
+    if e.is_cob_id and e.value & COB_ID_INVALID:
         return got is None or bool(got & COB_ID_INVALID)
     if got is None:
         return False
-    if is_cob:
+    if e.is_cob_id:
         return got & ~_RTR_NOT_ALLOWED == e.value
     return got == e.value
 
@@ -185,11 +184,6 @@ def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry])
     return [text for _, text in _differences(node, expected)]
 
 
-def _comm_index(index: int) -> int:
-    """The communication object (0x14xx / 0x18xx) of a PDO's mapping object (0x16xx / 0x1Axx)."""
-    return index - 0x200 if 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00 else index
-
-
 def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
     """Write `expected` by CiA 301's sequence, PDO by PDO: switch the PDO off (its current
     COB-ID with bit 31: the CAN-ID may only change while it is off), mapping count 0, the
@@ -197,10 +191,10 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
     only switched off. Raises canopen.SdoAbortedError where the drive refuses."""
     pdos: dict[int, list[PdoEntry]] = {}
     for e in expected:
-        pdos.setdefault(_comm_index(e.index), []).append(e)
+        pdos.setdefault(e.comm_index, []).append(e)
     for index in sorted(pdos):
         entries = pdos[index]
-        cob = next((e for e in entries if (e.index, e.subindex) == (index, 1)), None)
+        cob = next((e for e in entries if e.is_cob_id), None)
         if cob is not None:
             current = _read(node, cob)
             if current is None:
@@ -230,9 +224,9 @@ def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) ->
     diffs = _differences(node, expected)
     if not diffs:
         return
-    differing = {_comm_index(e.index) for e, _ in diffs}
+    differing = {e.comm_index for e, _ in diffs}
     try:
-        remap_pdos(node, [e for e in expected if _comm_index(e.index) in differing])
+        remap_pdos(node, [e for e in expected if e.comm_index in differing])
     except canopen.SdoAbortedError as exc:
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "

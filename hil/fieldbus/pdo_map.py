@@ -55,6 +55,16 @@ class PdoEntry:
     def name(self) -> str:
         return f"0x{self.index:04X}:{self.subindex}"
 
+    @property
+    def comm_index(self) -> int:
+        """The PDO's communication object (0x14xx / 0x18xx); a mapping object is 0x200 above it."""
+        mapping = 0x1600 <= self.index < 0x1800 or 0x1A00 <= self.index < 0x1C00
+        return self.index - 0x200 if mapping else self.index
+
+    @property
+    def is_cob_id(self) -> bool:
+        return self.subindex == 1 and self.index == self.comm_index
+
 
 def _comm(index: int, cob_id: int, what: str, valid: bool = True) -> list[PdoEntry]:
     entries = [PdoEntry(index, 1, cob_id if valid else cob_id | COB_ID_INVALID, 4,
