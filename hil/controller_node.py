@@ -334,8 +334,36 @@ class ControllerNode:
                         f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
                         f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
                         "max_permille to the drive's values")
+                self._check_position_scale(j, info)
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))
+
+    def _check_position_scale(self, j: int, info: DriveInfo) -> None:
+        """The drive's position units per joint revolution (CiA 402 factor group) must be the
+        scenario's encoder counts, or every position and velocity would be decoded wrong."""
+        enc = self.sensors.encoder
+        if enc.ideal:
+            return  # lossless float bits on the wire: no counts to scale (an emulated drive)
+        want = enc.counts_per_joint_rev(j)
+        got = info.position_units_per_rev()
+        if got is None:
+            msg = (f"drive {info.node_id} (joint {j + 1}) states no position scaling (no "
+                   "0x6092 feed constant, no 0x608F encoder resolution): the scenario's "
+                   f"{want:.9g} counts per joint revolution are trusted unchecked")
+            log.warning(msg)
+            if self.recorder is not None:
+                self.recorder.event("position_scale_unchecked", msg, level="warning",
+                                    process="controller")
+            return
+        have, source = got
+        # Half a count per joint revolution: a drive that rounds 8206562.0992 (a 17-bit
+        # encoder behind a 62.6111 gear) to an integer feed constant still passes.
+        if abs(have - want) > 0.5:
+            raise ConfigError(
+                f"drive {info.node_id} (joint {j + 1}) has {have:.9g} position units per joint "
+                f"revolution ({source}), the scenario decodes positions with {want:.9g} counts "
+                "per joint revolution; set sensors.encoder.counts_per_rev / side to the "
+                "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092) to the scenario's")
 
     # --- one cycle's frames ---------------------------------------------------------------
 

@@ -41,7 +41,7 @@ from hil.closed_loop import PlantLike, environment_at
 from hil.errors import ConfigError, HilTimeoutError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
-from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample
+from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample, u32_ratio
 from hil.fieldbus.ftsensor import FtSensorEmulator
 from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.recording.recorder import Recorder
@@ -71,13 +71,25 @@ def drive_configs(layout: Layout, sensors: SensorSuite, *, rpdo_timeout_syncs: i
     for j, (bus_name, node_id) in enumerate(layout.joint_map()):
         bus = buses[bus_name]
         rated = sensors.torque.rated_nm[j]
-        cpr = abs(sensors.encoder.counts_per_rad[j]) * 2.0 * np.pi
+        enc = sensors.encoder
+        # CiA 402 factor group: position units are the encoder model's counts, so the feed
+        # constant is counts per joint revolution; 0x608F and 0x6091 say how they arise.
+        feed, feed_revs = u32_ratio(enc.counts_per_joint_rev(j))
+        if enc.counts_per_rev and enc.encoder_revs_per_joint_rev:
+            increments, enc_revs = enc.counts_per_rev, 1
+            gear_motor, gear_shaft = u32_ratio(enc.encoder_revs_per_joint_rev[j])
+        else:  # an encoder model built from counts_per_rad alone: a joint-side encoder
+            increments, enc_revs, gear_motor, gear_shaft = feed, feed_revs, 1, 1
         out[j] = DriveConfig(
             node_id=node_id,
             rated_torque_mnm=round(rated * 1000.0),
             max_torque_permille=int(sensors.torque.max_permille[j]),
-            encoder_increments=max(1, round(cpr)),
-            encoder_revolutions=1,
+            encoder_increments=increments,
+            encoder_revolutions=enc_revs,
+            gear_motor_revs=gear_motor,
+            gear_shaft_revs=gear_shaft,
+            feed=feed,
+            feed_shaft_revs=feed_revs,
             heartbeat_ms=heartbeat_ms,
             rpdo_timeout_syncs=rpdo_timeout_syncs,
             sync_timeout_ms=sync_timeout_ms,

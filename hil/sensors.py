@@ -51,12 +51,22 @@ class EncoderModel:
 
     counts_per_rad: tuple[float, ...]  # per joint, sign = direction (motor side: cpr G / 2 pi)
     ideal: bool = False
+    # Where the counts come from (the drive's CiA 402 factor group, 0x608F / 0x6091):
+    # increments per encoder revolution and encoder revolutions per joint revolution
+    # (|gear ratio| on the motor side, 1 on the joint side). 0 / () = not stated.
+    counts_per_rev: int = 0
+    encoder_revs_per_joint_rev: tuple[float, ...] = ()
 
     @classmethod
     def build(cls, counts_per_rev: int, gear_ratios: tuple[float, ...], motor_side: bool,
               ideal: bool = False) -> EncoderModel:
         ratios = gear_ratios if motor_side else (1.0,) * len(gear_ratios)
-        return cls(tuple(counts_per_rev * g / _TWO_PI for g in ratios), ideal)
+        return cls(tuple(counts_per_rev * g / _TWO_PI for g in ratios), ideal,
+                   counts_per_rev, tuple(abs(g) for g in ratios))
+
+    def counts_per_joint_rev(self, j: int) -> float:
+        """Position units (0x6064 counts) per joint revolution of joint `j` (0-based)."""
+        return abs(self.counts_per_rad[j]) * _TWO_PI
 
     @property
     def resolution_rad(self) -> np.ndarray:

@@ -40,6 +40,8 @@ def test_eds_loads_with_cia402_objects() -> None:
         0x6076,
         0x6077,
         0x608F,
+        0x6091,
+        0x6092,
     ):
         assert idx in od
 
@@ -82,7 +84,7 @@ def test_value_not_fitting_tpdo_is_config_error() -> None:
     d = EmulatedDrive(DriveConfig(node_id=2))
     d.start()
     d.on_frame(pdo.encode_nmt(pdo.NMT_START))
-    with pytest.raises(ConfigError, match="0x608F"):
+    with pytest.raises(ConfigError, match="0x6092"):
         d.sample(JointSample(2**31, 0))
 
 

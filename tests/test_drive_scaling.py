@@ -1,25 +1,30 @@
-"""The controller refuses drives whose torque scaling is not its scenario's, before any torque.
+"""The controller refuses drives whose scaling is not its scenario's, before any torque.
 
-A real drive reports its torque scaling (0x6076 rated torque, 0x6072 max) over SDO. A
-controller that scaled torques differently would command the wrong torque; `configure()`
-stops with a ConfigError that names the objects, both values and the setting to change.
-(The encoder is not checked: CiA 402 gives 0x608F per motor revolution and the position
-unit through 0x6091 / 0x6092, which the emulated drive does not model.)
+A real drive reports its torque scaling (0x6076 rated torque, 0x6072 max) and its position
+scaling (the CiA 402 factor group: 0x608F encoder resolution per motor revolution, 0x6091
+gear ratio, 0x6092 feed constant = position units per joint revolution) over SDO. A
+controller that scaled either differently would command the wrong torque or read the wrong
+joint angles; `configure()` stops with a ConfigError that names the objects, both values
+and the setting to change. A drive without a feed constant is checked through 0x608F and
+0x6091; one that states no position scaling at all is accepted with a warning event.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import uuid
+from collections.abc import Callable
 
 import can
 import pytest
-from test_canopen_master import DriveServer
+from drive_server import DriveServer
 
 from controller import make_controller
 from hil.busset import BusSet
 from hil.controller_node import ControllerNode
 from hil.errors import ConfigError
-from hil.fieldbus.drive import EmulatedDrive
+from hil.fieldbus.drive import DriveConfig, EmulatedDrive, u32_ratio
 from hil.fieldbus.layout import load_layout
 from hil.model import load_arm
 from hil.plant_node import drive_configs
@@ -29,22 +34,37 @@ from hil.sensors import SensorSuite
 SCENARIO = "plane_4_1"
 
 
-def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tuple[str, str]]) -> None:
+class _Events:
+    """Stands in for the Recorder: keeps the events configure() records."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, str]] = []
+
+    def event(self, kind: str, message: str, **_: object) -> None:
+        self.events.append((kind, message))
+
+
+def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tuple[str, str]], *,
+               config: Callable[[DriveConfig], DriveConfig] | None = None) -> ControllerNode:
+    """Emulated drives scaled as `plant_overrides` say (then changed by `config`), configured
+    by a controller of `ctrl_overrides`; returns the node after `configure()`."""
     arm = load_arm()
     layout = load_layout("canfd_1bus")
     sc_p = load_scenario(SCENARIO, plant_overrides)
     sc_c = load_scenario(SCENARIO, ctrl_overrides)
-    drives = [EmulatedDrive(c) for c in
-              drive_configs(layout, SensorSuite.from_config(sc_p.sensors, arm)).values()]
+    cfgs = drive_configs(layout, SensorSuite.from_config(sc_p.sensors, arm)).values()
+    drives = [EmulatedDrive(config(c) if config else c) for c in cfgs]
     channel = f"hil-scaling-{uuid.uuid4().hex}"
     srv = DriveServer(channel, drives)
     buses = BusSet({"can0": can.Bus(interface="virtual", channel=channel)})
     try:
         srv.start()
         ctrl = make_controller("iftc", sc_c.controller, arm, sc_c.scenario.period_s)
-        node = ControllerNode(sc_c, layout, buses, ctrl, SensorSuite.from_config(sc_c.sensors, arm))
+        node = ControllerNode(sc_c, layout, buses, ctrl, SensorSuite.from_config(sc_c.sensors, arm),
+                              recorder=_Events())  # type: ignore[arg-type]
         node.configure()
         assert set(node.drive_infos) == {1, 2, 3, 4, 5, 6}
+        return node
     finally:
         buses.close()
         srv.close()
@@ -64,3 +84,85 @@ def test_drives_scaled_otherwise_are_refused_with_the_object_and_both_values(
         key: str, value: str, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         _configure([], [(key, value)])
+
+
+def test_the_factor_group_says_how_the_counts_arise() -> None:
+    """Default scenario: a 17-bit motor encoder behind the URDF gears (joint 1: -62.6111)."""
+    node = _configure([], [])
+    info = node.drive_infos[1]
+    assert (info.encoder_increments, info.encoder_revolutions) == (131072, 1)
+    assert (info.gear_motor_revs, info.gear_shaft_revs) == (626111, 10000)
+    assert info.feed is not None and info.feed_shaft_revs is not None
+    assert info.feed / info.feed_shaft_revs == pytest.approx(131072 * 62.6111, rel=1e-12)
+    got = info.position_units_per_rev()
+    assert got is not None and got[1].startswith("0x6092 feed constant")
+    # Both routes to counts per joint revolution agree on every drive.
+    for i in node.drive_infos.values():
+        assert i.encoder_increments and i.gear_motor_revs and i.gear_shaft_revs
+        assert i.feed and i.feed_shaft_revs
+        assert i.feed / i.feed_shaft_revs == pytest.approx(
+            i.encoder_increments * i.gear_motor_revs / i.gear_shaft_revs, rel=1e-11)
+
+
+@pytest.mark.parametrize("key, value", [
+    ("sensors.encoder.counts_per_rev", "4096"),
+    ("sensors.encoder.side", '"joint"'),
+])
+def test_drives_with_another_encoder_are_refused(key: str, value: str) -> None:
+    with pytest.raises(ConfigError, match=r"drive 1 \(joint 1\) has 8206562.1 position units per "
+                       r"joint revolution \(0x6092 feed constant \d+ / \d+\), the scenario "
+                       r"decodes positions with \d+(\.\d+)? counts.*sensors.encoder"):
+        _configure([], [(key, value)])
+
+
+def test_a_feed_constant_rounded_to_whole_counts_is_accepted() -> None:
+    """8206562.0992 counts per revolution stated as 8206562 / 1: 0.1 count per revolution."""
+    def whole(c: DriveConfig) -> DriveConfig:
+        return dataclasses.replace(c, feed=round(c.feed / c.feed_shaft_revs), feed_shaft_revs=1)
+    _configure([], [], config=whole)
+
+
+def _without(*indices: int) -> Callable[[DriveConfig], DriveConfig]:
+    def drop(c: DriveConfig) -> DriveConfig:
+        return dataclasses.replace(
+            c, factor_objects=tuple(i for i in c.factor_objects if i not in indices))
+    return drop
+
+
+def test_without_a_feed_constant_the_encoder_and_gear_are_checked() -> None:
+    node = _configure([], [], config=_without(0x6092))
+    got = node.drive_infos[1].position_units_per_rev()
+    assert got is not None and "0x6091 gear 626111 / 10000 (no 0x6092)" in got[1]
+    with pytest.raises(ConfigError, match=r"\(0x608F encoder 131072 / 1 x 0x6091 gear"):
+        _configure([], [("sensors.encoder.counts_per_rev", "65536")], config=_without(0x6092))
+
+
+def test_a_drive_stating_no_position_scaling_is_accepted_with_a_warning() -> None:
+    node = _configure([], [], config=_without(0x6092, 0x6091, 0x608F))
+    assert node.drive_infos[1].position_units_per_rev() is None
+    events = node.recorder.events  # type: ignore[union-attr]
+    assert len(events) == 6 and all(k == "position_scale_unchecked" for k, _ in events)
+    assert "drive 1 (joint 1) states no position scaling" in events[0][1]
+
+
+def test_the_factor_group_is_read_only() -> None:
+    d = EmulatedDrive(DriveConfig(node_id=3))
+    d.start()
+    req = can.Message(arbitration_id=0x603, is_extended_id=False,
+                      data=bytes([0x23, 0x92, 0x60, 0x01]) + (1000).to_bytes(4, "little"))
+    (resp,) = d.on_frame(req)
+    assert resp.data[0] == 0x80 and int.from_bytes(resp.data[4:8], "little") == 0x06010002
+
+
+@pytest.mark.parametrize("x", [131072 * 62.6111, 62.6111, 107.815, 1.0, 0.5, 3.0e9,
+                               131072 * 76.686 / (2 * math.pi) * (2 * math.pi)])
+def test_u32_ratio_is_close_and_fits_32_bits(x: float) -> None:
+    num, den = u32_ratio(x)
+    assert 1 <= num <= 0xFFFF_FFFF and 1 <= den <= 0xFFFF_FFFF
+    assert num / den == pytest.approx(x, rel=1e-11)
+
+
+@pytest.mark.parametrize("x", [0.0, -1.0, math.inf, math.nan, 5e9, 1e-12])
+def test_u32_ratio_refuses_what_two_unsigned32_cannot_hold(x: float) -> None:
+    with pytest.raises(ConfigError, match="UNSIGNED32"):
+        u32_ratio(x)

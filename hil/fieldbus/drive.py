@@ -35,18 +35,26 @@ The time of these checks is the caller's clock: `tick(now_ns)` runs them, and SY
 heartbeats are stamped with the `now_ns` passed to `latch` / `on_frame` or, when omitted,
 the last `tick` (the plant ticks right after each `recv`, so that is the arrival time).
 `next_deadline_ns()` tells the caller when the next check (or heartbeat) is due.
+
+Position scaling is the CiA 402 factor group, read-only (the plant's encoder model fixes
+it): 0x608F encoder increments per motor revolution, 0x6091 gear ratio (motor revolutions
+per shaft revolution) and 0x6092 feed constant (position units per shaft revolution). The
+position unit of 0x6064 is one count of the scenario's encoder, so 0x6092 is what the
+master checks; 0x606C is in position units per second.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import can
 import canopen
-from canopen.objectdictionary import UNSIGNED8, UNSIGNED32, ODArray, ODVariable
+from canopen.objectdictionary import UNSIGNED8, UNSIGNED32, ODArray, ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError
 
 from hil.errors import ConfigError, FrameError
@@ -61,6 +69,21 @@ MODE_CST = 10
 DEVICE_TYPE = 0x00020192  # CiA 402, servo drive
 SUPPORTED_MODES = (0, MODE_CST)  # 0 = no mode assigned (power-on value)
 _ABORT_VALUE_RANGE = 0x06090030
+U32_MAX = 0xFFFF_FFFF
+
+
+def u32_ratio(x: float) -> tuple[int, int]:
+    """(numerator, denominator), both 1..2**32-1, the closest such fraction to `x` > 0.
+
+    CiA 402 states gear ratio and feed constant as two UNSIGNED32 (0x6091, 0x6092); a
+    gear ratio of 62.6111 times a 17-bit encoder is 8206578.2 counts per joint revolution,
+    which needs a denominator, and the numerator must still fit 32 bits."""
+    if not (math.isfinite(x) and 1.0 / U32_MAX <= x <= U32_MAX):
+        raise ConfigError(f"ratio {x!r} cannot be written as two UNSIGNED32 (1..{U32_MAX})")
+    f = Fraction(x).limit_denominator(max(1, min(U32_MAX, math.floor(U32_MAX / x))))
+    while f.numerator > U32_MAX:  # the float bound above can be off by one
+        f = Fraction(x).limit_denominator(max(1, f.denominator - 1))
+    return max(1, f.numerator), f.denominator
 
 # EMCY codes of the communication-fault reactions (see the module docstring).
 EMCY_RPDO_TIMEOUT = pdo.EMCY_RPDO_TIMEOUT  # 0x8250
@@ -83,8 +106,14 @@ class DriveConfig:
     node_id: int
     rated_torque_mnm: int = 100_000  # 0x6076, mN.m
     max_torque_permille: int = 1000  # 0x6072, per-mille of 0x6076
-    encoder_increments: int = 1 << 20  # 0x608F:1, counts per encoder_revolutions of the joint
-    encoder_revolutions: int = 1  # 0x608F:2
+    encoder_increments: int = 1 << 20  # 0x608F:1, encoder increments per encoder_revolutions
+    encoder_revolutions: int = 1  # 0x608F:2, motor revolutions
+    gear_motor_revs: int = 1  # 0x6091:1, motor revolutions per gear_shaft_revs
+    gear_shaft_revs: int = 1  # 0x6091:2, shaft (joint) revolutions
+    feed: int = 1 << 20  # 0x6092:1, position units (0x6064 counts) per feed_shaft_revs
+    feed_shaft_revs: int = 1  # 0x6092:2, shaft (joint) revolutions
+    # The factor-group objects the drive has; real drives often lack 0x6092, some all three.
+    factor_objects: tuple[int, ...] = (0x608F, 0x6091, 0x6092)
     heartbeat_ms: int = 100  # 0x1017; 0 = no heartbeat
     quick_stop_option: int = 2  # 0x605A, see hil.fieldbus.cia402
     vendor_id: int = 0x00000000  # 0x1018 (an emulator has no CiA-assigned vendor id)
@@ -107,8 +136,20 @@ class DriveConfig:
             raise ConfigError(f"drive {self.node_id}: max_torque_permille must be 1..65535")
         if self.rated_torque_mnm <= 0:
             raise ConfigError(f"drive {self.node_id}: rated_torque_mnm must be > 0")
-        if self.encoder_increments <= 0 or self.encoder_revolutions <= 0:
-            raise ConfigError(f"drive {self.node_id}: encoder resolution must be > 0")
+        ratios = {"encoder_increments": self.encoder_increments,
+                  "encoder_revolutions": self.encoder_revolutions,
+                  "gear_motor_revs": self.gear_motor_revs, "gear_shaft_revs": self.gear_shaft_revs,
+                  "feed": self.feed, "feed_shaft_revs": self.feed_shaft_revs}
+        unknown = set(self.factor_objects) - {0x608F, 0x6091, 0x6092}
+        if unknown:
+            raise ConfigError(
+                f"drive {self.node_id}: factor_objects {sorted(unknown)} are not in the "
+                "position factor group (0x608F, 0x6091, 0x6092)")
+        bad = [f"{k}={v}" for k, v in ratios.items() if not 0 < v <= U32_MAX]
+        if bad:
+            raise ConfigError(
+                f"drive {self.node_id}: position factor group {', '.join(bad)} outside "
+                f"1..{U32_MAX} (0x608F / 0x6091 / 0x6092 hold UNSIGNED32 ratios)")
         if self.rpdo_timeout_syncs < 0 or self.sync_timeout_ms < 0:
             raise ConfigError(
                 f"drive {self.node_id}: rpdo_timeout_syncs and sync_timeout_ms must be >= 0 "
@@ -173,6 +214,12 @@ class EmulatedDrive:
         # thread); the heartbeat here is produced by tick() instead.
         self._node._write_callbacks.clear()
         _add_consumer_heartbeat_object(self._node.object_dictionary)
+        od = self._node.object_dictionary
+        for index, (name, subs) in _FACTOR_GROUP.items():
+            if index in config.factor_objects:
+                _add_ratio_object(od, index, name, subs)
+            elif index in od:
+                del od[index]  # the SDO server then answers "object does not exist"
         # The PDO configuration this drive's frames really have (static mapping: read-only);
         # sub-indices a user's EDS may lack are added (the shipped one lists them all).
         self.pdo_config = pdo_objects(config.node_id, velocity_tpdo=config.velocity_tpdo,
@@ -203,8 +250,12 @@ class EmulatedDrive:
         self._store(0x605A, 0, c.quick_stop_option)
         self._store(0x6072, 0, c.max_torque_permille)
         self._store(0x6076, 0, c.rated_torque_mnm)
-        self._store(0x608F, 1, c.encoder_increments)
-        self._store(0x608F, 2, c.encoder_revolutions)
+        factors = {0x608F: (c.encoder_increments, c.encoder_revolutions),
+                   0x6091: (c.gear_motor_revs, c.gear_shaft_revs),
+                   0x6092: (c.feed, c.feed_shaft_revs)}
+        for index in c.factor_objects:
+            for sub, value in enumerate(factors[index], start=1):
+                self._store(index, sub, value)
         self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
         for e in self.pdo_config:
             self._store(e.index, e.subindex, e.value)
@@ -534,7 +585,7 @@ class EmulatedDrive:
         except FrameError as exc:
             raise ConfigError(
                 f"drive {self.node_id}: sampled value does not fit its TPDO ({exc}); "
-                "check the encoder resolution 0x608F and the torque scaling"
+                "check the feed constant 0x6092 (counts per joint revolution) and the torque scaling"
             ) from None
         return out
 
@@ -643,6 +694,29 @@ def _add_consumer_heartbeat_object(od: Any) -> None:
     arr.add_member(count)
     arr.add_member(entry)
     od.add_object(arr)
+
+
+# The CiA 402 factor group of position (read-only here; see the module docstring).
+_FACTOR_GROUP = {
+    0x608F: ("Position encoder resolution", ("Encoder increments", "Motor revolutions")),
+    0x6091: ("Gear ratio", ("Motor revolutions", "Shaft revolutions")),
+    0x6092: ("Feed constant", ("Feed", "Shaft revolutions")),
+}
+
+
+def _add_ratio_object(od: Any, index: int, name: str, subs: tuple[str, str]) -> None:
+    """A two-entry UNSIGNED32 record (0x608F, 0x6091, 0x6092) a user's EDS may lack."""
+    if index in od:
+        return
+    rec = ODRecord(name, index)
+    count = ODVariable("Highest sub-index supported", index, 0)
+    count.data_type, count.access_type, count.default = UNSIGNED8, "const", 2
+    rec.add_member(count)
+    for sub, sub_name in enumerate(subs, start=1):
+        var = ODVariable(sub_name, index, sub)
+        var.data_type, var.access_type, var.default = UNSIGNED32, "ro", 1
+        rec.add_member(var)
+    od.add_object(rec)
 
 
 def _add_pdo_entries(od: Any, entries: tuple[PdoEntry, ...]) -> None:

@@ -8,7 +8,7 @@ returning, so the cyclic loop can `bus.recv()` directly afterwards.
 
 Sequence of the controller process, per bus:
 
-    infos = configure_drives(bus, node_ids)          # identity, 0x6060 = 10, limits, encoder
+    infos = configure_drives(bus, node_ids)          # identity, 0x6060 = 10, limits, factor group
     nmt_start(bus)                                   # all nodes OPERATIONAL
     codec = CyclicCodec(node_ids, fd_packed=..., velocity_tpdo=...)
     enable_operation(bus, codec, period_s=...)       # 0x06 -> 0x0F via the cyclic frames
@@ -51,9 +51,34 @@ class DriveInfo:
     serial: int
     rated_torque_mnm: int
     max_torque_permille: int
-    encoder_increments: int
-    encoder_revolutions: int
     mode_display: int
+    # CiA 402 factor group of position; None where the drive has no such object.
+    encoder_increments: int | None = None  # 0x608F:1, per encoder_revolutions
+    encoder_revolutions: int | None = None  # 0x608F:2, motor revolutions
+    gear_motor_revs: int | None = None  # 0x6091:1, per gear_shaft_revs
+    gear_shaft_revs: int | None = None  # 0x6091:2
+    feed: int | None = None  # 0x6092:1, position units per feed_shaft_revs
+    feed_shaft_revs: int | None = None  # 0x6092:2
+
+    def position_units_per_rev(self) -> tuple[float, str] | None:
+        """Position units of 0x6064 per shaft (joint) revolution, and the objects it came from.
+
+        The feed constant 0x6092 states it. A drive without one reports positions in encoder
+        increments (a factor of 1), so 0x608F times the gear ratio 0x6091 (1:1 if absent)
+        gives it. None when the drive states neither, or a ratio with a zero in it."""
+        if self.feed is not None and self.feed_shaft_revs:
+            return self.feed / self.feed_shaft_revs, (
+                f"0x6092 feed constant {self.feed} / {self.feed_shaft_revs}")
+        if self.encoder_increments is None or not self.encoder_revolutions:
+            return None
+        per_motor_rev = self.encoder_increments / self.encoder_revolutions
+        text = f"0x608F encoder {self.encoder_increments} / {self.encoder_revolutions}"
+        if self.gear_motor_revs is None:
+            return per_motor_rev, text + " (no 0x6091 or 0x6092: gear 1:1)"
+        if not self.gear_shaft_revs:
+            return None
+        return per_motor_rev * self.gear_motor_revs / self.gear_shaft_revs, (
+            f"{text} x 0x6091 gear {self.gear_motor_revs} / {self.gear_shaft_revs} (no 0x6092)")
 
 
 def configure_drives(
@@ -119,9 +144,13 @@ def configure_drives(
                     serial=ident[4].raw,
                     rated_torque_mnm=node.sdo[0x6076].raw,
                     max_torque_permille=node.sdo[0x6072].raw,
-                    encoder_increments=node.sdo[0x608F][1].raw,
-                    encoder_revolutions=node.sdo[0x608F][2].raw,
                     mode_display=mode,
+                    encoder_increments=_read_optional(node, 0x608F, 1),
+                    encoder_revolutions=_read_optional(node, 0x608F, 2),
+                    gear_motor_revs=_read_optional(node, 0x6091, 1),
+                    gear_shaft_revs=_read_optional(node, 0x6091, 2),
+                    feed=_read_optional(node, 0x6092, 1),
+                    feed_shaft_revs=_read_optional(node, 0x6092, 2),
                 )
             except canopen.SdoCommunicationError as exc:
                 raise HilTimeoutError(
@@ -138,6 +167,17 @@ def configure_drives(
 
 # SDO abort codes of an object or sub-index that does not exist (CiA 301 table 22).
 _ABSENT = (0x0602_0000, 0x0609_0011)
+
+
+def _read_optional(node: canopen.RemoteNode, index: int, subindex: int) -> int | None:
+    """An object many drives lack (the factor group): its value, or None if it does not exist."""
+    try:
+        value = node.sdo.upload(index, subindex)
+    except canopen.SdoAbortedError as exc:
+        if exc.code in _ABSENT:
+            return None
+        raise
+    return int.from_bytes(value[:4], "little")
 _RTR_NOT_ALLOWED = 0x4000_0000  # COB-ID bit 30: the drive's business, not the layout's
 
 
