@@ -12,6 +12,7 @@ import can
 import canopen
 import pytest
 from canopen.objectdictionary import ODRecord
+from canopen.sdo import SdoAbortedError
 from drive_server import DriveServer
 
 from hil.errors import ConfigError, ProtocolError
@@ -224,7 +225,8 @@ class _PdoDrive:
     write it receives is logged in order. `remote` is the master's view of it."""
 
     def __init__(self, channel: str, writable: tuple[int, ...], preset: dict[tuple[int, int], bytes],
-                 *, absent: tuple[int, ...] = ()) -> None:
+                 *, absent: tuple[int, ...] = (),
+                 refuse: tuple[tuple[int, int, int], ...] = ()) -> None:
         od = canopen.import_od(str(EDS_PATH), 9)
         for index in writable:
             record = od[index]
@@ -237,8 +239,14 @@ class _PdoDrive:
         for (index, sub), data in preset.items():
             self.node.set_data(index, sub, data)
         self.writes: list[tuple[int, int, int]] = []
-        self.node.add_write_callback(lambda index, subindex, od, data: self.writes.append(
-            (index, subindex, int.from_bytes(data, "little"))))
+        self.refuse = refuse  # (index, subindex, value) writes aborted with 0x06040041
+
+        def on_write(index: int, subindex: int, od: Any, data: bytes) -> None:
+            write = (index, subindex, int.from_bytes(data, "little"))
+            if write in self.refuse:
+                raise SdoAbortedError(0x0604_0041)  # object cannot be mapped to the PDO
+            self.writes.append(write)
+        self.node.add_write_callback(on_write)
         self._peer = can.Bus(interface="virtual", channel=channel)
         self._server = canopen.Network(self._peer)
         self._server.notifier = can.Notifier(self._peer, self._server.listeners, 0.05)
@@ -326,6 +334,32 @@ def test_only_the_differing_pdo_is_written_and_bit_30_and_absent_pdos_are_no_dif
         # ... but a PDO the layout needs cannot be absent.
         with pytest.raises(ConfigError, match=r"0x1801:1 TPDO2 COB-ID is absent, the layout needs 0x00000289"):
             ensure_pdo_config(d.remote, pdo_objects(9))
+    finally:
+        d.close()
+
+
+def test_a_drive_refusing_part_way_is_given_back_its_previous_configuration(channel: str) -> None:
+    """TPDO1 maps 0x6078 and refuses 0x6077 as entry 3: by then it is off with an empty
+    mapping. The master writes its previous configuration back and says so."""
+    preset = {(0x1A00, 3): _u32(0x6078_0010)}
+    d = _PdoDrive(channel, ALL_PDOS, preset, refuse=((0x1A00, 3, 0x6077_0010),))
+    try:
+        before = {(i, s): d.remote.sdo.upload(i, s) for i, s in
+                  ((0x1800, 1), (0x1800, 2), (0x1A00, 0), (0x1A00, 1), (0x1A00, 2), (0x1A00, 3))}
+        with pytest.raises(ConfigError, match=r"node 9: .* refused to be remapped .*; its previous "
+                           r"PDO configuration was written back\. Differences: 0x1A00:3 TPDO1"):
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert {k: d.remote.sdo.upload(*k) for k in before} == before
+        assert (0x1A00, 0, 0) in d.writes  # it had been emptied before the refusal
+        assert d.writes[-1] == (0x1800, 1, 0x189)  # and is valid again, last
+    finally:
+        d.close()
+    # A drive that refuses the first write was not changed: nothing is written back.
+    d = _PdoDrive(channel, ALL_PDOS, preset, refuse=((0x1800, 1, COB_ID_INVALID | 0x189),))
+    try:
+        with pytest.raises(ConfigError, match=r"refused to be remapped .*; it had not changed\."):
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert d.writes == []
     finally:
         d.close()
 

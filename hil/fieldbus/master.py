@@ -17,6 +17,7 @@ Sequence of the controller process, per bus:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -224,11 +225,13 @@ def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry])
     return [text for _, text in _differences(node, expected)]
 
 
-def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
+def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry], *,
+               map_off_pdos: bool = False) -> None:
     """Write `expected` by CiA 301's sequence, PDO by PDO: switch the PDO off (its current
     COB-ID with bit 31: the CAN-ID may only change while it is off), mapping count 0, the
     entries, the count, transmission type, then the new COB-ID. A PDO that must be off is
-    only switched off. Raises canopen.SdoAbortedError where the drive refuses."""
+    only switched off, unless `map_off_pdos` (a restore: its mapping is written too).
+    Raises canopen.SdoAbortedError where the drive refuses."""
     pdos: dict[int, list[PdoEntry]] = {}
     for e in expected:
         pdos.setdefault(e.comm_index, []).append(e)
@@ -242,7 +245,7 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
                     continue  # no such PDO: it is off
             elif not current & COB_ID_INVALID:
                 node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
-            if cob.value & COB_ID_INVALID:
+            if cob.value & COB_ID_INVALID and not map_off_pdos:
                 continue
         mapping = index + 0x200
         count = next((e for e in entries if (e.index, e.subindex) == (mapping, 0)), None)
@@ -259,18 +262,46 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
             node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
 
 
+def _snapshot(node: canopen.RemoteNode, entries: Sequence[PdoEntry]) -> list[PdoEntry] | None:
+    """The drive's present values of the objects `entries` will write (None: unreadable)."""
+    out = []
+    try:
+        for e in entries:
+            got = _read(node, e)
+            if got is not None:
+                out.append(dataclasses.replace(e, value=got))
+    except canopen.SdoAbortedError:
+        return None
+    return out
+
+
 def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
     """Check the drive's PDO configuration against `expected`; remap the PDOs that differ."""
     diffs = _differences(node, expected)
     if not diffs:
         return
     differing = {e.comm_index for e, _ in diffs}
+    todo = [e for e in expected if e.comm_index in differing]
+    before = _snapshot(node, todo)
     try:
-        remap_pdos(node, [e for e in expected if e.comm_index in differing])
+        remap_pdos(node, todo)
     except canopen.SdoAbortedError as exc:
+        # A drive that refuses part-way would be left with PDOs off and empty mappings;
+        # put back what it had, so a retry or another master finds the drive as it was.
+        restored = "its PDO configuration could not be read, so it was not restored"
+        if before is not None and not _differences(node, before):
+            restored = "it had not changed"
+        elif before is not None:
+            try:
+                remap_pdos(node, before, map_off_pdos=True)
+                restored = "its previous PDO configuration was written back"
+            except canopen.SdoAbortedError as exc2:
+                restored = (f"writing back its previous PDO configuration failed too ({exc2}): "
+                            "NMT reset node restores the drive's stored values")
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
-            f"to be remapped ({exc}): " + "; ".join(t for _, t in diffs) + ". Configure the "
+            f"to be remapped ({exc}); {restored}. Differences: "
+            + "; ".join(t for _, t in diffs) + ". Configure the "
             "drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') or pick the "
             "layout that matches the drive") from None
     left = read_pdo_differences(node, expected)
