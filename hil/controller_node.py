@@ -333,7 +333,8 @@ class ControllerNode:
                         f"{info.rated_torque_mnm} mN.m and 0x6072 max {info.max_torque_permille} "
                         f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
                         f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
-                        "max_permille to the drive's values")
+                        "max_permille to the drive's values (and sensors.torque.side = \"motor\" "
+                        "for a drive behind a gearbox: 0x6076 is then the motor's torque)")
                 self._check_position_scale(j, info)
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))

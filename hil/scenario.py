@@ -224,8 +224,13 @@ class TorqueConfig:
     """CiA 402 torque: INT16 per-mille of rated torque (0x6076), clamped at 0x6072."""
 
     ideal: bool = False
-    rated_nm: tuple[float, ...] = ()  # [] = the URDF effort limit of each joint
+    # N.m per joint, the drive's 0x6076; [] = the URDF effort limit (joint side) or the
+    # effort limit / |gear ratio| (motor side)
+    rated_nm: tuple[float, ...] = ()
     max_permille: tuple[int, ...] = ()  # [] = 1000 (max torque = rated)
+    # joint: the drive's torque is the joint's; motor: the motor's, joint torque = gear
+    # ratio (URDF, sign kept) x motor torque, as on a real geared drive
+    side: Literal["joint", "motor"] = "joint"
 
     def __post_init__(self) -> None:
         if self.rated_nm:

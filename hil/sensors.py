@@ -6,7 +6,9 @@ controller processes of the HIL, so both sides quantize exactly alike (contracts
   through the URDF gear ratio, sign kept), velocity as integer counts/s.
 - Drive torque (CiA 402): INT16 per-mille of the rated torque 0x6076, clamped at the max
   torque 0x6072 (both per joint; default rated = URDF effort limit, max = 1000 per-mille).
-  Torque actual (0x6077) reports the per-mille value the drive applied.
+  Torque actual (0x6077) reports the per-mille value the drive applied. On the motor side
+  (`sensors.torque.side`) the drive's torque is the motor's and the joint gets gear ratio x
+  that (default rated = effort limit / |gear ratio|), as on a real geared drive.
 - F/T sensor: int16 counts (counts per N / per N.m), with a constant bias and seeded
   Gaussian noise drawn from an explicit `numpy.random.Generator` (one `standard_normal(6)`
   per sample, so both processes draw the same sequence from the same seed), saturating at
@@ -104,17 +106,23 @@ class EncoderModel:
 class TorqueModel:
     """CiA 402 torque: permille = clamp(round(tau / rated * 1000), +-max_permille)."""
 
-    rated_nm: tuple[float, ...]
+    rated_nm: tuple[float, ...]  # the drive's 0x6076 per joint, N.m (the motor's on the motor side)
     max_permille: tuple[int, ...]
     ideal: bool = False
+    # Motor side: joint torque per drive torque (the signed gear ratio), so 1000 per-mille is
+    # gear x rated at the joint. () = the drive's torque is the joint torque.
+    gear: tuple[float, ...] = ()
 
     @property
     def max_nm(self) -> np.ndarray:
-        return np.asarray(self.rated_nm) * np.asarray(self.max_permille) / 1000.0
+        """Largest joint torque per joint, N.m (magnitude)."""
+        return np.abs(self._rated) * np.asarray(self.max_permille) / 1000.0
 
     @cached_property
     def _rated(self) -> np.ndarray:
-        return np.asarray(self.rated_nm)
+        """Joint torque per 1000 per-mille, N.m, signed (x 1.0 exactly on the joint side)."""
+        rated = np.asarray(self.rated_nm)
+        return rated * np.asarray(self.gear) if self.gear else rated
 
     @cached_property
     def _lim(self) -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +146,7 @@ class TorqueModel:
         """Which joints the drive clamps at 0x6072 (never in the ideal model)."""
         if self.ideal:
             return np.zeros(len(self.rated_nm), dtype=bool)
-        pm = np.rint(np.asarray(tau_nm) / np.asarray(self.rated_nm) * 1000.0)
+        pm = np.rint(np.asarray(tau_nm) / self._rated * 1000.0)
         return np.abs(pm) > np.asarray(self.max_permille)
 
 
@@ -217,8 +225,11 @@ class SensorSuite:
         e, t, f = cfg.encoder, cfg.torque, cfg.ft
         encoder = EncoderModel.build(e.counts_per_rev, tuple(d.gear_ratio for d in arm.drives),
                                      motor_side=(e.side == "motor"), ideal=e.ideal)
-        rated = t.rated_nm or tuple(d.effort_limit_nm for d in arm.drives)
-        torque = TorqueModel(tuple(rated), tuple(t.max_permille or (1000,) * 6), ideal=t.ideal)
+        motor = t.side == "motor"
+        rated = t.rated_nm or tuple(d.effort_limit_nm / (abs(d.gear_ratio) if motor else 1.0)
+                                    for d in arm.drives)
+        torque = TorqueModel(tuple(rated), tuple(t.max_permille or (1000,) * 6), ideal=t.ideal,
+                             gear=tuple(d.gear_ratio for d in arm.drives) if motor else ())
         ft = FtSensorModel(
             counts_per_unit=(f.counts_per_n,) * 3 + (f.counts_per_nm,) * 3,
             noise_std=(f.noise_force_n,) * 3 + (f.noise_torque_nm,) * 3,

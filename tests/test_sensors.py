@@ -57,6 +57,28 @@ def test_default_torque_limits_come_from_the_urdf(arm: ArmModel) -> None:
     assert s.torque.max_permille == (1000,) * 6
 
 
+def test_motor_side_torque_goes_through_the_signed_gear(arm: ArmModel) -> None:
+    """A real geared drive: 0x6071 is per-mille of the motor's rated torque, the joint gets
+    gear ratio x motor torque (sign kept), and 1000 per-mille is still the effort limit."""
+    from hil.scenario import TorqueConfig
+
+    joint = SensorSuite.from_config(SensorConfig(), arm).torque
+    motor = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="motor")), arm).torque
+    gear = np.array([d.gear_ratio for d in arm.drives])
+    np.testing.assert_allclose(motor.rated_nm, np.asarray(joint.rated_nm) / np.abs(gear))
+    np.testing.assert_allclose(motor.max_nm, joint.max_nm)
+    tau = np.array([10.0, -20.0, 5.0, 1.0, -1.0, 2.0])
+    pm = motor.encode(tau)
+    # Joint 1 and 3 have negative gears: the motor turns the other way.
+    np.testing.assert_array_equal(np.sign(pm), np.sign(tau) * np.sign(gear))
+    np.testing.assert_array_equal(np.abs(pm), np.abs(joint.encode(tau)))
+    np.testing.assert_allclose(motor.decode(pm), joint.decode(joint.encode(tau)), rtol=1e-12)
+    # The motor's torque the drive applies, times the gear, is the joint torque decoded.
+    np.testing.assert_allclose(pm / 1000.0 * np.asarray(motor.rated_nm) * gear, motor.decode(pm))
+    big = np.array([1e4, -1e4, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(motor.saturated(big), [True, True, False, False, False, False])
+
+
 def test_ft_noise_is_seeded_biased_and_saturates_int16() -> None:
     ft = FtSensorModel(counts_per_unit=(100.0,) * 3 + (1000.0,) * 3, noise_std=(0.05,) * 3 + (0.002,) * 3,
                        bias=(0.5, 0.0, 0.0, 0.0, 0.0, -0.01))
