@@ -342,6 +342,14 @@ class ControllerNode:
     def _check_position_scale(self, j: int, info: DriveInfo) -> None:
         """The drive's position units per joint revolution (CiA 402 factor group) must be the
         scenario's encoder counts, or every position and velocity would be decoded wrong."""
+        if info.polarity:
+            # CiA 402 0x607E inverts position (bit 7) and velocity (bit 6), on some drives the
+            # torque too; the scenario's directions come from the URDF's gear signs instead,
+            # and a sign read wrong closes the position loop with positive feedback.
+            raise ConfigError(
+                f"drive {info.node_id} (joint {j + 1}) has polarity 0x607E = 0x{info.polarity:02X} "
+                "(bit 7: position inverted, bit 6: velocity inverted); set it to 0 on the drive "
+                "and state the direction by the sign of the joint's gear ratio in the URDF")
         enc = self.sensors.encoder
         if enc.ideal:
             return  # lossless float bits on the wire: no counts to scale (an emulated drive)

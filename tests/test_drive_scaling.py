@@ -45,8 +45,10 @@ class _Events:
 
 
 def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tuple[str, str]], *,
-               config: Callable[[DriveConfig], DriveConfig] | None = None) -> ControllerNode:
-    """Emulated drives scaled as `plant_overrides` say (then changed by `config`), configured
+               config: Callable[[DriveConfig], DriveConfig] | None = None,
+               polarity: int = 0) -> ControllerNode:
+    """Emulated drives scaled as `plant_overrides` say (then changed by `config`, and
+    reporting 0x607E = `polarity`, which they do not apply), configured
     by a controller of `ctrl_overrides`; returns the node after `configure()`."""
     arm = load_arm()
     layout = load_layout("canfd_1bus")
@@ -58,7 +60,9 @@ def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tupl
     srv = DriveServer(channel, drives)
     buses = BusSet({"can0": can.Bus(interface="virtual", channel=channel)})
     try:
-        srv.start()
+        srv.start()  # power-on values; then the polarity a real drive might have been set to
+        if polarity:
+            drives[2]._node.set_data(0x607E, 0, bytes([polarity]))
         ctrl = make_controller("iftc", sc_c.controller, arm, sc_c.scenario.period_s)
         node = ControllerNode(sc_c, layout, buses, ctrl, SensorSuite.from_config(sc_c.sensors, arm),
                               recorder=_Events())  # type: ignore[arg-type]
@@ -178,3 +182,13 @@ def test_motor_side_torque_is_checked_against_the_motors_rated_torque() -> None:
         arm.drives[0].effort_limit_nm / abs(arm.drives[0].gear_ratio) * 1000.0)
     with pytest.raises(ConfigError, match=r'sensors.torque.side = "motor" for a drive behind a gearbox'):
         _configure(side, [])
+
+
+@pytest.mark.parametrize("polarity", [0x80, 0x40, 0xC0])
+def test_a_drive_with_inverted_polarity_is_refused(polarity: int) -> None:
+    """0x607E bit 7 / bit 6 invert position / velocity: read the wrong way round, the
+    position loop would have positive feedback."""
+    assert _configure([], []).drive_infos[3].polarity == 0
+    with pytest.raises(ConfigError, match=rf"drive 3 \(joint 3\) has polarity 0x607E = 0x{polarity:02X}.*"
+                       "sign of the joint's gear ratio in the URDF"):
+        _configure([], [], polarity=polarity)

@@ -253,6 +253,8 @@ class EmulatedDrive:
         factors = {0x608F: (c.encoder_increments, c.encoder_revolutions),
                    0x6091: (c.gear_motor_revs, c.gear_shaft_revs),
                    0x6092: (c.feed, c.feed_shaft_revs)}
+        if 0x607E in self._node.object_dictionary:  # a user's EDS may lack it
+            self._store(0x607E, 0, 0)  # polarity: nothing inverted
         for index in c.factor_objects:
             for sub, value in enumerate(factors[index], start=1):
                 self._store(index, sub, value)

@@ -60,6 +60,7 @@ class DriveInfo:
     gear_shaft_revs: int | None = None  # 0x6091:2
     feed: int | None = None  # 0x6092:1, position units per feed_shaft_revs
     feed_shaft_revs: int | None = None  # 0x6092:2
+    polarity: int | None = None  # 0x607E: bit 7 position, bit 6 velocity inverted
 
     def position_units_per_rev(self) -> tuple[float, str] | None:
         """Position units of 0x6064 per shaft (joint) revolution, and the objects it came from.
@@ -152,6 +153,7 @@ def configure_drives(
                     gear_shaft_revs=_read_optional(node, 0x6091, 2),
                     feed=_read_optional(node, 0x6092, 1),
                     feed_shaft_revs=_read_optional(node, 0x6092, 2),
+                    polarity=_read_optional(node, 0x607E, 0),
                 )
             except canopen.SdoCommunicationError as exc:
                 raise HilTimeoutError(
