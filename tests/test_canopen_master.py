@@ -364,6 +364,30 @@ def test_a_drive_refusing_part_way_is_given_back_its_previous_configuration(chan
         d.close()
 
 
+def test_a_static_mapping_behind_a_writable_cob_id_gets_its_pdo_switched_back_on(
+        channel: str) -> None:
+    """The common real case: the COB-ID is writable, the mapping is not. The remap switches
+    TPDO1 off, then the mapping refuses; the restore must not try the mapping again but put
+    the COB-ID back, valid, bit 30 (RTR not allowed) as the drive had it."""
+    preset = {(0x1A00, 3): _u32(0x6078_0010), (0x1800, 1): _u32(0x4000_0189)}
+    d = _PdoDrive(channel, (0x1800,), preset)
+    try:
+        with pytest.raises(ConfigError, match=r"previous PDO configuration was written back"):
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert d.writes == [(0x1800, 1, 0xC000_0189), (0x1800, 1, 0x4000_0189)]
+        assert d.remote.sdo.upload(0x1800, 1) == _u32(0x4000_0189)
+    finally:
+        d.close()
+    # Refused at the first write (switching off, bit 30 set): nothing changed, nothing written.
+    d = _PdoDrive(channel, ALL_PDOS, preset, refuse=((0x1800, 1, 0xC000_0189),))
+    try:
+        with pytest.raises(ConfigError, match=r"refused to be remapped .*; it had not changed\."):
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert d.writes == []
+    finally:
+        d.close()
+
+
 def test_third_party_master_reads_the_fd_packed_mapping_through_the_eds(channel: str) -> None:
     """canopen reads an FD slot's PDOs with the shipped EDS: the command frame's COB-ID, the
     dummy entries that skip the earlier slots, TPDO1's four objects, TPDO2 off. (canopen

@@ -227,13 +227,11 @@ def read_pdo_differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry])
     return [text for _, text in _differences(node, expected)]
 
 
-def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry], *,
-               map_off_pdos: bool = False) -> None:
+def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
     """Write `expected` by CiA 301's sequence, PDO by PDO: switch the PDO off (its current
     COB-ID with bit 31: the CAN-ID may only change while it is off), mapping count 0, the
     entries, the count, transmission type, then the new COB-ID. A PDO that must be off is
-    only switched off, unless `map_off_pdos` (a restore: its mapping is written too).
-    Raises canopen.SdoAbortedError where the drive refuses."""
+    only switched off. Raises canopen.SdoAbortedError where the drive refuses."""
     pdos: dict[int, list[PdoEntry]] = {}
     for e in expected:
         pdos.setdefault(e.comm_index, []).append(e)
@@ -247,7 +245,7 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry], *,
                     continue  # no such PDO: it is off
             elif not current & COB_ID_INVALID:
                 node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
-            if cob.value & COB_ID_INVALID and not map_off_pdos:
+            if cob.value & COB_ID_INVALID:
                 continue
         mapping = index + 0x200
         count = next((e for e in entries if (e.index, e.subindex) == (mapping, 0)), None)
@@ -265,7 +263,9 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry], *,
 
 
 def _snapshot(node: canopen.RemoteNode, entries: Sequence[PdoEntry]) -> list[PdoEntry] | None:
-    """The drive's present values of the objects `entries` will write (None: unreadable)."""
+    """The drive's present values of the objects `entries` will write (None: unreadable).
+    Mapping entries above the drive's own count are left out: they are not in use, and
+    writing them back could be refused."""
     out = []
     try:
         for e in entries:
@@ -274,7 +274,59 @@ def _snapshot(node: canopen.RemoteNode, entries: Sequence[PdoEntry]) -> list[Pdo
                 out.append(dataclasses.replace(e, value=got))
     except canopen.SdoAbortedError:
         return None
+    counts = {e.index: e.value for e in out if e.subindex == 0 and e.index != e.comm_index}
+    return [e for e in out if e.index not in counts or e.subindex <= counts[e.index]]
+
+
+def _changed(node: canopen.RemoteNode, before: Sequence[PdoEntry]) -> list[PdoEntry]:
+    """The snapshot entries whose value on the drive is no longer the snapshot's (exact:
+    both are read-backs from the same drive, bit 30 included); unreadable counts as changed."""
+    out = []
+    for e in before:
+        try:
+            if _read(node, e) != e.value:
+                out.append(e)
+        except canopen.SdoAbortedError:
+            out.append(e)
     return out
+
+
+def _restore_pdos(node: canopen.RemoteNode, before: Sequence[PdoEntry]) -> list[str]:
+    """Write back, PDO by PDO, the snapshot objects that changed, in CiA 301's order (off,
+    count 0, entries, count, transmission type), the COB-ID last and in any case, so a
+    mapping the drive refuses does not leave its PDO switched off. Returns the failures."""
+    failures: list[str] = []
+    changed = _changed(node, before)
+    for index in sorted({e.comm_index for e in changed}):
+        pdo_changed = [e for e in changed if e.comm_index == index]
+        cob = next((e for e in before if e.comm_index == index and e.is_cob_id), None)
+        mapping = index + 0x200
+        try:
+            others = [e for e in pdo_changed if not e.is_cob_id]
+            if others and cob is not None:
+                current = _read(node, cob)
+                if current is not None and not current & COB_ID_INVALID:
+                    node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
+            entries = [e for e in others if e.index == mapping and e.subindex > 0]
+            count = next((e for e in before if (e.index, e.subindex) == (mapping, 0)), None)
+            if count is not None and (entries or count in others):
+                node.sdo.download(mapping, 0, bytes([0]))
+                for e in entries:
+                    node.sdo.download(mapping, e.subindex, e.value.to_bytes(4, "little"))
+                node.sdo.download(mapping, 0, bytes([count.value]))
+            for e in others:
+                if (e.index, e.subindex) == (index, 2):
+                    node.sdo.download(index, 2, bytes([e.value]))
+        except canopen.SdoAbortedError as exc:
+            failures.append(f"0x{index:04X}: {exc}")
+        finally:
+            if cob is not None:
+                try:
+                    if _read(node, cob) != cob.value:
+                        node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
+                except canopen.SdoAbortedError as exc:
+                    failures.append(f"0x{index:04X}:1 COB-ID: {exc}")
+    return failures
 
 
 def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
@@ -290,16 +342,15 @@ def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) ->
     except canopen.SdoAbortedError as exc:
         # A drive that refuses part-way would be left with PDOs off and empty mappings;
         # put back what it had, so a retry or another master finds the drive as it was.
-        restored = "its PDO configuration could not be read, so it was not restored"
-        if before is not None and not _differences(node, before):
+        if before is None:
+            restored = "its PDO configuration could not be read first, so it was not restored"
+        elif not _changed(node, before):
             restored = "it had not changed"
-        elif before is not None:
-            try:
-                remap_pdos(node, before, map_off_pdos=True)
-                restored = "its previous PDO configuration was written back"
-            except canopen.SdoAbortedError as exc2:
-                restored = (f"writing back its previous PDO configuration failed too ({exc2}): "
-                            "NMT reset node restores the drive's stored values")
+        else:
+            failed = _restore_pdos(node, before)
+            restored = "its previous PDO configuration was written back" if not failed else (
+                f"writing back its previous PDO configuration failed too ({'; '.join(failed)}): "
+                "NMT reset node restores the drive's stored values")
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
             f"to be remapped ({exc}); {restored}. Differences: "
