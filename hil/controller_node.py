@@ -372,7 +372,35 @@ class ControllerNode:
                 f"drive {info.node_id} (joint {j + 1}) has {have:.9g} position units per joint "
                 f"revolution ({source}), the scenario decodes positions with {want:.9g} counts "
                 "per joint revolution; set sensors.encoder.counts_per_rev / side to the "
-                "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092) to the scenario's")
+                "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092 or 0x6093) to the "
+                "scenario's")
+        self._check_velocity_units(j, info)
+
+    def _check_velocity_units(self, j: int, info: DriveInfo) -> None:
+        """0x606C is decoded in position units per second: the velocity factor 0x6096 must
+        then be the position factor (both turn user units into increments), or velocities
+        (the inner loop's damping and the TDE) would be off by the ratio of the two."""
+        vf = info.velocity_factor
+        inc = info.increments_per_rev()
+        units = info.position_units_per_rev()
+        where = f"drive {info.node_id} (joint {j + 1})"
+        if vf is None or inc is None or units is None or not vf[1]:
+            msg = (f"{where}: velocity units not stated (no 0x6096 velocity factor, or no "
+                   "0x608F to compare it with): 0x606C is read as position units per second, "
+                   "unchecked")
+            log.warning(msg)
+            if self.recorder is not None:
+                self.recorder.event("velocity_units_unchecked", msg, level="warning",
+                                    process="controller")
+            return
+        want = inc[0] / units[0]  # increments per position unit
+        have = vf[0] / vf[1]
+        if abs(have - want) > 1e-6 * want:
+            raise ConfigError(
+                f"{where} has velocity factor 0x6096 = {vf[0]} / {vf[1]} = {have:.9g} increments "
+                f"per velocity unit, but {want:.9g} increments per position unit, so 0x606C is "
+                "not in position units per second as the controller decodes it; set 0x6096 "
+                "to the position factor (encoder resolution x gear ratio / feed constant)")
 
     # --- one cycle's frames ---------------------------------------------------------------
 

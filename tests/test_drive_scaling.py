@@ -46,9 +46,9 @@ class _Events:
 
 def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tuple[str, str]], *,
                config: Callable[[DriveConfig], DriveConfig] | None = None,
-               polarity: int = 0) -> ControllerNode:
-    """Emulated drives scaled as `plant_overrides` say (then changed by `config`, and
-    reporting 0x607E = `polarity`, which they do not apply), configured
+               overwrite: tuple[tuple[int, int, bytes], ...] = ()) -> ControllerNode:
+    """Emulated drives scaled as `plant_overrides` say (then changed by `config`; drive 3
+    reports the (index, subindex, value) of `overwrite`, which it does not apply), configured
     by a controller of `ctrl_overrides`; returns the node after `configure()`."""
     arm = load_arm()
     layout = load_layout("canfd_1bus")
@@ -60,9 +60,9 @@ def _configure(plant_overrides: list[tuple[str, str]], ctrl_overrides: list[tupl
     srv = DriveServer(channel, drives)
     buses = BusSet({"can0": can.Bus(interface="virtual", channel=channel)})
     try:
-        srv.start()  # power-on values; then the polarity a real drive might have been set to
-        if polarity:
-            drives[2]._node.set_data(0x607E, 0, bytes([polarity]))
+        srv.start()  # power-on values; then what a real drive might have been set to
+        for index, sub, value in overwrite:
+            drives[2]._node.set_data(index, sub, value)
         ctrl = make_controller("iftc", sc_c.controller, arm, sc_c.scenario.period_s)
         node = ControllerNode(sc_c, layout, buses, ctrl, SensorSuite.from_config(sc_c.sensors, arm),
                               recorder=_Events())  # type: ignore[arg-type]
@@ -136,7 +136,7 @@ def _without(*indices: int) -> Callable[[DriveConfig], DriveConfig]:
 def test_without_a_feed_constant_the_encoder_and_gear_are_checked() -> None:
     node = _configure([], [], config=_without(0x6092))
     got = node.drive_infos[1].position_units_per_rev()
-    assert got is not None and "0x6091 gear 626111 / 10000 (no 0x6092)" in got[1]
+    assert got is not None and got[1].endswith("0x6091 gear 626111 / 10000 (no 0x6092 or 0x6093: positions in increments)")
     with pytest.raises(ConfigError, match=r"\(0x608F encoder 131072 / 1 x 0x6091 gear"):
         _configure([], [("sensors.encoder.counts_per_rev", "65536")], config=_without(0x6092))
 
@@ -191,4 +191,31 @@ def test_a_drive_with_inverted_polarity_is_refused(polarity: int) -> None:
     assert _configure([], []).drive_infos[3].polarity == 0
     with pytest.raises(ConfigError, match=rf"drive 3 \(joint 3\) has polarity 0x607E = 0x{polarity:02X}.*"
                        "sign of the joint's gear ratio in the URDF"):
-        _configure([], [], polarity=polarity)
+        _configure([], [], overwrite=((0x607E, 0, bytes([polarity])),))
+
+
+def test_velocity_units_other_than_position_units_per_second_are_refused() -> None:
+    """0x6096 600000 / 1048576 (a real drive's default: rpm-like units) while positions are
+    in increments: 0x606C would be decoded 1.7x off."""
+    u32 = lambda v: v.to_bytes(4, "little")  # noqa: E731
+    with pytest.raises(ConfigError, match=r"drive 3 \(joint 3\) has velocity factor 0x6096 = "
+                       r"600000 / 1048576 = 0.57220459 increments per velocity unit, but 1 "
+                       r"increments per position unit"):
+        _configure([], [], overwrite=((0x6096, 1, u32(600_000)), (0x6096, 2, u32(1_048_576))))
+
+
+def test_a_dsp402_v2_drive_is_checked_through_its_position_factor() -> None:
+    """No 0x6092 and no 0x6096, but 0x6093 (increments per position unit): the position scale
+    is checked through it, the velocity units are left unchecked with a warning event."""
+    node = _configure([], [], config=lambda c: dataclasses.replace(
+        c, factor_objects=(0x608F, 0x6091, 0x6093)))
+    got = node.drive_infos[1].position_units_per_rev()
+    assert got is not None and "/ 0x6093 position factor 1 / 1" in got[1]
+    kinds = [k for k, _ in node.recorder.events]  # type: ignore[union-attr]
+    assert kinds == ["velocity_units_unchecked"] * 6
+    # A position factor that makes the units 2 increments is refused.
+    with pytest.raises(ConfigError, match=r"drive 3 \(joint 3\) has 3519696.08 position units per joint revolution "
+                       r"\(0x608F .* / 0x6093 position factor 2 / 1\)"):
+        _configure([], [], config=lambda c: dataclasses.replace(
+            c, factor_objects=(0x608F, 0x6091, 0x6093)),
+            overwrite=((0x6093, 1, (2).to_bytes(4, "little")),))

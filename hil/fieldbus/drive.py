@@ -40,7 +40,8 @@ Position scaling is the CiA 402 factor group, read-only (the plant's encoder mod
 it): 0x608F encoder increments per motor revolution, 0x6091 gear ratio (motor revolutions
 per shaft revolution) and 0x6092 feed constant (position units per shaft revolution). The
 position unit of 0x6064 is one count of the scenario's encoder, so 0x6092 is what the
-master checks; 0x606C is in position units per second.
+master checks; 0x606C is in position units per second, so the velocity factor 0x6096 equals
+the position factor (increments per position unit; 0x6093 in DSP402 v2 drives).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ from typing import Any
 
 import can
 import canopen
-from canopen.objectdictionary import UNSIGNED8, UNSIGNED32, ODArray, ODRecord, ODVariable
+from canopen.objectdictionary import UNSIGNED8, UNSIGNED32, ODArray, ODVariable
 from canopen.sdo import SdoAbortedError
 
 from hil.errors import ConfigError, FrameError
@@ -76,7 +77,7 @@ def u32_ratio(x: float) -> tuple[int, int]:
     """(numerator, denominator), both 1..2**32-1, the closest such fraction to `x` > 0.
 
     CiA 402 states gear ratio and feed constant as two UNSIGNED32 (0x6091, 0x6092); a
-    gear ratio of 62.6111 times a 17-bit encoder is 8206578.2 counts per joint revolution,
+    gear ratio of 62.6111 times a 17-bit encoder is 8206562.0992 counts per joint revolution,
     which needs a denominator, and the numerator must still fit 32 bits."""
     if not (math.isfinite(x) and 1.0 / U32_MAX <= x <= U32_MAX):
         raise ConfigError(f"ratio {x!r} cannot be written as two UNSIGNED32 (1..{U32_MAX})")
@@ -112,8 +113,17 @@ class DriveConfig:
     gear_shaft_revs: int = 1  # 0x6091:2, shaft (joint) revolutions
     feed: int = 1 << 20  # 0x6092:1, position units (0x6064 counts) per feed_shaft_revs
     feed_shaft_revs: int = 1  # 0x6092:2, shaft (joint) revolutions
-    # The factor-group objects the drive has; real drives often lack 0x6092, some all three.
-    factor_objects: tuple[int, ...] = (0x608F, 0x6091, 0x6092)
+    # The factor-group objects the drive has; real drives often lack 0x6092, some all of
+    # them. 0x6093 (DSP402 v2 position factor) and 0x6096 (velocity factor) are derived.
+    factor_objects: tuple[int, ...] = (0x608F, 0x6091, 0x6092, 0x6096)
+
+    @property
+    def position_factor(self) -> tuple[int, int]:
+        """Increments per position unit (CiA 402: encoder resolution x gear ratio / feed
+        constant), as two UNSIGNED32; 0x6093 and, since 0x606C is in position units per
+        second, the velocity factor 0x6096 both carry it."""
+        return u32_ratio(self.encoder_increments * self.gear_motor_revs * self.feed_shaft_revs
+                         / (self.encoder_revolutions * self.gear_shaft_revs * self.feed))
     heartbeat_ms: int = 100  # 0x1017; 0 = no heartbeat
     quick_stop_option: int = 2  # 0x605A, see hil.fieldbus.cia402
     vendor_id: int = 0x00000000  # 0x1018 (an emulator has no CiA-assigned vendor id)
@@ -140,11 +150,11 @@ class DriveConfig:
                   "encoder_revolutions": self.encoder_revolutions,
                   "gear_motor_revs": self.gear_motor_revs, "gear_shaft_revs": self.gear_shaft_revs,
                   "feed": self.feed, "feed_shaft_revs": self.feed_shaft_revs}
-        unknown = set(self.factor_objects) - {0x608F, 0x6091, 0x6092}
+        unknown = set(self.factor_objects) - set(_FACTOR_GROUP)
         if unknown:
             raise ConfigError(
                 f"drive {self.node_id}: factor_objects {sorted(unknown)} are not in the "
-                "position factor group (0x608F, 0x6091, 0x6092)")
+                "factor group (0x608F, 0x6091, 0x6092, 0x6093, 0x6096)")
         bad = [f"{k}={v}" for k, v in ratios.items() if not 0 < v <= U32_MAX]
         if bad:
             raise ConfigError(
@@ -252,7 +262,8 @@ class EmulatedDrive:
         self._store(0x6076, 0, c.rated_torque_mnm)
         factors = {0x608F: (c.encoder_increments, c.encoder_revolutions),
                    0x6091: (c.gear_motor_revs, c.gear_shaft_revs),
-                   0x6092: (c.feed, c.feed_shaft_revs)}
+                   0x6092: (c.feed, c.feed_shaft_revs),
+                   0x6093: c.position_factor, 0x6096: c.position_factor}
         if 0x607E in self._node.object_dictionary:  # a user's EDS may lack it
             self._store(0x607E, 0, 0)  # polarity: nothing inverted
         for index in c.factor_objects:
@@ -703,14 +714,16 @@ _FACTOR_GROUP = {
     0x608F: ("Position encoder resolution", ("Encoder increments", "Motor revolutions")),
     0x6091: ("Gear ratio", ("Motor revolutions", "Shaft revolutions")),
     0x6092: ("Feed constant", ("Feed", "Shaft revolutions")),
+    0x6093: ("Position factor", ("Numerator", "Feed constant")),
+    0x6096: ("Velocity factor", ("Numerator", "Divisor")),
 }
 
 
 def _add_ratio_object(od: Any, index: int, name: str, subs: tuple[str, str]) -> None:
-    """A two-entry UNSIGNED32 record (0x608F, 0x6091, 0x6092) a user's EDS may lack."""
+    """A two-entry UNSIGNED32 array (0x608F, 0x6091, 0x6092) a user's EDS may lack."""
     if index in od:
         return
-    rec = ODRecord(name, index)
+    rec = ODArray(name, index)
     count = ODVariable("Highest sub-index supported", index, 0)
     count.data_type, count.access_type, count.default = UNSIGNED8, "const", 2
     rec.add_member(count)

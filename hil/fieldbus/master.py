@@ -61,26 +61,41 @@ class DriveInfo:
     feed: int | None = None  # 0x6092:1, position units per feed_shaft_revs
     feed_shaft_revs: int | None = None  # 0x6092:2
     polarity: int | None = None  # 0x607E: bit 7 position, bit 6 velocity inverted
+    position_factor: tuple[int, int] | None = None  # 0x6093 (DSP402 v2): increments per unit
+    velocity_factor: tuple[int, int] | None = None  # 0x6096: numerator, divisor
 
-    def position_units_per_rev(self) -> tuple[float, str] | None:
-        """Position units of 0x6064 per shaft (joint) revolution, and the objects it came from.
-
-        The feed constant 0x6092 states it. A drive without one reports positions in encoder
-        increments (a factor of 1), so 0x608F times the gear ratio 0x6091 (1:1 if absent)
-        gives it. None when the drive states neither, or a ratio with a zero in it."""
-        if self.feed is not None and self.feed_shaft_revs:
-            return self.feed / self.feed_shaft_revs, (
-                f"0x6092 feed constant {self.feed} / {self.feed_shaft_revs}")
+    def increments_per_rev(self) -> tuple[float, str] | None:
+        """Encoder increments per shaft (joint) revolution: 0x608F x 0x6091 (1:1 if absent)."""
         if self.encoder_increments is None or not self.encoder_revolutions:
             return None
         per_motor_rev = self.encoder_increments / self.encoder_revolutions
         text = f"0x608F encoder {self.encoder_increments} / {self.encoder_revolutions}"
         if self.gear_motor_revs is None:
-            return per_motor_rev, text + " (no 0x6091 or 0x6092: gear 1:1)"
+            return per_motor_rev, text + " (no 0x6091: gear 1:1)"
         if not self.gear_shaft_revs:
             return None
         return per_motor_rev * self.gear_motor_revs / self.gear_shaft_revs, (
-            f"{text} x 0x6091 gear {self.gear_motor_revs} / {self.gear_shaft_revs} (no 0x6092)")
+            f"{text} x 0x6091 gear {self.gear_motor_revs} / {self.gear_shaft_revs}")
+
+    def position_units_per_rev(self) -> tuple[float, str] | None:
+        """Position units of 0x6064 per shaft (joint) revolution, and the objects it came from.
+
+        The feed constant 0x6092 states it. Without one, a DSP402 v2 drive's position factor
+        0x6093 (increments per position unit) divides the increments per revolution; a drive
+        with neither reports positions in increments (a factor of 1). None when the drive
+        states none of it, or a ratio with a zero in it."""
+        if self.feed is not None and self.feed_shaft_revs:
+            return self.feed / self.feed_shaft_revs, (
+                f"0x6092 feed constant {self.feed} / {self.feed_shaft_revs}")
+        inc = self.increments_per_rev()
+        if inc is None:
+            return None
+        if self.position_factor is not None:
+            num, den = self.position_factor
+            if not num or not den:
+                return None
+            return inc[0] * den / num, f"{inc[1]} / 0x6093 position factor {num} / {den}"
+        return inc[0], inc[1] + " (no 0x6092 or 0x6093: positions in increments)"
 
 
 def configure_drives(
@@ -154,6 +169,8 @@ def configure_drives(
                     feed=_read_optional(node, 0x6092, 1),
                     feed_shaft_revs=_read_optional(node, 0x6092, 2),
                     polarity=_read_optional(node, 0x607E, 0),
+                    position_factor=_read_ratio(node, 0x6093),
+                    velocity_factor=_read_ratio(node, 0x6096),
                 )
             except canopen.SdoCommunicationError as exc:
                 raise HilTimeoutError(
@@ -181,6 +198,12 @@ def _read_optional(node: canopen.RemoteNode, index: int, subindex: int) -> int |
             return None
         raise
     return int.from_bytes(value[:4], "little")
+
+
+def _read_ratio(node: canopen.RemoteNode, index: int) -> tuple[int, int] | None:
+    """A two-entry UNSIGNED32 factor (sub 1 / sub 2), or None if the drive lacks it."""
+    num, den = _read_optional(node, index, 1), _read_optional(node, index, 2)
+    return None if num is None or den is None else (num, den)
 _RTR_NOT_ALLOWED = 0x4000_0000  # COB-ID bit 30: the drive's business, not the layout's
 
 
