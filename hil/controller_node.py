@@ -334,7 +334,7 @@ class ControllerNode:
                         f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
                         f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
                         "max_permille to the drive's values (and sensors.torque.side = \"motor\" "
-                        "for a drive behind a gearbox: 0x6076 is then the motor's torque)")
+                        "for a drive behind a gearbox, the default: 0x6076 is the motor's torque)")
                 self._check_position_scale(j, info)
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))

@@ -230,7 +230,7 @@ class TorqueConfig:
     max_permille: tuple[int, ...] = ()  # [] = 1000 (max torque = rated)
     # joint: the drive's torque is the joint's; motor: the motor's, joint torque = gear
     # ratio (URDF, sign kept) x motor torque, as on a real geared drive
-    side: Literal["joint", "motor"] = "joint"
+    side: Literal["joint", "motor"] = "motor"
 
     def __post_init__(self) -> None:
         if self.rated_nm:

@@ -5,10 +5,11 @@ controller processes of the HIL, so both sides quantize exactly alike (contracts
 - Encoders: position as integer counts (counts per revolution, joint side or motor side
   through the URDF gear ratio, sign kept), velocity as integer counts/s.
 - Drive torque (CiA 402): INT16 per-mille of the rated torque 0x6076, clamped at the max
-  torque 0x6072 (both per joint; default rated = URDF effort limit, max = 1000 per-mille).
-  Torque actual (0x6077) reports the per-mille value the drive applied. On the motor side
-  (`sensors.torque.side`) the drive's torque is the motor's and the joint gets gear ratio x
-  that (default rated = effort limit / |gear ratio|), as on a real geared drive.
+  torque 0x6072 (both per joint; max = 1000 per-mille by default). Torque actual (0x6077)
+  reports the per-mille value the drive applied. On the motor side (`sensors.torque.side`,
+  the default) the drive's torque is the motor's and the joint gets the signed gear ratio x
+  that (default rated = effort limit / |gear ratio| in whole mN.m), as on a real geared
+  drive; on the joint side it is the joint's (default rated = URDF effort limit).
 - F/T sensor: int16 counts (counts per N / per N.m), with a constant bias and seeded
   Gaussian noise drawn from an explicit `numpy.random.Generator` (one `standard_normal(6)`
   per sample, so both processes draw the same sequence from the same seed), saturating at
@@ -226,8 +227,9 @@ class SensorSuite:
         encoder = EncoderModel.build(e.counts_per_rev, tuple(d.gear_ratio for d in arm.drives),
                                      motor_side=(e.side == "motor"), ideal=e.ideal)
         motor = t.side == "motor"
-        rated = t.rated_nm or tuple(d.effort_limit_nm / (abs(d.gear_ratio) if motor else 1.0)
-                                    for d in arm.drives)
+        # Motor side: the drive states 0x6076 in whole mN.m, so the model uses what it states.
+        rated = t.rated_nm or tuple(round(d.effort_limit_nm / abs(d.gear_ratio) * 1000.0) / 1000.0
+                                    if motor else d.effort_limit_nm for d in arm.drives)
         torque = TorqueModel(tuple(rated), tuple(t.max_permille or (1000,) * 6), ideal=t.ideal,
                              gear=tuple(d.gear_ratio for d in arm.drives) if motor else ())
         ft = FtSensorModel(

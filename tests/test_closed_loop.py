@@ -12,7 +12,7 @@ import pytest
 from hil.closed_loop import environment_at, run_closed_loop
 from hil.errors import SafetyStop
 from hil.model import ArmModel
-from hil.scenario import EnvironmentConfig, SensorConfig
+from hil.scenario import EnvironmentConfig, SensorConfig, TorqueConfig
 from hil.sensors import Measurement, SensorSuite
 
 
@@ -70,7 +70,8 @@ def _env() -> EnvironmentConfig:
 
 
 def test_cycle_order_wire_and_torque_actual(arm: ArmModel) -> None:
-    sensors = SensorSuite.from_config(SensorConfig(), arm)
+    # Joint-side drives: 1000 per-mille is the URDF effort limit exactly (round numbers).
+    sensors = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="joint")), arm)
     taus = [np.array([10.0, 500.0, -0.149, 0.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0, 0.0, 0.0, 99.0]),
             np.zeros(6)]
     plant, ctrl = _ToyPlant(), _Scripted(taus)

@@ -173,15 +173,14 @@ def test_u32_ratio_refuses_what_two_unsigned32_cannot_hold(x: float) -> None:
 
 
 def test_motor_side_torque_is_checked_against_the_motors_rated_torque() -> None:
-    """Drives behind gearboxes report the motor's rated torque in 0x6076: a scenario with
-    sensors.torque.side = "motor" matches them, a joint-side one is told to set it."""
-    side = [("sensors.torque.side", '"motor"')]
-    node = _configure(side, side)
+    """Drives behind gearboxes report the motor's rated torque in 0x6076: the default
+    scenario (sensors.torque.side = "motor") matches them, a joint-side one is told to set it."""
+    node = _configure([], [])
     arm = load_arm()
     assert node.drive_infos[1].rated_torque_mnm == round(
         arm.drives[0].effort_limit_nm / abs(arm.drives[0].gear_ratio) * 1000.0)
     with pytest.raises(ConfigError, match=r'sensors.torque.side = "motor" for a drive behind a gearbox'):
-        _configure(side, [])
+        _configure([], [("sensors.torque.side", '"joint"')])
 
 
 @pytest.mark.parametrize("polarity", [0x80, 0x40, 0xC0])

@@ -25,7 +25,8 @@ def test_sensor_fast_path_is_bit_identical_to_plain_numpy() -> None:
     sc = load_scenario("plane_4_1")
     s = SensorSuite.from_config(sc.sensors, load_arm())
     cpr = np.asarray(s.encoder.counts_per_rad)
-    rated = np.asarray(s.torque.rated_nm)
+    # Joint torque per 1000 per-mille: the drive's (motor's) rated torque x the signed gear.
+    rated = np.asarray(s.torque.rated_nm) * np.asarray([d.gear_ratio for d in load_arm().drives])
     lim = np.asarray(s.torque.max_permille, dtype=np.float64)
     std, bias, cpu = (np.asarray(x) for x in (s.ft.noise_std, s.ft.bias, s.ft.counts_per_unit))
     r = np.random.default_rng(3)

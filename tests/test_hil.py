@@ -65,26 +65,29 @@ def test_lockstep_virtual_is_bit_exact(reference: Trace, tmp_path: Path) -> None
     _assert_same_as_reference(tmp_path, reference)
 
 
-def test_motor_side_torque_runs_bit_exact_and_moves_the_arm_as_joint_side(
+def test_joint_side_torque_runs_bit_exact_and_moves_the_arm_as_motor_side(
         reference: Trace, tmp_path: Path) -> None:
-    """Geared drives (sensors.torque.side = "motor": 0x6071 per-mille of the motor's torque,
-    joint torque = signed gear x motor torque): the HIL still matches the in-process loop
-    bit for bit, and the arm moves as with joint-side drives (the per-mille magnitudes are
-    the same; only the rounding of rated / |gear| x gear differs)."""
-    side = ("sensors.torque.side", '"motor"')
+    """The default drives are geared (sensors.torque.side = "motor": 0x6071 per-mille of the
+    motor's torque, joint torque = signed gear x motor torque). Joint-side drives instead:
+    the HIL still matches the in-process loop bit for bit, and the arm moves as with the
+    geared drives (within 1e-4 rad; the rated torques differ by the rounding to whole mN.m,
+    and the sign of each command follows the gear: the motor turns the other way where the
+    gear is negative)."""
+    side = ("sensors.torque.side", '"joint"')
     sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S)), side])
-    ref_motor = run_one(sc, "iftc")
-    np.testing.assert_allclose(ref_motor.q_rad, reference.q_rad, atol=1e-4)
+    ref_joint = run_one(sc, "iftc")
+    np.testing.assert_allclose(ref_joint.q_rad, reference.q_rad, atol=1e-4)
     gear_sign = np.sign([d.gear_ratio for d in load_arm().drives]).astype(np.int64)
-    moving = np.abs(reference.tau_cmd_wire) > 2
-    same = ref_motor.tau_cmd_wire[moving] == (reference.tau_cmd_wire * gear_sign)[moving]
-    assert same.mean() > 0.99  # the motor turns the other way where the gear is negative
+    strong = np.abs(ref_joint.tau_cmd_wire) > 50  # per-mille; the TDE amplifies small differences
+    assert strong.sum() > 100
+    same_sign = np.sign(reference.tau_cmd_wire[strong]) == (np.sign(ref_joint.tau_cmd_wire) * gear_sign)[strong]
+    assert same_sign.all()
     outcome = _run(tmp_path, "--transport", "virtual", "--set", f"{side[0]}={side[1]}")
     assert outcome.returncode == 0, outcome.message
     for process in ("controller", "plant"):
         cv = control_view(wire_cycles(open_recording(tmp_path / f"{process}.mcap"),
                                       load_layout("canfd_1bus"), process))
-        np.testing.assert_array_equal(cv.cmd_torque_permille, ref_motor.tau_cmd_wire, err_msg=process)
+        np.testing.assert_array_equal(cv.cmd_torque_permille, ref_joint.tau_cmd_wire, err_msg=process)
 
 
 @pytest.mark.zenoh

@@ -52,9 +52,18 @@ def test_torque_per_mille_quantization_and_clamp() -> None:
 
 
 def test_default_torque_limits_come_from_the_urdf(arm: ArmModel) -> None:
+    """Motor side (the default): 0x6076 = effort limit / |gear| in whole mN.m; joint side:
+    the effort limit itself."""
+    from hil.scenario import TorqueConfig
+
     s = SensorSuite.from_config(SensorConfig(), arm)
-    np.testing.assert_allclose(s.torque.rated_nm, [d.effort_limit_nm for d in arm.drives])
+    assert s.torque.rated_nm == tuple(round(d.effort_limit_nm / abs(d.gear_ratio) * 1000) / 1000
+                                      for d in arm.drives)
+    assert s.torque.gear == tuple(d.gear_ratio for d in arm.drives)
     assert s.torque.max_permille == (1000,) * 6
+    j = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="joint")), arm)
+    np.testing.assert_array_equal(j.torque.rated_nm, [d.effort_limit_nm for d in arm.drives])
+    assert j.torque.gear == ()
 
 
 def test_motor_side_torque_goes_through_the_signed_gear(arm: ArmModel) -> None:
@@ -62,17 +71,20 @@ def test_motor_side_torque_goes_through_the_signed_gear(arm: ArmModel) -> None:
     gear ratio x motor torque (sign kept), and 1000 per-mille is still the effort limit."""
     from hil.scenario import TorqueConfig
 
-    joint = SensorSuite.from_config(SensorConfig(), arm).torque
+    joint = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="joint")), arm).torque
     motor = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="motor")), arm).torque
     gear = np.array([d.gear_ratio for d in arm.drives])
-    np.testing.assert_allclose(motor.rated_nm, np.asarray(joint.rated_nm) / np.abs(gear))
-    np.testing.assert_allclose(motor.max_nm, joint.max_nm)
+    # 0x6076 holds whole mN.m: the model's rated torque is what the drive states.
+    np.testing.assert_array_equal(motor.rated_nm,
+                                  np.round(np.asarray(joint.rated_nm) / np.abs(gear) * 1000) / 1000)
+    np.testing.assert_allclose(motor.max_nm, joint.max_nm, rtol=1e-3)
     tau = np.array([10.0, -20.0, 5.0, 1.0, -1.0, 2.0])
     pm = motor.encode(tau)
     # Joint 1 and 3 have negative gears: the motor turns the other way.
     np.testing.assert_array_equal(np.sign(pm), np.sign(tau) * np.sign(gear))
-    np.testing.assert_array_equal(np.abs(pm), np.abs(joint.encode(tau)))
-    np.testing.assert_allclose(motor.decode(pm), joint.decode(joint.encode(tau)), rtol=1e-12)
+    np.testing.assert_allclose(np.abs(pm), np.abs(joint.encode(tau)), atol=1)
+    step_nm = np.asarray(motor.rated_nm) * np.abs(gear) / 1000.0  # one per-mille at the joint
+    assert np.all(np.abs(motor.decode(pm) - tau) <= step_nm / 2 + 1e-12)
     # The motor's torque the drive applies, times the gear, is the joint torque decoded.
     np.testing.assert_allclose(pm / 1000.0 * np.asarray(motor.rated_nm) * gear, motor.decode(pm))
     big = np.array([1e4, -1e4, 0.0, 0.0, 0.0, 0.0])
