@@ -321,6 +321,11 @@ def _progress(log: Path) -> tuple[int, int]:
     return (int(found[-1][0]), int(found[-1][1])) if found else (0, 0)
 
 
+class FaultNotInjected(HilError):
+    """The run ended (or timed out) before its fault was injected: a false trip or a stall,
+    repeated by `run_case` like a spurious safe stop."""
+
+
 def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
                       at_fraction: float = 0.4, stop_s: float = 0.5,
                       timeout_s: float = 90.0) -> tuple[int, str, int]:
@@ -360,7 +365,8 @@ def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
         proc.communicate()
         raise
     if t_fault_ns == 0:
-        raise HilError(f"{case.name}: run ended before the fault could be injected:\n{err[-800:]}")
+        raise FaultNotInjected(f"{case.name}: run ended before the fault could be injected "
+                               f"(exit {proc.returncode}):\n{err[-800:]}")
     lines = [ln for ln in err.splitlines() if ln.startswith("hil run:")]
     msg = "\n".join(lines[-1:])
     (out / "fault.json").write_text(json.dumps({"returncode": proc.returncode, "message": msg,
@@ -668,7 +674,13 @@ def run_case(case: FaultCase, out_root: Path, attempts: int = 2) -> Row:
             rc, msg = run_bus_fault(case, out)
             row = analyse(case, out, rc, msg)
         else:
-            rc, msg, t_sig = run_process_fault(case, out)
+            try:
+                rc, msg, t_sig = run_process_fault(case, out)
+            except FaultNotInjected as exc:
+                if attempt == attempts:
+                    raise
+                spurious.append(str(exc).replace("\n", " ")[:400])
+                continue
             row = analyse(case, out, rc, msg, t_sig)
         row.attempts = attempt
         if case.expect == "tolerated" and row.returncode == 0:
