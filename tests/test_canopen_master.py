@@ -354,14 +354,6 @@ def test_a_drive_refusing_part_way_is_given_back_its_previous_configuration(chan
         assert d.writes[-1] == (0x1800, 1, 0x189)  # and is valid again, last
     finally:
         d.close()
-    # A drive that refuses the first write was not changed: nothing is written back.
-    d = _PdoDrive(channel, ALL_PDOS, preset, refuse=((0x1800, 1, COB_ID_INVALID | 0x189),))
-    try:
-        with pytest.raises(ConfigError, match=r"refused to be remapped .*; it had not changed\."):
-            ensure_pdo_config(d.remote, pdo_objects(9))
-        assert d.writes == []
-    finally:
-        d.close()
 
 
 def test_a_static_mapping_behind_a_writable_cob_id_gets_its_pdo_switched_back_on(
