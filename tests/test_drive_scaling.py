@@ -149,11 +149,17 @@ def test_a_drive_stating_no_position_scaling_is_accepted_with_a_warning() -> Non
     assert "drive 1 (joint 1) states no position scaling" in events[0][1]
 
 
-def test_the_factor_group_is_read_only() -> None:
+@pytest.mark.parametrize("index, sub, cmd", [(0x6092, 1, 0x23), (0x608F, 1, 0x23), (0x6096, 2, 0x23),
+                                             (0x6076, 0, 0x23), (0x607E, 0, 0x2F)])
+def test_scaling_objects_are_read_only(index: int, sub: int, cmd: int) -> None:
+    """The plant applies the scenario's scaling, so the drive refuses to pretend otherwise
+    (abort 0x06010002, write to a read-only object)."""
     d = EmulatedDrive(DriveConfig(node_id=3))
     d.start()
+    size = 4 if cmd == 0x23 else 1
     req = can.Message(arbitration_id=0x603, is_extended_id=False,
-                      data=bytes([0x23, 0x92, 0x60, 0x01]) + (1000).to_bytes(4, "little"))
+                      data=bytes([cmd, index & 0xFF, index >> 8, sub])
+                      + (1000 % (1 << (8 * size))).to_bytes(size, "little").ljust(4, b"\0"))
     (resp,) = d.on_frame(req)
     assert resp.data[0] == 0x80 and int.from_bytes(resp.data[4:8], "little") == 0x06010002
 

@@ -274,7 +274,6 @@ class EmulatedDrive:
             self._store(e.index, e.subindex, e.value)
         self.mode = 0
         self.max_torque_permille = c.max_torque_permille
-        self.rated_torque_mnm = c.rated_torque_mnm
         self.heartbeat_ms = c.heartbeat_ms
         self.sm = Cia402StateMachine(quick_stop_option=c.quick_stop_option)
         self.error_code = 0
@@ -341,10 +340,6 @@ class EmulatedDrive:
             self.mode = value
         elif index == 0x6072:
             self.max_torque_permille = value
-        elif index == 0x6076:
-            if value == 0:
-                raise SdoAbortedError(_ABORT_VALUE_RANGE)
-            self.rated_torque_mnm = value
         elif index == 0x1017:
             self.heartbeat_ms = value
             self._next_heartbeat_ns = None
