@@ -356,13 +356,11 @@ class ControllerNode:
         want = enc.counts_per_joint_rev(j)
         got = info.position_units_per_rev()
         if got is None:
-            msg = (f"drive {info.node_id} (joint {j + 1}) states no position scaling (no "
-                   "0x6092 feed constant, no 0x608F encoder resolution): the scenario's "
-                   f"{want:.9g} counts per joint revolution are trusted unchecked")
-            log.warning(msg)
-            if self.recorder is not None:
-                self.recorder.event("position_scale_unchecked", msg, level="warning",
-                                    process="controller")
+            self._setup_warning(
+                "position_scale_unchecked",
+                f"drive {info.node_id} (joint {j + 1}) states no position scaling (no 0x6092 "
+                "feed constant, no 0x608F encoder resolution): the scenario's "
+                f"{want:.9g} counts per joint revolution are trusted unchecked")
             return
         have, source = got
         # Half a count per joint revolution: a drive that rounds 8206562.0992 (a 17-bit
@@ -374,26 +372,22 @@ class ControllerNode:
                 "per joint revolution; set sensors.encoder.counts_per_rev / side to the "
                 "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092 or 0x6093) to the "
                 "scenario's")
-        self._check_velocity_units(j, info)
+        self._check_velocity_units(j, info, have)
 
-    def _check_velocity_units(self, j: int, info: DriveInfo) -> None:
+    def _check_velocity_units(self, j: int, info: DriveInfo, units_per_rev: float) -> None:
         """0x606C is decoded in position units per second: the velocity factor 0x6096 must
         then be the position factor (both turn user units into increments), or velocities
         (the inner loop's damping and the TDE) would be off by the ratio of the two."""
         vf = info.velocity_factor
         inc = info.increments_per_rev()
-        units = info.position_units_per_rev()
         where = f"drive {info.node_id} (joint {j + 1})"
-        if vf is None or inc is None or units is None or not vf[1]:
-            msg = (f"{where}: velocity units not stated (no 0x6096 velocity factor, or no "
-                   "0x608F to compare it with): 0x606C is read as position units per second, "
-                   "unchecked")
-            log.warning(msg)
-            if self.recorder is not None:
-                self.recorder.event("velocity_units_unchecked", msg, level="warning",
-                                    process="controller")
+        if vf is None or inc is None or not vf[1]:
+            self._setup_warning(
+                "velocity_units_unchecked",
+                f"{where}: velocity units not stated (no 0x6096 velocity factor, or no 0x608F "
+                "to compare it with): 0x606C is read as position units per second, unchecked")
             return
-        want = inc[0] / units[0]  # increments per position unit
+        want = inc[0] / units_per_rev  # increments per position unit
         have = vf[0] / vf[1]
         if abs(have - want) > 1e-6 * want:
             raise ConfigError(
@@ -401,6 +395,12 @@ class ControllerNode:
                 f"per velocity unit, but {want:.9g} increments per position unit, so 0x606C is "
                 "not in position units per second as the controller decodes it; set 0x6096 "
                 "to the position factor (encoder resolution x gear ratio / feed constant)")
+
+    def _setup_warning(self, kind: str, message: str) -> None:
+        """A set-up finding that does not stop the run: logged, and an MCAP event."""
+        log.warning(message)
+        if self.recorder is not None:
+            self.recorder.event(kind, message, level="warning", process="controller")
 
     # --- one cycle's frames ---------------------------------------------------------------
 

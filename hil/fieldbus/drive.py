@@ -116,14 +116,6 @@ class DriveConfig:
     # The factor-group objects the drive has; real drives often lack 0x6092, some all of
     # them. 0x6093 (DSP402 v2 position factor) and 0x6096 (velocity factor) are derived.
     factor_objects: tuple[int, ...] = (0x608F, 0x6091, 0x6092, 0x6096)
-
-    @property
-    def position_factor(self) -> tuple[int, int]:
-        """Increments per position unit (CiA 402: encoder resolution x gear ratio / feed
-        constant), as two UNSIGNED32; 0x6093 and, since 0x606C is in position units per
-        second, the velocity factor 0x6096 both carry it."""
-        return u32_ratio(self.encoder_increments * self.gear_motor_revs * self.feed_shaft_revs
-                         / (self.encoder_revolutions * self.gear_shaft_revs * self.feed))
     heartbeat_ms: int = 100  # 0x1017; 0 = no heartbeat
     quick_stop_option: int = 2  # 0x605A, see hil.fieldbus.cia402
     vendor_id: int = 0x00000000  # 0x1018 (an emulator has no CiA-assigned vendor id)
@@ -179,6 +171,14 @@ class DriveConfig:
             raise ConfigError(
                 f"drive {self.node_id}: fd_slot {self.fd_slot} outside 0..{self.fd_slots - 1}"
             )
+
+    @property
+    def position_factor(self) -> tuple[int, int]:
+        """Increments per position unit (CiA 402: encoder resolution x gear ratio / feed
+        constant), as two UNSIGNED32; 0x6093 and, since 0x606C is in position units per
+        second, the velocity factor 0x6096 both carry it."""
+        return u32_ratio(self.encoder_increments * self.gear_motor_revs * self.feed_shaft_revs
+                         / (self.encoder_revolutions * self.gear_shaft_revs * self.feed))
 
 
 @dataclass(frozen=True)

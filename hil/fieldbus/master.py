@@ -189,21 +189,24 @@ def configure_drives(
 _ABSENT = (0x0602_0000, 0x0609_0011)
 
 
-def _read_optional(node: canopen.RemoteNode, index: int, subindex: int) -> int | None:
-    """An object many drives lack (the factor group): its value, or None if it does not exist."""
+def _read_optional(node: canopen.RemoteNode, index: int, subindex: int, size: int = 4) -> int | None:
+    """An object's unsigned value over SDO (raw, so the EDS need not list it), or None when
+    the drive has no such object; other aborts raise."""
     try:
         value = node.sdo.upload(index, subindex)
     except canopen.SdoAbortedError as exc:
         if exc.code in _ABSENT:
             return None
         raise
-    return int.from_bytes(value[:4], "little")
+    return int.from_bytes(value[:size], "little")
 
 
 def _read_ratio(node: canopen.RemoteNode, index: int) -> tuple[int, int] | None:
     """A two-entry UNSIGNED32 factor (sub 1 / sub 2), or None if the drive lacks it."""
     num, den = _read_optional(node, index, 1), _read_optional(node, index, 2)
     return None if num is None or den is None else (num, den)
+
+
 _RTR_NOT_ALLOWED = 0x4000_0000  # COB-ID bit 30: the drive's business, not the layout's
 
 
@@ -221,13 +224,8 @@ def _matches(e: PdoEntry, got: int | None) -> bool:
 
 
 def _read(node: canopen.RemoteNode, e: PdoEntry) -> int | None:
-    """The object's value; None when the drive has no such object (other aborts raise)."""
-    try:
-        return int.from_bytes(node.sdo.upload(e.index, e.subindex)[:e.size], "little")
-    except canopen.SdoAbortedError as exc:
-        if exc.code in _ABSENT:
-            return None
-        raise
+    """The PDO object's value; None when the drive has no such object."""
+    return _read_optional(node, e.index, e.subindex, e.size)
 
 
 def _differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list[tuple[PdoEntry, str]]:
