@@ -49,6 +49,11 @@ def _time_controller(kind: str, task: str, n: int) -> LatencyStats:
 
 
 def _time_baseline(n: int) -> LatencyStats:
+    return LatencyStats.from_ns(_time_baseline_ns(n))
+
+
+def _time_baseline_ns(n: int) -> np.ndarray:
+    """Per-call wall time [ns] of the bare Pinocchio part of a cycle (bench_floor uses it too)."""
     arm = load_arm()
     model, data, fid = arm.model, arm.model.createData(), arm.tool_frame_id
     lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -66,7 +71,7 @@ def _time_baseline(n: int) -> LatencyStats:
         J.T @ np.linalg.solve(J @ J.T, rhs)
         if i >= 500:
             out[i - 500] = clock() - t0
-    return LatencyStats.from_ns(out)
+    return out
 
 
 def run(quick: bool) -> BenchReport:

@@ -30,6 +30,7 @@ BENCHMARKS: dict[str, str] = {
     "transport": "bench_transport.py",
     "rt": "bench_rt.py",
     "hil": "bench_hil.py",
+    "floor": "bench_floor.py",  # the machine's own bound on the lock-step cycle over Zenoh
     "vm": "bench_vm.py",  # boots the qemu VM: vcan beside Zenoh inside it
     "recording": "bench_recording.py",
     "wake": "bench_wake.py",

@@ -1,0 +1,293 @@
+"""Benchmark: what this machine permits a lock-step cycle over Zenoh, whatever our Python does.
+
+A lock-step cycle is serial by causality: the controller's command for cycle k needs the
+plant's feedback of cycle k-1, and the plant's step needs the command. So no cycle can be
+shorter than its three irreducible parts, each measured here bare, in one run:
+- one Zenoh round trip between two processes, zenoh-python only (no python-can, no codec,
+  no CAN frames: `put` of a bytes payload, `recv` on the subscriber's FIFO channel), with
+  the project's loopback config (lowlatency transport, multicast and gossip off,
+  tcp/127.0.0.1), payloads the size of a lock-step cycle's two samples on the CAN FD layout;
+- one 1 ms `doStep` of the arm FMU (the plant's C++ physics, `ArmFmu`'s ctypes path);
+- the bare Pinocchio part of a controller cycle (as in bench_controller's baseline).
+floor = their medians summed; ceiling = 1 ms / floor, the fastest lock-step run over Zenoh
+this machine could give today with zero cost everywhere else. Issue 4's goal (>= 3x real
+time) is reachable on this machine only if the ceiling is above it.
+
+For real time at 1 kHz the bound is on overruns: a cycle whose bare round trip alone exceeds
+1 ms minus the fastest FMU step and kinematics seen overruns whatever else happens, so the
+share of such round trips is a lower bound of the overrun share (goal < 0.1 %).
+
+Three placements, alternated over rounds: the demo's (peer processes on CPUs 1 and 0 with PM
+QoS 0 us when permitted), both on CPU 0, unpinned. The floor takes the best median.
+
+    python bench/bench_floor.py [--quick]
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+from multiprocessing.queues import Queue
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
+
+PERIOD_US = 1000.0
+GOAL_X = 3.0
+GOAL_OVERRUN = 0.001
+# One lock-step cycle on canfd_1bus: the command sample (one FD frame, which is the SYNC) and
+# the feedback sample (six TPDOs + the F/T frames); sizes from hil.transport.zenoh_bus's batch
+# format, rounded. Loopback cost barely depends on them.
+CMD_BYTES = 80
+FEEDBACK_BYTES = 320
+KEY_PING = "hil/bench/floor/ping"
+KEY_PONG = "hil/bench/floor/pong"
+RECV_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class Placement:
+    name: str
+    controller_cpu: int | None  # the pinging process, as the controller
+    plant_cpu: int | None  # the echoing process, as the plant
+    pm_qos: bool  # hold /dev/cpu_dma_latency at 0 us during the case, when permitted
+
+
+PLACEMENTS = (
+    Placement("plant CPU 1 / controller CPU 0, PM QoS 0 us", 0, 1, True),
+    Placement("both on CPU 0", 0, 0, False),
+    Placement("unpinned", None, None, False),
+)
+
+
+@dataclass(frozen=True)
+class Floor:
+    """The bound itself, separate from measuring it (tested on its own)."""
+
+    rtt_median_us: float
+    fmu_median_us: float
+    kin_median_us: float
+
+    @property
+    def floor_us(self) -> float:
+        return self.rtt_median_us + self.fmu_median_us + self.kin_median_us
+
+    @property
+    def ceiling_x(self) -> float:
+        """Simulated seconds per wall second at best: one control period per floor."""
+        return PERIOD_US / self.floor_us
+
+
+def overrun_lower_bound(rtt_us: np.ndarray, fmu_min_us: float, kin_min_us: float) -> float:
+    """Share of round trips that alone leave less than the fastest step and kinematics seen:
+    each such cycle overruns a 1 ms period whatever the rest costs."""
+    budget = PERIOD_US - fmu_min_us - kin_min_us
+    return float(np.mean(np.asarray(rtt_us) > budget)) if len(rtt_us) else float("nan")
+
+
+# -- child processes (module level: spawn pickles them by name) ---------------------------
+def _session(listen: list[str], connect: list[str]) -> Any:
+    import zenoh
+
+    from hil.transport.zenoh_config import zenoh_config
+
+    return zenoh.open(zenoh_config(listen=listen, connect=connect))
+
+
+def _pin(cpu: int | None) -> None:
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+
+
+def _ping(port: int, cpu: int | None, n: int, warmup: int, status: Queue, out: Queue) -> None:
+    _pin(cpu)
+    from hil.transport.zenoh_config import tcp_endpoint
+
+    s = _session([tcp_endpoint(port)], [])
+    pub = s.declare_publisher(KEY_PING)
+    sub = s.declare_subscriber(KEY_PONG)
+    status.put("listening")
+    payload = bytes(CMD_BYTES)
+    # The echo's subscriber may match after its session connects: ping until one comes back.
+    t_end = time.monotonic() + RECV_TIMEOUT_S
+    while sub.try_recv() is None:
+        if time.monotonic() > t_end:
+            raise RuntimeError("zenoh floor ping: no echo within 10 s")
+        pub.put(payload)
+        time.sleep(0.01)
+    time.sleep(0.05)
+    while sub.try_recv() is not None:  # drain the echoes of the probing pings
+        pass
+    samples = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for i in range(n + warmup):
+        t0 = clock()
+        pub.put(payload)
+        sub.recv()
+        t1 = clock()
+        if i >= warmup:
+            samples[i - warmup] = t1 - t0
+    pub.put(b"")  # stop
+    out.put(samples.tolist())
+    time.sleep(0.1)  # let the stop leave before the session closes
+    s.close()
+
+
+def _echo(port: int, cpu: int | None) -> None:
+    _pin(cpu)
+    from hil.transport.zenoh_config import tcp_endpoint
+
+    s = _session([], [tcp_endpoint(port)])
+    pub = s.declare_publisher(KEY_PONG)
+    sub = s.declare_subscriber(KEY_PING)
+    reply = bytes(FEEDBACK_BYTES)
+    while True:
+        sample = sub.recv()
+        if len(sample.payload) == 0:
+            break
+        pub.put(reply)
+    s.close()
+
+
+def _ctx() -> Any:
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    return mp.get_context("spawn")
+
+
+def zenoh_rtt(p: Placement, n: int, warmup: int) -> tuple[np.ndarray, str]:
+    """Raw Zenoh round trips [us] for one placement, and what PM QoS did."""
+    from hil.rt import hold_cpu_dma_latency, release_cpu_dma_latency
+    from hil.transport.zenoh_config import free_tcp_port
+
+    qos = "not requested"
+    if p.pm_qos:
+        step = hold_cpu_dma_latency(0)
+        qos = f"{step.status}: {step.message}"
+    try:
+        ctx = _ctx()
+        port = free_tcp_port()
+        status, out = ctx.Queue(), ctx.Queue()
+        ping = ctx.Process(target=_ping, args=(port, p.controller_cpu, n, warmup, status, out),
+                           name="floor-ping")
+        ping.start()
+        status.get(timeout=60)
+        echo = ctx.Process(target=_echo, args=(port, p.plant_cpu), name="floor-echo")
+        echo.start()
+        try:
+            samples = out.get(timeout=120)
+        finally:
+            for proc in (ping, echo):
+                proc.join(30)
+                if proc.is_alive():
+                    proc.kill()
+                    raise RuntimeError(f"floor benchmark: {proc.name} did not exit")
+    finally:
+        if p.pm_qos:
+            release_cpu_dma_latency()
+    return np.asarray(samples, dtype=np.float64) / 1e3, qos
+
+
+def fmu_step_us(n: int) -> np.ndarray:
+    from hil.fmu import ArmFmu
+    from plant_fmu.build import ensure_built
+
+    tau = np.array([0.0, 185.0, 60.0, 0.0, 0.0, 0.0])
+    out = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    # Light contact, as in bench_fmu: every RK4 stage takes the contact branch.
+    with ArmFmu(ensure_built(), parameters={"env_material_side": -1}) as fmu:
+        fmu.set_environment(-0.14, 0.0, 1000.0, 2.0)
+        for _ in range(50):
+            fmu.step(tau, 1e-3)
+        for i in range(n):
+            t0 = clock()
+            fmu.step(tau, 1e-3)
+            out[i] = clock() - t0
+    return out / 1e3
+
+
+def kinematics_us(n: int) -> np.ndarray:
+    from bench_controller import _time_baseline_ns
+
+    return _time_baseline_ns(n) / 1e3
+
+
+def run(quick: bool = False) -> BenchReport:
+    rounds = 1 if quick else 3
+    n_rt, warm = (1500, 100) if quick else (10_000, 300)
+    n_step = 1000 if quick else 5000
+    t_start = time.perf_counter()
+    rtts: dict[str, list[np.ndarray]] = {p.name: [] for p in PLACEMENTS}
+    qos_note = ""
+    fmu_parts: list[np.ndarray] = []
+    kin_parts: list[np.ndarray] = []
+    for _ in range(rounds):  # alternated, so a slow minute hits every part alike
+        for p in PLACEMENTS:
+            a, qos = zenoh_rtt(p, n_rt, warm)
+            rtts[p.name].append(a)
+            if p.pm_qos:
+                qos_note = qos
+        fmu_parts.append(fmu_step_us(n_step))
+        kin_parts.append(kinematics_us(n_step))
+    fmu = np.concatenate(fmu_parts)
+    kin = np.concatenate(kin_parts)
+    fmu_st = LatencyStats.from_ns(fmu * 1e3)
+    kin_st = LatencyStats.from_ns(kin * 1e3)
+    per = {name: np.concatenate(parts) for name, parts in rtts.items()}
+    st = {name: LatencyStats.from_ns(a * 1e3) for name, a in per.items()}
+    best = min(st, key=lambda nm: st[nm].median_us)
+    floor = Floor(st[best].median_us, fmu_st.median_us, kin_st.median_us)
+    bound = overrun_lower_bound(per[best], float(fmu.min()), float(kin.min()))
+
+    rows = (
+        BenchRow(f"bare Zenoh round trip ({best}), {CMD_BYTES} B / {FEEDBACK_BYTES} B, median",
+                 floor.rtt_median_us, "us"),
+        BenchRow("FMU doStep 1 ms, median", floor.fmu_median_us, "us"),
+        BenchRow("bare Pinocchio kinematics + solve, median", floor.kin_median_us, "us"),
+        BenchRow("floor of a lock-step cycle over Zenoh (sum of the three)", floor.floor_us, "us",
+                 goal=f"<= {PERIOD_US / GOAL_X:.0f} for {GOAL_X:g}x", met=floor.ceiling_x >= GOAL_X),
+        BenchRow("ceiling of lock-step speed over Zenoh on this machine now", floor.ceiling_x, "x real time",
+                 goal=f">= {GOAL_X:g} (issue 4's goal reachable at all)", met=floor.ceiling_x >= GOAL_X),
+        BenchRow("1 kHz real time: cycles that overrun on the bare round trip alone (lower bound)",
+                 100.0 * bound, "% of cycles", goal=f"< {100 * GOAL_OVERRUN:g} (reachable at all)",
+                 met=bound < GOAL_OVERRUN),
+    )
+    lines = ["| part | placement | n | median us | p99 us | p99.9 us | max us |", "|---|---|---|---|---|---|---|"]
+    for name, s in st.items():
+        lines.append(f"| bare Zenoh round trip | {name} | {s.n} | {s.median_us:.1f} | {s.p99_us:.1f} | "
+                     f"{s.p999_us:.1f} | {s.max_us:.0f} |")
+    for part, s in (("FMU doStep 1 ms", fmu_st), ("Pinocchio kinematics + solve", kin_st)):
+        lines.append(f"| {part} | one process | {s.n} | {s.median_us:.1f} | {s.p99_us:.1f} | "
+                     f"{s.p999_us:.1f} | {s.max_us:.0f} |")
+    per_round = ", ".join(f"{float(np.median(a)):.0f}" for a in rtts[best])
+    notes = (
+        f"{rounds} round(s), placements alternated; per round {n_rt} round trips after {warm} "
+        f"warm-up, {n_step} FMU steps and kinematics calls; best placement's medians by round: "
+        f"{per_round} us",
+        "zenoh-python only (publisher put, subscriber FIFO recv), two spawned processes, the "
+        "project's config: tcp/127.0.0.1, peer mode, multicast and gossip off, lowlatency transport",
+        f"PM QoS for the first placement: {qos_note}",
+        "perf-notes measured the same bare round trip at 45 us median on one CPU; the ceiling "
+        "moves with the machine, which is why it is measured in the same run as anything it bounds",
+        f"overrun bound: round trips longer than 1 ms - fastest FMU step ({fmu.min():.0f} us) - "
+        f"fastest kinematics ({kin.min():.0f} us)",
+        f"benchmark wall time {time.perf_counter() - t_start:.1f} s" + (" (quick mode)" if quick else ""),
+    )
+    return BenchReport("Floor: what this machine permits a lock-step cycle over Zenoh", rows, notes,
+                       ("\n".join(lines),))
+
+
+if __name__ == "__main__":
+    print(run(quick="--quick" in sys.argv[1:]).to_markdown())
