@@ -7,6 +7,9 @@ record call, and the jitter recording adds to a 1 kHz loop, side by side with re
   fieldbus notes; 25 with a second TPDO and both directions counted by one process).
 - Enqueue cost: each `Recorder.frame()` call timed alone (minus the cost of the timer
   pair, measured in the same run).
+- Reading: the throughput file read back through `hil.recording.open_recording` (its own
+  chunk parser; the indexed path, the scanning path that checks every CRC, and one topic of
+  two) against mcap's `make_reader().iter_messages()` on the same file, alternated.
 - Jitter: a sleep-then-spin 1 kHz loop (sleep until 200 us before the deadline, then spin)
   that records 20 frames + 1 cycle record per cycle, run with recording off and on in the
   same process; the wake-up error (actual - scheduled) p99 is compared.
@@ -65,6 +68,37 @@ def _throughput(tmp: Path, n: int) -> tuple[float, float, float]:
     size = path.stat().st_size
     assert rec.dropped == 0 and rec.written == n
     return n / dt_s, size / dt_s / 1e6, size / n
+
+
+def _read_rates(path: Path, rounds: int) -> dict[str, float]:
+    """Messages per second (median over alternated rounds) of each way of reading `path`."""
+    from mcap.reader import make_reader
+
+    from hil.recording import open_recording
+
+    def mcap_all() -> int:
+        with open(path, "rb") as f:
+            return sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
+
+    def mcap_one() -> int:
+        with open(path, "rb") as f:
+            return sum(1 for _ in make_reader(f).iter_messages(topics=[topic], log_time_order=False))
+
+    def ours(verify: bool, topics: list[str] | None) -> int:
+        return sum(1 for _ in open_recording(path, verify=verify).iter_raw(topics))
+
+    topic = sorted(open_recording(path).topics())[0]
+    ways = {"mcap make_reader, all": mcap_all, "hil reader, all": lambda: ours(False, None),
+            "hil reader, scanning + CRC, all": lambda: ours(True, None),
+            "mcap make_reader, one topic of two": mcap_one,
+            "hil reader, one topic of two": lambda: ours(False, [topic])}
+    rates: dict[str, list[float]] = {k: [] for k in ways}
+    for _ in range(rounds):
+        for name, fn in ways.items():
+            t0 = time.perf_counter()
+            n = fn()
+            rates[name].append(n / (time.perf_counter() - t0))
+    return {k: float(np.median(v)) for k, v in rates.items()}
 
 
 def _enqueue_cost(tmp: Path, n: int) -> tuple[LatencyStats, LatencyStats]:
@@ -139,6 +173,7 @@ def run(quick: bool) -> BenchReport:
     with tempfile.TemporaryDirectory(prefix="bench_recording_") as d:
         tmp = Path(d)
         fps, mbps, bytes_per_frame = _throughput(tmp, n_frames)
+        reads = _read_rates(tmp / "throughput.mcap", 3)
         enq, timer = _enqueue_cost(tmp, n_enqueue)
         err_off, _ = _loop(cycles, None)
         rec = Recorder(tmp / "jitter.mcap")
@@ -157,6 +192,13 @@ def run(quick: bool) -> BenchReport:
         BenchRow("sustained rate / 1 kHz run at 25 frames/cycle", fps / need_high, "x"),
         BenchRow("recording throughput", mbps, "MB/s"),
         BenchRow("file size per frame (JSON, lz4 chunks, indexes)", bytes_per_frame, "B"),
+        BenchRow("reading it back, hil reader (indexed), all messages", reads["hil reader, all"], "messages/s",
+                 baseline=reads["mcap make_reader, all"], baseline_name="mcap make_reader().iter_messages()"),
+        BenchRow("reading it back, hil reader scanning + CRC (unfinished files)",
+                 reads["hil reader, scanning + CRC, all"], "messages/s",
+                 baseline=reads["mcap make_reader, all"], baseline_name="mcap make_reader().iter_messages()"),
+        BenchRow("reading one topic of two, hil reader", reads["hil reader, one topic of two"], "messages/s",
+                 baseline=reads["mcap make_reader, one topic of two"], baseline_name="mcap make_reader, topics="),
         BenchRow("control-thread cost of Recorder.frame(), median", enq.median_us * 1e3, "ns"),
         BenchRow("control-thread cost of Recorder.frame(), p99", enq.p99_us * 1e3, "ns"),
         BenchRow("record calls per 1 kHz cycle (20 frames + 1 cycle record), median",
@@ -179,6 +221,9 @@ def run(quick: bool) -> BenchReport:
     notes = (
         f"{'quick' if quick else 'full'} mode: {n_frames} frames for throughput, {cycles} cycles per loop run; "
         f"CPU affinity {sorted(os.sched_getaffinity(0))}, not pinned, default scheduler, timer slack 1 ns",
+        "reading rows: rates, so a ratio below 1 means the hil reader is faster (median of 3 "
+        "alternated rounds over the throughput file; both channels share every chunk, so the "
+        "topic filter skips no chunk there)",
         f"timer pair overhead subtracted from the enqueue cost: median {timer.median_us * 1e3:.0f} ns",
         "the writer is a child process (its own GIL, pinned to the other CPU): the loop thread only "
         "packs records into a preallocated ring that a timer thread writes to a pipe",

@@ -333,3 +333,72 @@ def test_writer_process_gives_way_to_the_loops(tmp_path: Path) -> None:
         assert os.sched_getscheduler(rec._proc.pid) == os.SCHED_OTHER
     with pytest.raises(ConfigError, match="writer_nice"):
         Recorder(tmp_path / "bad.mcap", writer_nice=25)
+
+
+def _mcap_messages(path: Path, topics: list[str] | None = None) -> list[tuple[str, int, int, int, int, bytes]]:
+    with open(path, "rb") as f:
+        return [(c.topic, m.channel_id, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+                for _s, c, m in make_reader(f).iter_messages(topics=topics, log_time_order=False)]
+
+
+def _ours(path: Path, topics: list[str] | None = None, verify: bool = False) -> list[tuple[str, int, int, int, int, bytes]]:
+    rec = open_recording(path, verify=verify)
+    return [(c.topic, m.channel_id, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+            for c, m in rec.iter_raw(topics)]
+
+
+@pytest.mark.parametrize("compression", ["lz4", "zstd", "none"])
+def test_own_chunk_parser_reads_exactly_what_mcap_reads(tmp_path: Path, compression: str) -> None:
+    """The reader's own chunk parser against mcap's reader: same messages, same order, with
+    and without a topic filter (which skips chunks), on the indexed and the scanning path."""
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / f"{compression}.mcap"
+    rng = np.random.default_rng(3)
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=2048, compression=CompressionType[compression.upper()])
+        w.start("x", "test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ids = [w.register_channel(f"/t{i}", "json", sid) for i in range(4)]
+        for k in range(3000):
+            # Channel 3 only in the second half: early chunks hold none of it and are skipped.
+            ch = ids[int(rng.integers(0, 3 if k < 1500 else 4))]
+            w.add_message(ch, log_time=10 * k, publish_time=10 * k + 1, sequence=k,
+                          data=json.dumps({"k": k, "pad": "x" * int(rng.integers(0, 80))}).encode())
+        w.finish()
+    everything = _mcap_messages(path)
+    assert len(everything) == 3000
+    assert _ours(path) == everything
+    assert _ours(path, verify=True) == everything  # scanning path, CRCs checked
+    for topics in (["/t3"], ["/t0", "/t2"], []):
+        assert _ours(path, topics) == _mcap_messages(path, topics) == [m for m in everything if m[0] in topics]
+        assert _ours(path, topics, verify=True) == [m for m in everything if m[0] in topics]
+
+
+def test_a_chunk_whose_records_run_past_its_end_is_reported_not_read(tmp_path: Path) -> None:
+    """Framing of the file intact, a record length inside a chunk garbled: the scan names
+    the chunk, keeps the others, and invents nothing."""
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "plain.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1024, compression=CompressionType.NONE, enable_crcs=False)
+        w.start("x", "test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ch = w.register_channel("/t", "json", sid)
+        for k in range(400):
+            w.add_message(ch, log_time=k, publish_time=k, sequence=k, data=b'{"k": %d}' % k)
+        w.finish()
+    data = bytearray(path.read_bytes())
+    # Uncompressed chunks hold the records verbatim: the 200th message's length field.
+    needle = b'{"k": 200}'
+    pos = data.index(needle) - 22 - 8  # 22-byte message header, then the record's u64 length
+    assert data[pos - 1] == 0x05
+    data[pos:pos + 8] = (10**6).to_bytes(8, "little")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    r = open_recording(bad, verify=True)
+    (dmg,) = r.report.damage
+    assert "past the chunk's end" in dmg.reason
+    got = [json.loads(m.data)["k"] for _c, m in r.iter_raw()]
+    assert 200 not in got and 0 < len(got) < 400 and got == sorted(got)

@@ -11,6 +11,13 @@ the first record that runs past the end of the file or has an impossible length.
 result names the offset where the file breaks and how much was recovered;
 `open_recording(strict=True)` raises `TruncatedRecordingError` instead.
 `recover(src, dst)` rewrites the readable part into a finished, indexed MCAP.
+
+Messages come out of chunks through this module's own parser (`_split_chunk`: one
+`struct.unpack_from` per message record, the chunk decompressed once), not mcap's
+record-by-record stream reads, which cost most of a report's time; a finished file's
+iterators also skip every chunk whose message index names none of the wanted channels.
+The output, order included, is what `make_reader().iter_messages(log_time_order=False)`
+gives (tested against it).
 """
 
 from __future__ import annotations
@@ -19,11 +26,14 @@ import io
 import json
 import os
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
+import lz4.frame
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -39,7 +49,7 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.stream_reader import MAGIC_SIZE, breakup_chunk
+from mcap.stream_reader import MAGIC_SIZE
 from mcap.writer import CompressionType, IndexType, Writer
 
 from hil.errors import RecordingError, TruncatedRecordingError
@@ -47,6 +57,7 @@ from hil.recording import schemas as S
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _REC_HEAD = struct.Struct("<BQ")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 # Record classes for the opcodes this scanner parses itself; others are skipped by length.
 _RECORD_TYPES: dict[int, Any] = {
@@ -163,9 +174,60 @@ class _Break(Exception):
     pass
 
 
+def _chunk_bytes(chunk: Chunk, validate_crc: bool) -> bytes:
+    """A chunk's records, decompressed (and checked against its CRC when asked)."""
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"chunk compression {chunk.compression!r} is not supported (zstd, lz4 or none)")
+    if len(data) != chunk.uncompressed_size:
+        raise McapError(f"chunk decompressed to {len(data)} bytes, its header says {chunk.uncompressed_size}")
+    if validate_crc and chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError(f"chunk CRC mismatch: header 0x{chunk.uncompressed_crc:08x}, "
+                        f"data 0x{zlib.crc32(data):08x}")
+    return data
+
+
+def _split_chunk(chunk: Chunk, *, validate_crc: bool, wanted: frozenset[int] | None = None,
+                 messages_only: bool = False) -> list[Any]:
+    """The chunk's Message records (of `wanted` channel ids, or all) and, unless
+    `messages_only`, its Schema and Channel records, in record order."""
+    data = _chunk_bytes(chunk, validate_crc)
+    out: list[Any] = []
+    end_all = len(data)
+    off = 0
+    head, msg_head = _REC_HEAD, _MSG_HEAD
+    msg_op = Opcode.MESSAGE
+    while off < end_all:
+        if off + head.size > end_all:
+            raise McapError(f"chunk record header cut at byte {off} of {end_all}")
+        op, length = head.unpack_from(data, off)
+        body = off + head.size
+        end = body + length
+        if end > end_all:
+            raise McapError(f"chunk record (opcode 0x{op:02x}) at byte {off} runs {end - end_all} "
+                            f"bytes past the chunk's end")
+        if op == msg_op:
+            if length < msg_head.size:
+                raise McapError(f"message record at chunk byte {off}: {length} bytes, "
+                                f"shorter than its {msg_head.size}-byte header")
+            ch, seq, log_t, pub_t = msg_head.unpack_from(data, body)
+            if wanted is None or ch in wanted:
+                out.append(Message(channel_id=ch, sequence=seq, log_time=log_t, publish_time=pub_t,
+                                   data=data[body + msg_head.size:end]))
+        elif not messages_only and op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            out.append(_RECORD_TYPES[op].read(ReadDataStream(io.BytesIO(data[body:end]))))
+        off = end
+    return out
+
+
 def _chunk_records(body: bytes) -> list[Any]:
     chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-    return breakup_chunk(chunk, validate_crc=True)
+    return _split_chunk(chunk, validate_crc=True)
 
 
 def _scan(path: str) -> _Scan:
@@ -245,11 +307,16 @@ class Recording:
                 assert summary is not None
                 self.schemas = dict(summary.schemas)
                 self.channels = dict(summary.channels)
+                # (offset, channel ids it holds; None: no message index) of every chunk, in file order.
+                self._chunks: list[tuple[int, frozenset[int] | None]] | None = sorted(
+                    (ci.chunk_start_offset, frozenset(ci.message_index_offsets) or None)
+                    for ci in summary.chunk_indexes) or None
                 self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self.attachments = list(reader.iter_attachments())
                 h = reader.get_header()
                 self.profile, self.library = h.profile, h.library
         else:
+            self._chunks = None
             self.schemas = dict(scan.schemas)
             self.channels = dict(scan.channels)
             self.metadata = {m.name: dict(m.metadata) for m in scan.metadata}
@@ -270,25 +337,41 @@ class Recording:
 
     def iter_raw(self, topics: Iterable[str] | None = None) -> Iterator[tuple[Channel, Message]]:
         wanted = set(topics) if topics is not None else None
-        if self._scan is None:
-            with open(self.path, "rb") as f:
-                for _schema, channel, message in make_reader(f).iter_messages(
-                        topics=list(wanted) if wanted is not None else None, log_time_order=False):
-                    yield channel, message
-            return
+        ids = None if wanted is None else frozenset(i for i, c in self.channels.items() if c.topic in wanted)
+        channels = self.channels
         size = self.report.file_size
+        if self._scan is None:
+            if self._chunks is None:  # a finished file without chunks: mcap's own reader
+                with open(self.path, "rb") as f:
+                    for _schema, channel, message in make_reader(f).iter_messages(
+                            topics=list(wanted) if wanted is not None else None, log_time_order=False):
+                        yield channel, message
+                return
+            with open(self.path, "rb") as f:
+                for offset, held in self._chunks:
+                    if ids is not None and held is not None and held.isdisjoint(ids):
+                        continue
+                    _op, _length, body = _read_record_at(f, offset, size)
+                    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                    for m in _split_chunk(chunk, validate_crc=False, wanted=ids, messages_only=True):
+                        ch = channels.get(m.channel_id)
+                        if ch is not None:
+                            yield ch, m
+            return
         with open(self.path, "rb") as f:
             for offset, is_chunk in self._scan.message_sources:
                 _op, length, body = _read_record_at(f, offset, size)
-                records = _chunk_records(body) if is_chunk else [
-                    Message.read(ReadDataStream(io.BytesIO(body)), length)]
+                if is_chunk:
+                    records = _split_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc=True,
+                                           wanted=ids, messages_only=True)
+                else:
+                    records = [Message.read(ReadDataStream(io.BytesIO(body)), length)]
                 for r in records:
-                    if isinstance(r, Message):
-                        ch = self.channels.get(r.channel_id)
-                        if ch is None:
-                            continue
-                        if wanted is None or ch.topic in wanted:
-                            yield ch, r
+                    ch = channels.get(r.channel_id)
+                    if ch is None:
+                        continue
+                    if ids is None or r.channel_id in ids:
+                        yield ch, r
 
     def iter_messages(self, topics: Iterable[str] | None = None) -> Iterator[RecordedMessage]:
         for ch, m in self.iter_raw(topics):
