@@ -402,3 +402,29 @@ def test_a_chunk_whose_records_run_past_its_end_is_reported_not_read(tmp_path: P
     assert "past the chunk's end" in dmg.reason
     got = [json.loads(m.data)["k"] for _c, m in r.iter_raw()]
     assert 200 not in got and 0 < len(got) < 400 and got == sorted(got)
+
+
+def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Opening a finished file checks nothing (a full read); the damage shows when the
+    iterator reaches it: the rest of the file is still read, the report says what broke."""
+    full = tmp_path / "full.mcap"
+    _many(full, 3000)
+    data = bytearray(full.read_bytes())
+    pos = len(data) // 3
+    data[pos] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rec = open_recording(bad)
+    assert rec.finished and rec.report.complete  # not known yet
+    with caplog.at_level("WARNING", logger="hil.recording.reader"):
+        got = [f.mono_ns for f in rec.iter_frames()]
+    assert not rec.report.complete
+    (dmg,) = rec.report.damage
+    assert dmg.offset < pos and "damaged chunk at byte" in caplog.text
+    # Exactly what the scanning path recovers: every other chunk, in order.
+    assert got == [f.mono_ns for f in open_recording(bad, verify=True).iter_frames()]
+    assert 0 < 3000 - len(got) < 400 and got == sorted(got)
+    # Later passes read the same, without a second warning.
+    caplog.clear()
+    assert [f.mono_ns for f in rec.iter_frames()] == got and not caplog.text

@@ -220,3 +220,23 @@ def test_report_truncated_names_the_break(zenoh_run: Path, tmp_path: Path) -> No
     report_app.add_arguments(p)
     assert report_app.run(p.parse_args([str(cut), "--out", str(tmp_path / "rep"), "-q", "--no-plots"])) == 0
     assert "Truncated" in (tmp_path / "rep" / "report.html").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_report_of_a_finished_file_with_a_damaged_chunk_names_it_and_covers_the_rest(
+        zenoh_run: Path, tmp_path: Path) -> None:
+    from hil.analysis.report import build_report, text_summary
+
+    data = bytearray((zenoh_run / "controller.mcap").read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside a chunk; footer and summary intact
+    bad = tmp_path / "controller.mcap"
+    bad.write_bytes(bytes(data))
+    rep = build_report(bad, find_plant=False)
+    assert rep.read.finished and not rep.read.complete and len(rep.read.damage) == 1
+    assert rep.notes[0].startswith("recording is incomplete") and "damaged record at byte" in rep.notes[0]
+    assert "TRUNCATED" in text_summary(rep)
+    good = build_report(zenoh_run / "controller.mcap", find_plant=False)
+    assert good.controller is not None and rep.controller is not None
+    assert 0 < rep.controller.n_cycles < good.controller.n_cycles

@@ -83,9 +83,6 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     rec = open_recording(path)
     info = run_info(rec)
     notes: list[str] = []
-    if not rec.report.complete:
-        notes.append(f"recording is incomplete: {rec.report.describe()}; the report covers the "
-                     "readable part")
     period = info.period_ns
     if period is None:
         period = 1_000_000
@@ -103,8 +100,6 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
         prec = open_recording(pp)
         plant_read = prec.report
         pcycles = list(prec.plant_cycles())
-        if not prec.report.complete:
-            notes.append(f"plant recording is incomplete: {prec.report.describe()}")
     if pcycles:
         say("plant turnaround")
         fb_tx = [f.mono_ns for f in prec.iter_frames(direction="tx", process="plant")
@@ -148,6 +143,13 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     if ct is not None and ct.gaps:
         notes.append(f"{len(ct.gaps)} gap(s) in the cycle records, first after cycle {ct.gaps[0][0]} "
                      f"({ct.gaps[0][1]} missing)")
+    # Last, after every pass: a finished file's damaged chunk shows only when it is read.
+    if not rec.report.complete:
+        notes.insert(0, f"recording is incomplete: {rec.report.describe()}; the report covers the "
+                        "readable part")
+    if prec is not rec and not prec.report.complete:
+        plant_read = prec.report
+        notes.insert(1, f"plant recording is incomplete: {prec.report.describe()}")
     return Report(str(path), rec.report, info, ct, str(pp) if pp is not None and pt else None,
                   plant_read, pt, loads, metrics, m_note, events, dropped, tuple(notes),
                   time.perf_counter() - t_start, trace)

@@ -17,13 +17,18 @@ Messages come out of chunks through this module's own parser (`_split_chunk`: on
 record-by-record stream reads, which cost most of a report's time; a finished file's
 iterators also skip every chunk whose message index names none of the wanted channels.
 The output, order included, is what `make_reader().iter_messages(log_time_order=False)`
-gives (tested against it).
+gives (tested against it). A finished file is not checked when it is opened (that would cost
+a full read); if one of its chunks then turns out damaged, the iterator switches to the
+scanning path for the rest of the file: it skips that chunk, keeps reading after it,
+logs a warning and records the damage in `Recording.report`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
+import logging
 import os
 import struct
 import zlib
@@ -54,6 +59,8 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from hil.errors import RecordingError, TruncatedRecordingError
 from hil.recording import schemas as S
+
+log = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _REC_HEAD = struct.Struct("<BQ")
@@ -174,6 +181,12 @@ class _Break(Exception):
     pass
 
 
+# What a record with intact framing but bad content raises while parsed or decompressed
+# (lz4 raises RuntimeError, zstandard ZstdError, a ValueError subclass).
+_CONTENT_ERRORS = (McapError, ValueError, struct.error, UnicodeDecodeError, KeyError, RuntimeError,
+                   zstandard.ZstdError)
+
+
 def _chunk_bytes(chunk: Chunk, validate_crc: bool) -> bytes:
     """A chunk's records, decompressed (and checked against its CRC when asked)."""
     if chunk.compression == "zstd":
@@ -280,7 +293,7 @@ def _scan(path: str) -> _Scan:
                         sc.footer = True
                         break
                 # other opcodes (indexes, statistics, summary offsets) are not needed
-            except (McapError, ValueError, struct.error, UnicodeDecodeError, KeyError, RuntimeError) as exc:
+            except _CONTENT_ERRORS as exc:
                 # Framing intact, content bad (CRC, compression, garbled fields): skip this record.
                 sc.damage.append(Damage(offset, f"opcode 0x{opcode:02x}, {length} bytes: "
                                                 f"{type(exc).__name__}: {exc}"))
@@ -351,15 +364,41 @@ class Recording:
                 for offset, held in self._chunks:
                     if ids is not None and held is not None and held.isdisjoint(ids):
                         continue
-                    _op, _length, body = _read_record_at(f, offset, size)
-                    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-                    for m in _split_chunk(chunk, validate_crc=False, wanted=ids, messages_only=True):
+                    try:
+                        _op, _length, body = _read_record_at(f, offset, size)
+                        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                        msgs = _split_chunk(chunk, validate_crc=True, wanted=ids, messages_only=True)
+                    except (_Break, *_CONTENT_ERRORS) as exc:
+                        self._switch_to_scan(offset, exc)
+                        yield from self._iter_scanned(ids, after=offset)
+                        return
+                    for m in msgs:
                         ch = channels.get(m.channel_id)
                         if ch is not None:
                             yield ch, m
             return
+        yield from self._iter_scanned(ids, after=-1)
+
+    def _switch_to_scan(self, offset: int, exc: BaseException) -> None:
+        """A finished file's chunk failed to read: from now on, read this file as a scan."""
+        sc = _scan(self.path)
+        if not any(d.offset == offset for d in sc.damage):  # e.g. a chunk index pointing nowhere
+            sc.damage.insert(0, Damage(offset, f"chunk named by the summary: {type(exc).__name__}: {exc}"))
+        self._scan = sc
+        self.report = dataclasses.replace(self.report, messages_recovered=sc.messages, chunks_recovered=sc.chunks,
+                                          damage=tuple(sc.damage))
+        log.warning("%s: damaged chunk at byte %d (%s: %s); reading on past it: %s", self.path, offset,
+                    type(exc).__name__, exc, self.report.describe())
+
+    def _iter_scanned(self, ids: frozenset[int] | None, after: int) -> Iterator[tuple[Channel, Message]]:
+        """Messages of the scanned file's readable records that start after byte `after`."""
+        assert self._scan is not None
+        channels = self.channels
+        size = self.report.file_size
         with open(self.path, "rb") as f:
             for offset, is_chunk in self._scan.message_sources:
+                if offset <= after:
+                    continue
                 _op, length, body = _read_record_at(f, offset, size)
                 if is_chunk:
                     records = _split_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc=True,
