@@ -10,7 +10,8 @@ From the controller's `/controller/cycle` records (hil.recording.schemas.Control
   the run was, reported but not a jitter).
 - latency: feedback_complete - actual wake: the controller sends SYNC right after it
   wakes, so this is SYNC -> last feedback frame received (bus, plant step, transport).
-- compute: the control law's update, from the record.
+- compute: from the feedback to the command, from the record: decoding the measurement, the
+  control law's update, the safety checks and encoding the command.
 From the plant's `/plant/cycle` records and its sent frames:
 - plant turnaround: the plant took up a SYNC (`sync_arrival_ns`) -> its last feedback
   frame of that cycle (TPDOs, F/T) was handed to the bus (the recorder stamps a batch just
@@ -130,7 +131,7 @@ def controller_timing(cycles: Iterable[ControllerCycle], period_ns: int,
         wake_error=distribution("wake-up error vs schedule", wake_err),
         interval_error=distribution("wake-up interval - period", interval_err),
         latency=distribution("SYNC -> feedback complete", latency),
-        compute=distribution("compute (control law)", comp),
+        compute=distribution("compute (decode, law, safety, encode)", comp),
         overrun_cycles=int(sum(c.overrun for c in recs)),
         overrun_count=int(recs[-1].overrun_count) if recs else 0,
         missing_feedback_cycles=int((~fb_ok).sum()),
