@@ -37,8 +37,11 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+# The repository for hil, this folder for bench_controller (and for spawned children, which
+# get the parent's sys.path), also when `hil bench` loads this file by path.
+for _p in (str(REPO), str(REPO / "bench")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
 
@@ -160,9 +163,6 @@ def _echo(port: int, cpu: int | None) -> None:
 
 
 def _ctx() -> Any:
-    here = str(Path(__file__).resolve().parent)
-    if here not in sys.path:
-        sys.path.insert(0, here)
     return mp.get_context("spawn")
 
 

@@ -12,8 +12,10 @@ user runs it) and reads the controller's MCAP back:
   missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root, without and
   with PM QoS;
 - peak RSS and RSS growth of each process.
-Baselines in the same run: the in-process closed loop (no bus at all) for speed, and the
-in-process `virtual` bus (both nodes as threads) for the transport cost.
+Baselines in the same run: the in-process closed loop (no bus at all) for speed, the
+in-process `virtual` bus (both nodes as threads) for the transport cost, and the machine's
+ceiling for lock-step over Zenoh (bench_floor.py, quick: 1 ms over a bare round trip + FMU
+step + kinematics).
 
     python bench/bench_hil.py [--quick]
 
@@ -118,6 +120,18 @@ def run(quick: bool = False) -> BenchReport:
         rows.append(BenchRow(f"lock-step over Zenoh ({best_name[7:]}), sim s per wall s", best, "x real time",
                              baseline=ref_speed, baseline_name="in-process closed loop", goal=">= 3",
                              met=best >= 3.0))
+        # The machine's own bound, measured in the same run (bench_floor, quick): how far the
+        # stack is from it, and whether the goal is reachable here at all.
+        from bench_floor import run as floor_run
+
+        ceiling = next(r.value for r in floor_run(quick=True).rows if r.name.startswith("ceiling"))
+        rows.append(BenchRow("ceiling of lock-step over Zenoh on this machine (bench_floor, same run)", ceiling,
+                             "x real time", goal=">= 3 (the goal reachable here at all)", met=ceiling >= 3.0))
+        rows.append(BenchRow("best lock-step over Zenoh against that ceiling", best, "x real time",
+                             baseline=ceiling, baseline_name="ceiling (bare round trip + FMU step + kinematics)"))
+        notes.append("ceiling = 1 ms / (bare zenoh-python round trip + FMU doStep + bare Pinocchio "
+                     "kinematics), medians of bench/bench_floor.py --quick in this run; the ratio of the "
+                     "last row is how many times slower than that floor the whole stack runs")
         pm = speeds["zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us"]
         rows.append(BenchRow("lock-step over Zenoh, lowlatency transport (default), CPU 1 / 0, PM QoS",
                              pm, "x real time", baseline=speeds[UNIVERSAL],

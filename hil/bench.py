@@ -34,6 +34,7 @@ BENCHMARKS: dict[str, str] = {
     "vm": "bench_vm.py",  # boots the qemu VM: vcan beside Zenoh inside it
     "recording": "bench_recording.py",
     "wake": "bench_wake.py",
+    "instructions": "bench_instructions.py",  # valgrind counts: before/after on a noisy machine
 }
 
 

@@ -1,0 +1,294 @@
+"""Benchmark: instructions per cycle of the cyclic code paths, counted by valgrind.
+
+Wall time on this shared 2-vCPU VM varies 2-3x between runs and even within one, so a 10-20 %
+speed-up of the Python around the floor cannot be seen in seconds. Instruction counts can:
+valgrind executes the program on a synthetic CPU and counts every instruction, the same
+count for the same program and inputs whatever else the machine does. Each workload runs in
+a child Python under `valgrind --tool=callgrind --collect-atstart=no`: the cycles run
+inside `hil_bench_region`, a small C function compiled here with gcc that switches
+counting on (callgrind's client request `CALLGRIND_TOGGLE_COLLECT`), calls the workload back
+through ctypes N times and switches it off again, so only they are counted (start-up, imports and set-up differ from run to run by ~1 % of a
+whole run, far more than a cheap workload's cycles). The same region with an empty
+callback gives the ctypes call overhead, subtracted.
+
+Workloads (all deterministic, seeded):
+- `bare_kinematics`: the bare Pinocchio part of a controller cycle (bench_controller's
+  baseline), the floor of the control law;
+- `iftc_update`: the IFTC controller's `update()` (3-D task, plane 4.1 gains);
+- `fmu_step`: one 1 ms doStep of the arm FMU through `ArmFmu`;
+- `closed_loop`: one cycle of the in-process closed loop (sensor encode / decode, IFTC,
+  command encode / decode, FMU step): what the HIL adds on top of it is transport and
+  the drives;
+- `zenoh_codec`: a lock-step cycle's frames through hil.transport.zenoh_bus's codec
+  without Zenoh: the FD command frame packed, eight feedback frames batched, split and
+  decoded back to python-can messages.
+Instructions are not time (a cache miss costs more than an add), so compare a workload with
+itself before and after a change, or with the baseline row, not across machines.
+
+    python bench/bench_instructions.py [--quick]        # or: hil bench instructions
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+for _p in (str(REPO), str(REPO / "bench")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+from hil.benchreport import BenchReport, BenchRow  # noqa: E402
+
+_COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
+_REGION_C = """
+#include <valgrind/callgrind.h>
+typedef void (*hil_cycle_fn)(void);
+void hil_bench_region(hil_cycle_fn fn, long n) {
+    CALLGRIND_TOGGLE_COLLECT;
+    for (long i = 0; i < n; i++) fn();
+    CALLGRIND_TOGGLE_COLLECT;
+}
+"""
+
+
+# -- workloads: each builds its state, then returns a function doing one cycle ----------
+def _bare_kinematics() -> Callable[[], None]:
+    import numpy as np
+    import pinocchio as pin
+
+    from hil.model import load_arm
+
+    arm = load_arm()
+    model, data, fid = arm.model, arm.model.createData(), arm.tool_frame_id
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    q, dq, z, rhs = np.zeros(6), 1e-3 * np.ones(6), np.zeros(6), np.ones(3)
+
+    def cycle() -> None:
+        pin.forwardKinematics(model, data, q, dq, z)
+        pin.computeJointJacobians(model, data)
+        pin.updateFramePlacement(model, data, fid)
+        J = pin.getFrameJacobian(model, data, fid, lwa)[:3]
+        pin.getFrameClassicalAcceleration(model, data, fid, lwa)
+        J.T @ np.linalg.solve(J @ J.T, rhs)
+
+    return cycle
+
+
+def _iftc_update() -> Callable[[], None]:
+    import numpy as np
+
+    from controller import make_controller
+    from hil.model import load_arm
+    from hil.scenario import load_scenario
+    from hil.sensors import Measurement
+
+    sc = load_scenario("plane_4_1")
+    ctrl = make_controller("iftc", sc.controller, load_arm(), sc.scenario.period_s)
+    rng = np.random.default_rng(0)
+    w = np.array([0.0, -10.0, 0.0, 0.0, 0.0, 0.0])
+    tau = np.array([0.0, 186.0, 0.5, 0.0, 0.0, 0.0])
+    k = [0]
+
+    def cycle() -> None:
+        m = Measurement(k[0] * 1_000_000, 1e-5 * rng.standard_normal(6), 1e-3 * rng.standard_normal(6),
+                        w + 0.05 * rng.standard_normal(6), tau)
+        ctrl.update(m)
+        k[0] += 1
+
+    return cycle
+
+
+def _fmu_step() -> Callable[[], None]:
+    import numpy as np
+
+    from hil.fmu import ArmFmu
+    from plant_fmu.build import ensure_built
+
+    fmu = ArmFmu(ensure_built(), parameters={"env_material_side": -1})
+    fmu.set_environment(-0.14, 0.0, 1000.0, 2.0)
+    tau = np.array([0.0, 185.0, 60.0, 0.0, 0.0, 0.0])
+
+    def cycle() -> None:
+        fmu.step(tau, 1e-3)
+
+    return cycle
+
+
+def _closed_loop() -> Callable[[], None]:
+    import numpy as np
+
+    from controller import make_controller
+    from hil.apps.sim import make_plant
+    from hil.closed_loop import environment_at
+    from hil.model import load_arm
+    from hil.scenario import load_scenario
+    from hil.sensors import SensorSuite
+
+    sc = load_scenario("plane_4_1")
+    arm = load_arm()
+    ctrl = make_controller("iftc", sc.controller, arm, sc.scenario.period_s)
+    sensors = SensorSuite.from_config(sc.sensors, arm)
+    plant = make_plant(sc, arm, "fmu")
+    rng = sensors.new_rng()
+    period_s, period_ns = sc.scenario.period_s, round(sc.scenario.period_s * 1e9)
+    y = plant.outputs()  # type: ignore[attr-defined]
+    state = {"k": 0, "y": y, "tq": sensors.zero_torque_wire()}
+
+    def cycle() -> None:
+        # The steps of hil.closed_loop.run_closed_loop's cycle, in its order.
+        k = state["k"]
+        ek = environment_at(sc.environment, k * period_s)
+        plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,  # type: ignore[attr-defined]
+                              ek.damping_n_s_m)
+        yk = state["y"]
+        wire = sensors.encode_feedback(np.asarray(yk.q_rad), np.asarray(yk.dq_rad_s),
+                                       state["tq"], np.asarray(yk.wrench_S), rng)
+        meas = sensors.measurement(k * period_ns, wire)
+        u = ctrl.update(meas)
+        cmd = sensors.encode_command(u)
+        state["y"] = plant.step(sensors.decode_command(cmd), period_s)  # type: ignore[attr-defined]
+        state["tq"] = cmd
+        state["k"] = k + 1
+
+    return cycle
+
+
+def _zenoh_codec() -> Callable[[], None]:
+    import can
+
+    from hil.transport.zenoh_bus import (
+        HEADER_SIZE,
+        decode_frame,
+        encode_batch,
+        encode_frame,
+        split_batch,
+    )
+
+    cmd = can.Message(arbitration_id=0x080, is_extended_id=False, is_fd=True, data=bytes(48))
+    feedback = [can.Message(arbitration_id=0x180 + j, is_extended_id=False, is_fd=True, data=bytes(12))
+                for j in range(1, 7)]
+    feedback += [can.Message(arbitration_id=0x1A0 + j, is_extended_id=False, data=bytes(8)) for j in range(2)]
+    seq = [0]
+    assert HEADER_SIZE > 0
+
+    def cycle() -> None:
+        s = seq[0]
+        encode_frame(cmd, 1, s, 0)
+        payload = encode_batch([encode_frame(m, 2, s + i, 0) for i, m in enumerate(feedback)])
+        for part in split_batch(payload):
+            decode_frame(part)
+        seq[0] = s + len(feedback) + 1
+
+    return cycle
+
+
+WORKLOADS: dict[str, Callable[[], Callable[[], None]]] = {
+    "bare_kinematics": _bare_kinematics,
+    "iftc_update": _iftc_update,
+    "fmu_step": _fmu_step,
+    "closed_loop": _closed_loop,
+    "zenoh_codec": _zenoh_codec,
+}
+
+
+def _region_lib(folder: Path) -> Path:
+    """Compile the region function (once per run, into `folder`)."""
+    lib = folder / "libhil_bench_region.so"
+    if not lib.exists():
+        src = folder / "hil_bench_region.c"
+        src.write_text(_REGION_C)
+        p = subprocess.run(["gcc", "-O0", "-shared", "-fPIC", "-o", str(lib), str(src)],
+                           capture_output=True, text=True, timeout=120)
+        if p.returncode != 0:
+            raise RuntimeError(f"gcc could not build the region helper: {p.stderr.strip()} (it needs "
+                               "valgrind/callgrind.h, which Debian's valgrind package installs)")
+    return lib
+
+
+def _child(name: str, cycles: int, lib: str) -> None:
+    """Run inside valgrind: set up, warm up, then `cycles` cycles inside the counted region."""
+    import ctypes
+
+    cycle = (lambda: None) if name == "empty" else WORKLOADS[name]()
+    for _ in range(20):
+        cycle()
+    region = ctypes.CDLL(lib).hil_bench_region
+    fn_t = ctypes.CFUNCTYPE(None)
+    region.argtypes = (fn_t, ctypes.c_long)
+    cb = fn_t(cycle)
+    region(cb, cycles)
+
+
+def count(name: str, cycles: int, lib: Path) -> int:
+    """Instructions inside the region of one child run of `name` with `cycles` cycles."""
+    cmd = ["valgrind", "--tool=callgrind", "--collect-atstart=no", "--callgrind-out-file=/dev/null", sys.executable, str(Path(__file__).resolve()),
+           "--child", name, str(cycles), str(lib)]
+    # A fixed hash seed: set and dict layouts, and so the instruction count, repeat run to run.
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, cwd=REPO, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"valgrind run of {name} ({cycles} cycles) exited {p.returncode}: "
+                           f"{p.stderr.strip()[-600:]}")
+    m = _COLLECTED.findall(p.stderr)
+    if not m:
+        raise RuntimeError(f"valgrind run of {name}: no 'Collected' line in its output: {p.stderr[-600:]}")
+    return int(m[-1])
+
+
+def per_cycle(name: str, cycles: int, lib: Path, overhead: float = 0.0) -> float:
+    """Instructions per cycle of `name`, minus the region's per-call `overhead`."""
+    return count(name, cycles, lib) / cycles - overhead
+
+
+def run(quick: bool = False) -> BenchReport:
+    if shutil.which("valgrind") is None:
+        raise RuntimeError("valgrind is not installed: apt-get install valgrind (Debian's package)")
+    cycles = 50 if quick else 300
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bench_instructions_") as tmp:
+        lib = _region_lib(Path(tmp))
+        overhead = per_cycle("empty", cycles, lib)
+        ipc = {name: per_cycle(name, cycles, lib, overhead) for name in WORKLOADS}
+        again = per_cycle("zenoh_codec", cycles, lib, overhead)
+    base = ipc["bare_kinematics"]
+    rows = (
+        BenchRow("bare Pinocchio kinematics + solve", ipc["bare_kinematics"], "instructions/cycle"),
+        BenchRow("IFTC update (3-D task)", ipc["iftc_update"], "instructions/cycle",
+                 baseline=base, baseline_name="bare kinematics"),
+        BenchRow("FMU doStep 1 ms (ArmFmu)", ipc["fmu_step"], "instructions/cycle"),
+        BenchRow("in-process closed-loop cycle (sensors, IFTC, FMU)", ipc["closed_loop"], "instructions/cycle",
+                 baseline=ipc["fmu_step"] + ipc["iftc_update"], baseline_name="FMU step + IFTC update"),
+        BenchRow("Zenoh codec of a lock-step cycle (1 command + 8 feedback frames)", ipc["zenoh_codec"],
+                 "instructions/cycle"),
+    )
+    notes = (
+        f"valgrind {subprocess.run(['valgrind', '--version'], capture_output=True, text=True).stdout.strip()}, "
+        f"callgrind counting only inside the region: {cycles} cycles per workload after 20 warm-up "
+        f"cycles, minus the region's own cost per call ({overhead:.0f} instructions, an empty callback)",
+        f"repeatability: the codec workload run twice gave {ipc['zenoh_codec']:.0f} and {again:.0f} "
+        f"instructions per cycle",
+        "ratio column = baseline / value; counts repeat run to run for the same code, which is what "
+        "makes them usable for before/after comparisons on this VM (its wall times vary 2-3x)",
+        f"benchmark wall time {time.perf_counter() - t0:.0f} s" + (" (quick mode)" if quick else ""),
+    )
+    return BenchReport("Instructions per cycle (valgrind)", rows, notes)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--child", nargs=3, metavar=("WORKLOAD", "CYCLES", "LIB"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        _child(a.child[0], int(a.child[1]), a.child[2])
+    else:
+        print(run(a.quick).to_markdown())
