@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -52,23 +53,35 @@ def _time_baseline(n: int) -> LatencyStats:
     return LatencyStats.from_ns(_time_baseline_ns(n))
 
 
-def _time_baseline_ns(n: int) -> np.ndarray:
-    """Per-call wall time [ns] of the bare Pinocchio part of a cycle (bench_floor uses it too)."""
+def bare_kinematics_cycle() -> Callable[[], None]:
+    """One call = the bare Pinocchio part of a controller cycle (FK, joint Jacobians, frame
+    placement and Jacobian, classical acceleration, one 3x3 solve); bench_floor and
+    bench_instructions use it too."""
     arm = load_arm()
     model, data, fid = arm.model, arm.model.createData(), arm.tool_frame_id
     lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     q, dq, z = np.zeros(6), 1e-3 * np.ones(6), np.zeros(6)
     rhs = np.ones(3)
-    out = np.empty(n, dtype=np.int64)
-    clock = time.perf_counter_ns
-    for i in range(n + 500):
-        t0 = clock()
+
+    def cycle() -> None:
         pin.forwardKinematics(model, data, q, dq, z)
         pin.computeJointJacobians(model, data)
         pin.updateFramePlacement(model, data, fid)
         J = pin.getFrameJacobian(model, data, fid, lwa)[:3]
         pin.getFrameClassicalAcceleration(model, data, fid, lwa)
         J.T @ np.linalg.solve(J @ J.T, rhs)
+
+    return cycle
+
+
+def _time_baseline_ns(n: int) -> np.ndarray:
+    """Per-call wall time [ns] of `bare_kinematics_cycle` after 500 warm-up calls."""
+    cycle = bare_kinematics_cycle()
+    out = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for i in range(n + 500):
+        t0 = clock()
+        cycle()
         if i >= 500:
             out[i - 500] = clock() - t0
     return out

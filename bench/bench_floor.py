@@ -120,23 +120,27 @@ def _ping(port: int, cpu: int | None, n: int, warmup: int, status: Queue, out: Q
     pub = s.declare_publisher(KEY_PING)
     sub = s.declare_subscriber(KEY_PONG)
     status.put("listening")
-    payload = bytes(CMD_BYTES)
-    # The echo's subscriber may match after its session connects: ping until one comes back.
+    pad = bytes(CMD_BYTES - 8)
+    # The echo's subscriber may match after its session connects: probe until one comes back.
+    # Probes carry sequence numbers below 0 (as u64: the top of the range), the timed pings
+    # 0, 1, 2, ...; every reply echoes the number, so a late probe's reply is recognised and
+    # skipped instead of pairing each ping with the previous reply.
     t_end = time.monotonic() + RECV_TIMEOUT_S
+    probe = 2**64 - 1
     while sub.try_recv() is None:
         if time.monotonic() > t_end:
             raise RuntimeError("zenoh floor ping: no echo within 10 s")
-        pub.put(payload)
+        pub.put(probe.to_bytes(8, "little") + pad)
+        probe -= 1
         time.sleep(0.01)
-    time.sleep(0.05)
-    while sub.try_recv() is not None:  # drain the echoes of the probing pings
-        pass
     samples = np.empty(n, dtype=np.int64)
     clock = time.perf_counter_ns
     for i in range(n + warmup):
+        tag = i.to_bytes(8, "little")
         t0 = clock()
-        pub.put(payload)
-        sub.recv()
+        pub.put(tag + pad)
+        while sub.recv().payload.to_bytes()[:8] != tag:
+            pass  # a probe's late reply
         t1 = clock()
         if i >= warmup:
             samples[i - warmup] = t1 - t0
@@ -153,12 +157,12 @@ def _echo(port: int, cpu: int | None) -> None:
     s = _session([], [tcp_endpoint(port)])
     pub = s.declare_publisher(KEY_PONG)
     sub = s.declare_subscriber(KEY_PING)
-    reply = bytes(FEEDBACK_BYTES)
+    pad = bytes(FEEDBACK_BYTES - 8)
     while True:
-        sample = sub.recv()
-        if len(sample.payload) == 0:
+        payload = sub.recv().payload.to_bytes()
+        if not payload:
             break
-        pub.put(reply)
+        pub.put(payload[:8] + pad)
     s.close()
 
 
@@ -175,28 +179,51 @@ def zenoh_rtt(p: Placement, n: int, warmup: int) -> tuple[np.ndarray, str]:
     if p.pm_qos:
         step = hold_cpu_dma_latency(0)
         qos = f"{step.status}: {step.message}"
+    ctx = _ctx()
+    procs: list[Any] = []
     try:
-        ctx = _ctx()
         port = free_tcp_port()
         status, out = ctx.Queue(), ctx.Queue()
+        # daemon: a child left behind by an error is killed at exit, never waited for.
         ping = ctx.Process(target=_ping, args=(port, p.controller_cpu, n, warmup, status, out),
-                           name="floor-ping")
+                           name="floor-ping", daemon=True)
         ping.start()
-        status.get(timeout=60)
-        echo = ctx.Process(target=_echo, args=(port, p.plant_cpu), name="floor-echo")
+        procs.append(ping)
+        _get(status, ping, 60.0)
+        echo = ctx.Process(target=_echo, args=(port, p.plant_cpu), name="floor-echo", daemon=True)
         echo.start()
-        try:
-            samples = out.get(timeout=120)
-        finally:
-            for proc in (ping, echo):
-                proc.join(30)
-                if proc.is_alive():
-                    proc.kill()
-                    raise RuntimeError(f"floor benchmark: {proc.name} did not exit")
+        procs.append(echo)
+        samples = _get(out, ping, 120.0)
+        for proc in procs:
+            proc.join(30)
+        stuck = [proc.name for proc in procs if proc.is_alive()]
+        if stuck:
+            raise RuntimeError(f"floor benchmark: {', '.join(stuck)} did not exit")
     finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5)
         if p.pm_qos:
             release_cpu_dma_latency()
     return np.asarray(samples, dtype=np.float64) / 1e3, qos
+
+
+def _get(q: Queue, ping: Any, timeout_s: float) -> Any:
+    """The next item of `q`; fails at once, with its exit code, if the ping process died."""
+    import queue as queue_mod
+
+    t_end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return q.get(timeout=0.5)
+        except queue_mod.Empty:
+            if ping.exitcode is not None:
+                raise RuntimeError(f"floor benchmark: {ping.name} exited {ping.exitcode} "
+                                   "(its error is above)") from None
+            if time.monotonic() > t_end:
+                raise RuntimeError(f"floor benchmark: no answer from {ping.name} within "
+                                   f"{timeout_s:g} s") from None
 
 
 def fmu_step_us(n: int) -> np.ndarray:
@@ -229,12 +256,16 @@ def run(quick: bool = False) -> BenchReport:
     n_rt, warm = (1500, 100) if quick else (10_000, 300)
     n_step = 1000 if quick else 5000
     t_start = time.perf_counter()
-    rtts: dict[str, list[np.ndarray]] = {p.name: [] for p in PLACEMENTS}
+    rtts: dict[str, list[np.ndarray]]
     qos_note = ""
     fmu_parts: list[np.ndarray] = []
     kin_parts: list[np.ndarray] = []
+    # Placements that need a CPU 1 only where there is one.
+    placements = [p for p in PLACEMENTS
+                  if (os.cpu_count() or 1) > max(c for c in (p.controller_cpu, p.plant_cpu, 0) if c is not None)]
+    rtts = {p.name: [] for p in placements}
     for _ in range(rounds):  # alternated, so a slow minute hits every part alike
-        for p in PLACEMENTS:
+        for p in placements:
             a, qos = zenoh_rtt(p, n_rt, warm)
             rtts[p.name].append(a)
             if p.pm_qos:
@@ -249,18 +280,22 @@ def run(quick: bool = False) -> BenchReport:
     st = {name: LatencyStats.from_ns(a * 1e3) for name, a in per.items()}
     best = min(st, key=lambda nm: st[nm].median_us)
     floor = Floor(st[best].median_us, fmu_st.median_us, kin_st.median_us)
-    bound = overrun_lower_bound(per[best], float(fmu.min()), float(kin.min()))
+    # The bound must hold for any placement a user may pick: the smallest over them.
+    bounds = {name: overrun_lower_bound(a, float(fmu.min()), float(kin.min())) for name, a in per.items()}
+    bound_at = min(bounds, key=lambda nm: bounds[nm])
+    bound = bounds[bound_at]
 
     rows = (
         BenchRow(f"bare Zenoh round trip ({best}), {CMD_BYTES} B / {FEEDBACK_BYTES} B, median",
                  floor.rtt_median_us, "us"),
-        BenchRow("FMU doStep 1 ms, median", floor.fmu_median_us, "us"),
+        BenchRow("FMU doStep 1 ms (ArmFmu's ctypes call), median", floor.fmu_median_us, "us"),
         BenchRow("bare Pinocchio kinematics + solve, median", floor.kin_median_us, "us"),
         BenchRow("floor of a lock-step cycle over Zenoh (sum of the three)", floor.floor_us, "us",
                  goal=f"<= {PERIOD_US / GOAL_X:.0f} for {GOAL_X:g}x", met=floor.ceiling_x >= GOAL_X),
         BenchRow("ceiling of lock-step speed over Zenoh on this machine now", floor.ceiling_x, "x real time",
                  goal=f">= {GOAL_X:g} (issue 4's goal reachable at all)", met=floor.ceiling_x >= GOAL_X),
-        BenchRow("1 kHz real time: cycles that overrun on the bare round trip alone (lower bound)",
+        BenchRow(f"1 kHz real time: cycles that overrun on the bare round trip alone (lower bound, "
+                 f"smallest over placements: {bound_at})",
                  100.0 * bound, "% of cycles", goal=f"< {100 * GOAL_OVERRUN:g} (reachable at all)",
                  met=bound < GOAL_OVERRUN),
     )
@@ -282,7 +317,8 @@ def run(quick: bool = False) -> BenchReport:
         "perf-notes measured the same bare round trip at 45 us median on one CPU; the ceiling "
         "moves with the machine, which is why it is measured in the same run as anything it bounds",
         f"overrun bound: round trips longer than 1 ms - fastest FMU step ({fmu.min():.0f} us) - "
-        f"fastest kinematics ({kin.min():.0f} us)",
+        f"fastest kinematics ({kin.min():.0f} us), per placement: "
+        + ", ".join(f"{nm} {100 * b:.3f} %" for nm, b in bounds.items()),
         f"benchmark wall time {time.perf_counter() - t_start:.1f} s" + (" (quick mode)" if quick else ""),
     )
     return BenchReport("Floor: what this machine permits a lock-step cycle over Zenoh", rows, notes,

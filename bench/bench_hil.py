@@ -34,8 +34,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+# The repository for hil, this folder for bench_floor, also when `hil bench` loads this by path.
+for _p in (str(REPO), str(REPO / "bench")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
 
@@ -124,14 +126,19 @@ def run(quick: bool = False) -> BenchReport:
         # stack is from it, and whether the goal is reachable here at all.
         from bench_floor import run as floor_run
 
-        ceiling = next(r.value for r in floor_run(quick=True).rows if r.name.startswith("ceiling"))
+        try:
+            ceiling = next(r.value for r in floor_run(quick=True).rows if r.name.startswith("ceiling"))
+        except Exception as exc:  # the rows measured so far must not be lost with it
+            ceiling = float("nan")
+            notes.append(f"the ceiling could not be measured: {type(exc).__name__}: {exc}")
         rows.append(BenchRow("ceiling of lock-step over Zenoh on this machine (bench_floor, same run)", ceiling,
                              "x real time", goal=">= 3 (the goal reachable here at all)", met=ceiling >= 3.0))
         rows.append(BenchRow("best lock-step over Zenoh against that ceiling", best, "x real time",
                              baseline=ceiling, baseline_name="ceiling (bare round trip + FMU step + kinematics)"))
         notes.append("ceiling = 1 ms / (bare zenoh-python round trip + FMU doStep + bare Pinocchio "
-                     "kinematics), medians of bench/bench_floor.py --quick in this run; the ratio of the "
-                     "last row is how many times slower than that floor the whole stack runs")
+                     "kinematics), medians of bench/bench_floor.py --quick in this run; the ratio of the row "
+                     "'best lock-step over Zenoh against that ceiling' is how many times slower than "
+                     "that floor the whole stack runs")
         pm = speeds["zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us"]
         rows.append(BenchRow("lock-step over Zenoh, lowlatency transport (default), CPU 1 / 0, PM QoS",
                              pm, "x real time", baseline=speeds[UNIVERSAL],

@@ -62,25 +62,9 @@ void hil_bench_region(hil_cycle_fn fn, long n) {
 
 # -- workloads: each builds its state, then returns a function doing one cycle ----------
 def _bare_kinematics() -> Callable[[], None]:
-    import numpy as np
-    import pinocchio as pin
+    from bench_controller import bare_kinematics_cycle
 
-    from hil.model import load_arm
-
-    arm = load_arm()
-    model, data, fid = arm.model, arm.model.createData(), arm.tool_frame_id
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    q, dq, z, rhs = np.zeros(6), 1e-3 * np.ones(6), np.zeros(6), np.ones(3)
-
-    def cycle() -> None:
-        pin.forwardKinematics(model, data, q, dq, z)
-        pin.computeJointJacobians(model, data)
-        pin.updateFramePlacement(model, data, fid)
-        J = pin.getFrameJacobian(model, data, fid, lwa)[:3]
-        pin.getFrameClassicalAcceleration(model, data, fid, lwa)
-        J.T @ np.linalg.solve(J @ J.T, rhs)
-
-    return cycle
+    return bare_kinematics_cycle()
 
 
 def _iftc_update() -> Callable[[], None]:

@@ -13,7 +13,7 @@ import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from recording_samples import T0_WALL, sample_frames
+from recording_samples import T0_WALL, damage_a_chunk, sample_frames
 
 from hil.errors import ConfigError, TruncatedRecordingError
 from hil.recording import (
@@ -410,11 +410,9 @@ def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
     iterator reaches it: the rest of the file is still read, the report says what broke."""
     full = tmp_path / "full.mcap"
     _many(full, 3000)
-    data = bytearray(full.read_bytes())
-    pos = len(data) // 3
-    data[pos] ^= 0xFF
+    data, pos = damage_a_chunk(full, 1 / 3)
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    bad.write_bytes(data)
     rec = open_recording(bad)
     assert rec.finished and rec.report.complete  # not known yet
     with caplog.at_level("WARNING", logger="hil.recording.reader"):
@@ -422,9 +420,17 @@ def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
     assert not rec.report.complete
     (dmg,) = rec.report.damage
     assert dmg.offset < pos and "damaged chunk at byte" in caplog.text
-    # Exactly what the scanning path recovers: every other chunk, in order.
-    assert got == [f.mono_ns for f in open_recording(bad, verify=True).iter_frames()]
+    # Exactly what the scanning path recovers: every other chunk, in order; the count of
+    # what was lost comes from the chunk's message index.
+    scanned = open_recording(bad, verify=True)
+    assert got == [f.mono_ns for f in scanned.iter_frames()]
     assert 0 < 3000 - len(got) < 400 and got == sorted(got)
+    # (messages: the frames and the recorder's own stats record)
+    assert rec.report.messages_recovered == scanned.report.messages_recovered >= len(got)
+    assert rec.report.chunks_recovered == scanned.report.chunks_recovered
     # Later passes read the same, without a second warning.
     caplog.clear()
     assert [f.mono_ns for f in rec.iter_frames()] == got and not caplog.text
+    # strict refuses it at once: the damage is looked for when the file is opened.
+    with pytest.raises(TruncatedRecordingError, match="damaged record at byte"):
+        open_recording(bad, strict=True)

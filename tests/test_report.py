@@ -227,12 +227,13 @@ def test_report_truncated_names_the_break(zenoh_run: Path, tmp_path: Path) -> No
 @pytest.mark.fmu
 def test_report_of_a_finished_file_with_a_damaged_chunk_names_it_and_covers_the_rest(
         zenoh_run: Path, tmp_path: Path) -> None:
+    from recording_samples import damage_a_chunk
+
     from hil.analysis.report import build_report, text_summary
 
-    data = bytearray((zenoh_run / "controller.mcap").read_bytes())
-    data[len(data) // 3] ^= 0xFF  # inside a chunk; footer and summary intact
+    data, _pos = damage_a_chunk(zenoh_run / "controller.mcap", 1 / 3)  # footer and summary intact
     bad = tmp_path / "controller.mcap"
-    bad.write_bytes(bytes(data))
+    bad.write_bytes(data)
     rep = build_report(bad, find_plant=False)
     assert rep.read.finished and not rep.read.complete and len(rep.read.damage) == 1
     assert rep.notes[0].startswith("recording is incomplete") and "damaged record at byte" in rep.notes[0]

@@ -384,7 +384,7 @@ def _open(path: Path, killed: bool) -> tuple[Recording | None, str, bool]:
     """(recording, note, ok): a survivor's file must be finished, a killed process's file
     readable to its last byte with only the missing footer as damage."""
     try:
-        rec = open_recording(path)
+        rec = open_recording(path, verify=True)  # every chunk's CRC, not only the framing
     except RecordingError as exc:
         return None, f"{path.name}: {exc}", False
     r = rec.report
@@ -822,7 +822,7 @@ def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
     counts: dict[tuple[str, str], int] = {}
     for name in ("controller", "plant"):
         try:
-            rec = open_recording(out / f"{name}.mcap")
+            rec = open_recording(out / f"{name}.mcap", verify=True)  # every chunk checked
             ok &= rec.report.complete
             if rec.report.complete:
                 counts.update(_channel_counts(out / f"{name}.mcap"))

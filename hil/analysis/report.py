@@ -144,12 +144,14 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
         notes.append(f"{len(ct.gaps)} gap(s) in the cycle records, first after cycle {ct.gaps[0][0]} "
                      f"({ct.gaps[0][1]} missing)")
     # Last, after every pass: a finished file's damaged chunk shows only when it is read.
+    head = []
     if not rec.report.complete:
-        notes.insert(0, f"recording is incomplete: {rec.report.describe()}; the report covers the "
-                        "readable part")
-    if prec is not rec and not prec.report.complete:
+        head.append(f"recording is incomplete: {rec.report.describe()}; the report covers the readable part")
+    if prec is not rec:
         plant_read = prec.report
-        notes.insert(1, f"plant recording is incomplete: {prec.report.describe()}")
+        if not prec.report.complete:
+            head.append(f"plant recording is incomplete: {prec.report.describe()}")
+    notes[:0] = head
     return Report(str(path), rec.report, info, ct, str(pp) if pp is not None and pt else None,
                   plant_read, pt, loads, metrics, m_note, events, dropped, tuple(notes),
                   time.perf_counter() - t_start, trace)

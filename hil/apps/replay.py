@@ -93,7 +93,7 @@ def run_check(args: argparse.Namespace) -> int:
     from hil.sensors import SensorSuite
     from hil.wirelog import control_view, wire_cycles
 
-    rec = open_recording(args.recording)
+    rec = open_recording(args.recording, verify=True)  # damage known before the warning below
     if not rec.report.complete:
         print(f"hil replay: warning: {rec.report.describe()}; checking the readable part",
               file=sys.stderr)
@@ -145,7 +145,7 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def run_play(args: argparse.Namespace) -> int:
-    rec = open_recording(args.recording)
+    rec = open_recording(args.recording, verify=True)  # damage known before the warning below
     if not rec.report.complete:
         print(f"hil replay: warning: {rec.report.describe()}; playing the readable part", file=sys.stderr)
     frames = select_frames(rec, parse_ids(args.ids), buses=args.bus,

@@ -18,9 +18,9 @@ record-by-record stream reads, which cost most of a report's time; a finished fi
 iterators also skip every chunk whose message index names none of the wanted channels.
 The output, order included, is what `make_reader().iter_messages(log_time_order=False)`
 gives (tested against it). A finished file is not checked when it is opened (that would cost
-a full read); if one of its chunks then turns out damaged, the iterator switches to the
-scanning path for the rest of the file: it skips that chunk, keeps reading after it,
-logs a warning and records the damage in `Recording.report`.
+a full read; `verify=True` and `strict=True` do check it); if one of its chunks then turns
+out damaged, the iterator skips it (then and in later passes), goes on with the next chunk
+the summary names, logs a warning and records the damage in `Recording.report`.
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ class _Break(Exception):
 
 
 # What a record with intact framing but bad content raises while parsed or decompressed
-# (lz4 raises RuntimeError, zstandard ZstdError, a ValueError subclass).
+# (lz4 raises RuntimeError, zstandard its own ZstdError).
 _CONTENT_ERRORS = (McapError, ValueError, struct.error, UnicodeDecodeError, KeyError, RuntimeError,
                    zstandard.ZstdError)
 
@@ -190,6 +190,10 @@ _CONTENT_ERRORS = (McapError, ValueError, struct.error, UnicodeDecodeError, KeyE
 def _chunk_bytes(chunk: Chunk, validate_crc: bool) -> bytes:
     """A chunk's records, decompressed (and checked against its CRC when asked)."""
     if chunk.compression == "zstd":
+        # A garbled frame header could ask for any size: refuse before allocating it.
+        size = zstandard.frame_content_size(chunk.data)
+        if size not in (-1, chunk.uncompressed_size):
+            raise McapError(f"zstd frame says {size} bytes, the chunk header {chunk.uncompressed_size}")
         data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
     elif chunk.compression == "lz4":
         data = lz4.frame.decompress(chunk.data)
@@ -236,6 +240,21 @@ def _split_chunk(chunk: Chunk, *, validate_crc: bool, wanted: frozenset[int] | N
             out.append(_RECORD_TYPES[op].read(ReadDataStream(io.BytesIO(data[body:end]))))
         off = end
     return out
+
+
+def _count_indexed(f: io.BufferedReader, index_offsets: dict[int, int], file_size: int) -> int | None:
+    """Messages a chunk held, from its MessageIndex records (None when one cannot be read)."""
+    total = 0
+    for off in index_offsets.values():
+        try:
+            op, _length, body = _read_record_at(f, off, file_size)
+            if op != Opcode.MESSAGE_INDEX or len(body) < 6:
+                return None
+            (n_bytes,) = struct.unpack_from("<I", body, 2)  # after the u16 channel id
+        except (_Break, struct.error, OSError):
+            return None
+        total += n_bytes // 16  # (u64 log time, u64 offset) per message
+    return total
 
 
 def _chunk_records(body: bytes) -> list[Any]:
@@ -313,6 +332,8 @@ class Recording:
         self.path = path
         self.report = report
         self._scan = scan
+        self._chunks: list[tuple[int, frozenset[int] | None, dict[int, int]]]
+        self._bad_chunks: set[int] = set()  # offsets of a finished file's chunks found damaged
         if scan is None:
             with open(path, "rb") as f:
                 reader = make_reader(f)
@@ -320,16 +341,17 @@ class Recording:
                 assert summary is not None
                 self.schemas = dict(summary.schemas)
                 self.channels = dict(summary.channels)
-                # (offset, channel ids it holds; None: no message index) of every chunk, in file order.
-                self._chunks: list[tuple[int, frozenset[int] | None]] | None = sorted(
-                    (ci.chunk_start_offset, frozenset(ci.message_index_offsets) or None)
-                    for ci in summary.chunk_indexes) or None
+                # Every chunk in the summary's order (mcap's reader's order): its offset, the
+                # channel ids its message index names (None: it has none) and where those
+                # MessageIndex records are.
+                self._chunks = [(ci.chunk_start_offset, frozenset(ci.message_index_offsets) or None,
+                                 dict(ci.message_index_offsets)) for ci in summary.chunk_indexes]
                 self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self.attachments = list(reader.iter_attachments())
                 h = reader.get_header()
                 self.profile, self.library = h.profile, h.library
         else:
-            self._chunks = None
+            self._chunks = []
             self.schemas = dict(scan.schemas)
             self.channels = dict(scan.channels)
             self.metadata = {m.name: dict(m.metadata) for m in scan.metadata}
@@ -354,51 +376,47 @@ class Recording:
         channels = self.channels
         size = self.report.file_size
         if self._scan is None:
-            if self._chunks is None:  # a finished file without chunks: mcap's own reader
-                with open(self.path, "rb") as f:
-                    for _schema, channel, message in make_reader(f).iter_messages(
-                            topics=list(wanted) if wanted is not None else None, log_time_order=False):
-                        yield channel, message
-                return
             with open(self.path, "rb") as f:
-                for offset, held in self._chunks:
-                    if ids is not None and held is not None and held.isdisjoint(ids):
+                for offset, held, index_offsets in self._chunks:
+                    if offset in self._bad_chunks or (ids is not None and held is not None
+                                                      and held.isdisjoint(ids)):
                         continue
                     try:
                         _op, _length, body = _read_record_at(f, offset, size)
                         chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
                         msgs = _split_chunk(chunk, validate_crc=True, wanted=ids, messages_only=True)
                     except (_Break, *_CONTENT_ERRORS) as exc:
-                        self._switch_to_scan(offset, exc)
-                        yield from self._iter_scanned(ids, after=offset)
-                        return
+                        self._note_bad_chunk(f, offset, index_offsets, exc)
+                        continue
                     for m in msgs:
                         ch = channels.get(m.channel_id)
                         if ch is not None:
                             yield ch, m
             return
-        yield from self._iter_scanned(ids, after=-1)
+        yield from self._iter_scanned(ids)
 
-    def _switch_to_scan(self, offset: int, exc: BaseException) -> None:
-        """A finished file's chunk failed to read: from now on, read this file as a scan."""
-        sc = _scan(self.path)
-        if not any(d.offset == offset for d in sc.damage):  # e.g. a chunk index pointing nowhere
-            sc.damage.insert(0, Damage(offset, f"chunk named by the summary: {type(exc).__name__}: {exc}"))
-        self._scan = sc
-        self.report = dataclasses.replace(self.report, messages_recovered=sc.messages, chunks_recovered=sc.chunks,
-                                          damage=tuple(sc.damage))
-        log.warning("%s: damaged chunk at byte %d (%s: %s); reading on past it: %s", self.path, offset,
-                    type(exc).__name__, exc, self.report.describe())
+    def _note_bad_chunk(self, f: io.BufferedReader, offset: int, index_offsets: dict[int, int],
+                        exc: BaseException) -> None:
+        """A finished file's chunk failed to read: skip it from now on, and say so in `report`
+        (the summary still knows every other chunk, so reading goes on after it)."""
+        self._bad_chunks.add(offset)
+        lost = _count_indexed(f, index_offsets, self.report.file_size)
+        r = self.report
+        reason = f"chunk: {type(exc).__name__}: {exc}"
+        self.report = dataclasses.replace(
+            r, chunks_recovered=r.chunks_recovered - 1, damage=(*r.damage, Damage(offset, reason)),
+            messages_recovered=r.messages_recovered - (lost or 0))
+        log.warning("%s: damaged chunk at byte %d (%s: %s)%s; reading on past it", self.path, offset,
+                    type(exc).__name__, exc,
+                    f", {lost} messages lost" if lost is not None else ", its message count unknown")
 
-    def _iter_scanned(self, ids: frozenset[int] | None, after: int) -> Iterator[tuple[Channel, Message]]:
-        """Messages of the scanned file's readable records that start after byte `after`."""
+    def _iter_scanned(self, ids: frozenset[int] | None) -> Iterator[tuple[Channel, Message]]:
+        """Messages of the scanned file's readable records, in file order."""
         assert self._scan is not None
         channels = self.channels
         size = self.report.file_size
         with open(self.path, "rb") as f:
             for offset, is_chunk in self._scan.message_sources:
-                if offset <= after:
-                    continue
                 _op, length, body = _read_record_at(f, offset, size)
                 if is_chunk:
                     records = _split_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc=True,
@@ -475,16 +493,19 @@ def _is_finished(path: str) -> bool:
 def open_recording(path: str | os.PathLike[str], *, strict: bool = False, verify: bool = False) -> Recording:
     """Open a recording.
 
-    Finished files use the indexed reader (fast). Otherwise (or with `verify=True`, which
-    also checks every chunk's CRC) the file is scanned record by record: `strict=True`
-    raises TruncatedRecordingError naming the byte offset where it breaks; the default
-    (lenient) returns a Recording of what is readable, with `report` saying what was lost.
+    Finished files use the indexed reader (fast): a damaged chunk then shows only when an
+    iterator reaches it (skipped, logged, added to `report`). Otherwise, or with
+    `verify=True` (which also checks every chunk's CRC up front) or `strict=True`, the file is
+    scanned record by record: `strict=True` raises TruncatedRecordingError naming the byte
+    offset where it breaks or the first damaged record; the default (lenient) returns a
+    Recording of what is readable, with `report` saying what was lost.
     """
     p = os.fspath(path)
     if not os.path.isfile(p):
         raise RecordingError(f"recording {p} does not exist")
     size = os.path.getsize(p)
-    if not verify and _is_finished(p):
+    # strict: the caller refuses any damage, so it must be known now, not mid-iteration.
+    if not verify and not strict and _is_finished(p):
         with open(p, "rb") as f:
             summary = make_reader(f).get_summary()
             assert summary is not None
@@ -517,7 +538,8 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     """
     if os.path.abspath(src) == os.path.abspath(dst):
         raise RecordingError(f"recover: source and destination are the same file {src}")
-    rec = open_recording(src, strict=False)
+    # Scanned: the "recovered" metadata below must say what was lost before it is read.
+    rec = open_recording(src, verify=True)
     with open(dst, "wb") as out:
         w = Writer(out, chunk_size=chunk_size, compression=CompressionType.LZ4, index_types=IndexType.ALL)
         w.start(profile=rec.profile, library=rec.library or "hil-iftc recover")
