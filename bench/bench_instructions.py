@@ -260,8 +260,9 @@ def run(quick: bool = False) -> BenchReport:
         f"cycles, minus the region's own cost per call ({overhead:.0f} instructions, an empty callback)",
         f"repeatability: the codec workload run twice gave {ipc['zenoh_codec']:.0f} and {again:.0f} "
         f"instructions per cycle",
-        "ratio column = baseline / value; counts repeat run to run for the same code, which is what "
-        "makes them usable for before/after comparisons on this VM (its wall times vary 2-3x)",
+        "ratio column = baseline / value; counts repeat exactly within a run and within ~0.2 % between "
+        "runs of the same code, which makes them usable for before/after comparisons on this VM (its "
+        "wall times vary 2-3x)",
         f"benchmark wall time {time.perf_counter() - t0:.0f} s" + (" (quick mode)" if quick else ""),
     )
     return BenchReport("Instructions per cycle (valgrind)", rows, notes)
