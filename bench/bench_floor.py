@@ -227,15 +227,16 @@ def _get(q: Queue, ping: Any, timeout_s: float) -> Any:
 
 
 def fmu_step_us(n: int) -> np.ndarray:
+    from bench_fmu import LIGHT_CONTACT_ENV, LIGHT_CONTACT_PARAMS, LIGHT_CONTACT_TAU_NM
+
     from hil.fmu import ArmFmu
     from plant_fmu.build import ensure_built
 
-    tau = np.array([0.0, 185.0, 60.0, 0.0, 0.0, 0.0])
+    tau = np.array(LIGHT_CONTACT_TAU_NM)
     out = np.empty(n, dtype=np.int64)
     clock = time.perf_counter_ns
-    # Light contact, as in bench_fmu: every RK4 stage takes the contact branch.
-    with ArmFmu(ensure_built(), parameters={"env_material_side": -1}) as fmu:
-        fmu.set_environment(-0.14, 0.0, 1000.0, 2.0)
+    with ArmFmu(ensure_built(), parameters=LIGHT_CONTACT_PARAMS) as fmu:
+        fmu.set_environment(*LIGHT_CONTACT_ENV)
         for _ in range(50):
             fmu.step(tau, 1e-3)
         for i in range(n):

@@ -25,6 +25,11 @@ from hil.pyplant import PyArmPlant  # noqa: E402
 
 DT_S = 1e-3
 GOAL_RTF = 20.0
+# The benchmark case (bench_floor and bench_instructions step the same one): a hanging arm
+# in light contact, so every RK4 stage evaluates the contact branch.
+LIGHT_CONTACT_PARAMS = {"env_material_side": -1}
+LIGHT_CONTACT_ENV = (-0.14, 0.0, 1000.0, 2.0)  # surface m, its rate m/s, K_e N/m, B_e N.s/m
+LIGHT_CONTACT_TAU_NM = (0.0, 185.0, 60.0, 0.0, 0.0, 0.0)
 
 
 def _time_steps(step: object, n: int, tau: np.ndarray) -> LatencyStats:
@@ -45,19 +50,18 @@ def run(quick: bool = False) -> BenchReport:
     n_fmu = 1000 if quick else 10000
     n_py = 100 if quick else 1000
     warm = 50
-    # A hanging arm in light contact: every stage evaluates the contact branch.
-    params = {"env_material_side": -1}
-    tau = np.array([0.0, 185.0, 60.0, 0.0, 0.0, 0.0])
+    params = LIGHT_CONTACT_PARAMS
+    tau = np.array(LIGHT_CONTACT_TAU_NM)
 
     with ArmFmu(path, parameters=params) as fast:
-        fast.set_environment(-0.14, 0.0, 1000.0, 2.0)
+        fast.set_environment(*LIGHT_CONTACT_ENV)
         for _ in range(warm):
             fast.step(tau, DT_S)
         st_fast = _time_steps(lambda u: fast.step(u, DT_S), n_fmu, tau)
 
     # fmpy's high-level calls on a second instance (the per-call Python wrappers and lists).
     with ArmFmu(path, parameters=params, instance_name="hl") as hl:
-        hl.set_environment(-0.14, 0.0, 1000.0, 2.0)
+        hl.set_environment(*LIGHT_CONTACT_ENV)
         fmu = hl._fmu
         vr_tau = [hl._vars[f"tau_{i}"].valueReference for i in range(1, 7)]
         vr_out = [hl._vars[n].valueReference for n in OUTPUT_NAMES]
@@ -74,7 +78,7 @@ def run(quick: bool = False) -> BenchReport:
         st_hl = _time_steps(hl_step, n_fmu, tau)
 
     py = PyArmPlant(parameters=params)
-    py.set_environment(-0.14, 0.0, 1000.0, 2.0)
+    py.set_environment(*LIGHT_CONTACT_ENV)
     for _ in range(5):
         py.step(tau, DT_S)
     st_py = _time_steps(lambda u: py.step(u, DT_S), n_py, tau)

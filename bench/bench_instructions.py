@@ -68,38 +68,36 @@ def _bare_kinematics() -> Callable[[], None]:
 
 
 def _iftc_update() -> Callable[[], None]:
+    import itertools
+
     import numpy as np
+    from bench_controller import _measurements
 
     from controller import make_controller
     from hil.model import load_arm
     from hil.scenario import load_scenario
-    from hil.sensors import Measurement
 
     sc = load_scenario("plane_4_1")
     ctrl = make_controller("iftc", sc.controller, load_arm(), sc.scenario.period_s)
-    rng = np.random.default_rng(0)
-    w = np.array([0.0, -10.0, 0.0, 0.0, 0.0, 0.0])
-    tau = np.array([0.0, 186.0, 0.5, 0.0, 0.0, 0.0])
-    k = [0]
+    # bench_controller's measurement stream, made before the region: only update() is counted.
+    ms = itertools.cycle(_measurements(2000, np.zeros(6)))
 
     def cycle() -> None:
-        m = Measurement(k[0] * 1_000_000, 1e-5 * rng.standard_normal(6), 1e-3 * rng.standard_normal(6),
-                        w + 0.05 * rng.standard_normal(6), tau)
-        ctrl.update(m)
-        k[0] += 1
+        ctrl.update(next(ms))
 
     return cycle
 
 
 def _fmu_step() -> Callable[[], None]:
     import numpy as np
+    from bench_fmu import LIGHT_CONTACT_ENV, LIGHT_CONTACT_PARAMS, LIGHT_CONTACT_TAU_NM
 
     from hil.fmu import ArmFmu
     from plant_fmu.build import ensure_built
 
-    fmu = ArmFmu(ensure_built(), parameters={"env_material_side": -1})
-    fmu.set_environment(-0.14, 0.0, 1000.0, 2.0)
-    tau = np.array([0.0, 185.0, 60.0, 0.0, 0.0, 0.0])
+    fmu = ArmFmu(ensure_built(), parameters=LIGHT_CONTACT_PARAMS)
+    fmu.set_environment(*LIGHT_CONTACT_ENV)
+    tau = np.array(LIGHT_CONTACT_TAU_NM)
 
     def cycle() -> None:
         fmu.step(tau, 1e-3)

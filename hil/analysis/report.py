@@ -98,7 +98,6 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     if pp is not None and not pcycles:
         say(f"reading {pp}")
         prec = open_recording(pp)
-        plant_read = prec.report
         pcycles = list(prec.plant_cycles())
     if pcycles:
         say("plant turnaround")
@@ -148,7 +147,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     if not rec.report.complete:
         head.append(f"recording is incomplete: {rec.report.describe()}; the report covers the readable part")
     if prec is not rec:
-        plant_read = prec.report
+        plant_read = prec.report  # read last: a damaged chunk found while reading updates it
         if not prec.report.complete:
             head.append(f"plant recording is incomplete: {prec.report.describe()}")
     notes[:0] = head

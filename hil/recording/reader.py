@@ -209,11 +209,11 @@ def _chunk_bytes(chunk: Chunk, validate_crc: bool) -> bytes:
     return data
 
 
-def _split_chunk(chunk: Chunk, *, validate_crc: bool, wanted: frozenset[int] | None = None,
+def _split_chunk(body: bytes, *, validate_crc: bool, wanted: frozenset[int] | None = None,
                  messages_only: bool = False) -> list[Any]:
-    """The chunk's Message records (of `wanted` channel ids, or all) and, unless
-    `messages_only`, its Schema and Channel records, in record order."""
-    data = _chunk_bytes(chunk, validate_crc)
+    """The Message records (of `wanted` channel ids, or all) of the chunk record whose body
+    is `body`, and unless `messages_only` its Schema and Channel records, in record order."""
+    data = _chunk_bytes(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc)
     out: list[Any] = []
     end_all = len(data)
     off = 0
@@ -223,8 +223,8 @@ def _split_chunk(chunk: Chunk, *, validate_crc: bool, wanted: frozenset[int] | N
         if off + head.size > end_all:
             raise McapError(f"chunk record header cut at byte {off} of {end_all}")
         op, length = head.unpack_from(data, off)
-        body = off + head.size
-        end = body + length
+        rec = off + head.size  # the record's own body
+        end = rec + length
         if end > end_all:
             raise McapError(f"chunk record (opcode 0x{op:02x}) at byte {off} runs {end - end_all} "
                             f"bytes past the chunk's end")
@@ -232,12 +232,12 @@ def _split_chunk(chunk: Chunk, *, validate_crc: bool, wanted: frozenset[int] | N
             if length < msg_head.size:
                 raise McapError(f"message record at chunk byte {off}: {length} bytes, "
                                 f"shorter than its {msg_head.size}-byte header")
-            ch, seq, log_t, pub_t = msg_head.unpack_from(data, body)
+            ch, seq, log_t, pub_t = msg_head.unpack_from(data, rec)
             if wanted is None or ch in wanted:
                 out.append(Message(channel_id=ch, sequence=seq, log_time=log_t, publish_time=pub_t,
-                                   data=data[body + msg_head.size:end]))
+                                   data=data[rec + msg_head.size:end]))
         elif not messages_only and op in (Opcode.SCHEMA, Opcode.CHANNEL):
-            out.append(_RECORD_TYPES[op].read(ReadDataStream(io.BytesIO(data[body:end]))))
+            out.append(_RECORD_TYPES[op].read(ReadDataStream(io.BytesIO(data[rec:end]))))
         off = end
     return out
 
@@ -257,11 +257,6 @@ def _count_indexed(f: io.BufferedReader, index_offsets: dict[int, int], file_siz
     return total
 
 
-def _chunk_records(body: bytes) -> list[Any]:
-    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-    return _split_chunk(chunk, validate_crc=True)
-
-
 def _scan(path: str) -> _Scan:
     sc = _Scan()
     file_size = os.path.getsize(path)
@@ -279,7 +274,7 @@ def _scan(path: str) -> _Scan:
             nxt = offset + _REC_HEAD.size + length
             try:
                 if opcode == Opcode.CHUNK:
-                    records = _chunk_records(body)
+                    records = _split_chunk(body, validate_crc=True)
                     n = 0
                     for r in records:
                         if isinstance(r, Message):
@@ -332,7 +327,7 @@ class Recording:
         self.path = path
         self.report = report
         self._scan = scan
-        self._chunks: list[tuple[int, frozenset[int] | None, dict[int, int]]]
+        self._chunks: list[tuple[int, dict[int, int]]]
         self._bad_chunks: set[int] = set()  # offsets of a finished file's chunks found damaged
         if scan is None:
             with open(path, "rb") as f:
@@ -341,11 +336,10 @@ class Recording:
                 assert summary is not None
                 self.schemas = dict(summary.schemas)
                 self.channels = dict(summary.channels)
-                # Every chunk in the summary's order (mcap's reader's order): its offset, the
-                # channel ids its message index names (None: it has none) and where those
-                # MessageIndex records are.
-                self._chunks = [(ci.chunk_start_offset, frozenset(ci.message_index_offsets) or None,
-                                 dict(ci.message_index_offsets)) for ci in summary.chunk_indexes]
+                # Every chunk in the summary's order (mcap's reader's order): its offset and
+                # its MessageIndex records' offsets by channel id (empty: no message index).
+                self._chunks = [(ci.chunk_start_offset, dict(ci.message_index_offsets))
+                                for ci in summary.chunk_indexes]
                 self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self.attachments = list(reader.iter_attachments())
                 h = reader.get_header()
@@ -371,20 +365,19 @@ class Recording:
         return s.name if s is not None else ""
 
     def iter_raw(self, topics: Iterable[str] | None = None) -> Iterator[tuple[Channel, Message]]:
-        wanted = set(topics) if topics is not None else None
+        wanted = None if topics is None else set(topics)
         ids = None if wanted is None else frozenset(i for i, c in self.channels.items() if c.topic in wanted)
         channels = self.channels
         size = self.report.file_size
         if self._scan is None:
             with open(self.path, "rb") as f:
-                for offset, held, index_offsets in self._chunks:
-                    if offset in self._bad_chunks or (ids is not None and held is not None
-                                                      and held.isdisjoint(ids)):
+                for offset, index_offsets in self._chunks:
+                    if offset in self._bad_chunks or (ids is not None and index_offsets
+                                                      and ids.isdisjoint(index_offsets)):
                         continue
                     try:
                         _op, _length, body = _read_record_at(f, offset, size)
-                        chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-                        msgs = _split_chunk(chunk, validate_crc=True, wanted=ids, messages_only=True)
+                        msgs = _split_chunk(body, validate_crc=True, wanted=ids, messages_only=True)
                     except (_Break, *_CONTENT_ERRORS) as exc:
                         self._note_bad_chunk(f, offset, index_offsets, exc)
                         continue
@@ -419,8 +412,7 @@ class Recording:
             for offset, is_chunk in self._scan.message_sources:
                 _op, length, body = _read_record_at(f, offset, size)
                 if is_chunk:
-                    records = _split_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc=True,
-                                           wanted=ids, messages_only=True)
+                    records = _split_chunk(body, validate_crc=True, wanted=ids, messages_only=True)
                 else:
                     records = [Message.read(ReadDataStream(io.BytesIO(body)), length)]
                 for r in records:
