@@ -172,7 +172,7 @@ def _ctx() -> Any:
 
 def zenoh_rtt(p: Placement, n: int, warmup: int) -> tuple[np.ndarray, str]:
     """Raw Zenoh round trips [us] for one placement, and what PM QoS did."""
-    from hil.rt import hold_cpu_dma_latency, release_cpu_dma_latency
+    from hil.control.rt import hold_cpu_dma_latency, release_cpu_dma_latency
     from hil.transport.zenoh_config import free_tcp_port
 
     qos = "not requested"
@@ -229,7 +229,7 @@ def _get(q: Queue, ping: Any, timeout_s: float) -> Any:
 def fmu_step_us(n: int) -> np.ndarray:
     from bench_fmu import LIGHT_CONTACT_ENV, LIGHT_CONTACT_PARAMS, LIGHT_CONTACT_TAU_NM
 
-    from hil.fmu import ArmFmu
+    from hil.plant.fmu import ArmFmu
     from plant_fmu.build import ensure_built
 
     tau = np.array(LIGHT_CONTACT_TAU_NM)

@@ -1,8 +1,8 @@
 """Benchmark: one 1 ms doStep of the arm FMU (10 RK4 sub-steps) vs the same plant in Python.
 
 Measures, in one run and process: the per-cycle cost (set 6 torques, doStep 1 ms, get all
-outputs) through `hil.fmu.ArmFmu`'s ctypes fast path and through fmpy's high-level
-`FMU2Slave` calls, the resulting real-time factor, and `hil.pyplant.PyArmPlant` (Pinocchio
+outputs) through `hil.plant.fmu.ArmFmu`'s ctypes fast path and through fmpy's high-level
+`FMU2Slave` calls, the resulting real-time factor, and `hil.plant.pyplant.PyArmPlant` (Pinocchio
 from Python, identical physics) as the baseline. The issue's goal: >= 20x real time.
 Run: `python bench/bench_fmu.py [--quick]` or `hil bench fmu`.
 """
@@ -20,8 +20,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
-from hil.fmu import OUTPUT_NAMES, ArmFmu  # noqa: E402
-from hil.pyplant import PyArmPlant  # noqa: E402
+from hil.plant.fmu import OUTPUT_NAMES, ArmFmu  # noqa: E402
+from hil.plant.pyplant import PyArmPlant  # noqa: E402
 
 DT_S = 1e-3
 GOAL_RTF = 20.0

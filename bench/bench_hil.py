@@ -19,7 +19,7 @@ step + kinematics).
 
     python bench/bench_hil.py [--quick]
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 

@@ -92,7 +92,7 @@ def _fmu_step() -> Callable[[], None]:
     import numpy as np
     from bench_fmu import LIGHT_CONTACT_ENV, LIGHT_CONTACT_PARAMS, LIGHT_CONTACT_TAU_NM
 
-    from hil.fmu import ArmFmu
+    from hil.plant.fmu import ArmFmu
     from plant_fmu.build import ensure_built
 
     fmu = ArmFmu(ensure_built(), parameters=LIGHT_CONTACT_PARAMS)
@@ -110,10 +110,10 @@ def _closed_loop() -> Callable[[], None]:
 
     from controller import make_controller
     from hil.apps.sim import make_plant
-    from hil.closed_loop import environment_at
     from hil.model import load_arm
     from hil.scenario import load_scenario
     from hil.sensors import SensorSuite
+    from hil.sim.closed_loop import environment_at
 
     sc = load_scenario("plane_4_1")
     arm = load_arm()
@@ -126,7 +126,7 @@ def _closed_loop() -> Callable[[], None]:
     state = {"k": 0, "y": y, "tq": sensors.zero_torque_wire()}
 
     def cycle() -> None:
-        # The steps of hil.closed_loop.run_closed_loop's cycle, in its order.
+        # The steps of hil.sim.closed_loop.run_closed_loop's cycle, in its order.
         k = state["k"]
         ek = environment_at(sc.environment, k * period_s)
         plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,  # type: ignore[attr-defined]

@@ -14,7 +14,7 @@ on loopback, alternating, and reads back the controller's recording:
 The guest CPU is emulated (TCG, no KVM), 10-100x slower than the host: absolute numbers
 mean little, the vcan / Zenoh ratio (same guest, same run) is the result.
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 

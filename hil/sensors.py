@@ -1,6 +1,6 @@
 """Drive and sensor models: what goes on the wire (integers) and how the controller decodes it.
 
-Shared by the in-process closed loop (`hil/closed_loop.py`) and, later, the plant and
+Shared by the in-process closed loop (`hil/sim/closed_loop.py`) and, later, the plant and
 controller processes of the HIL, so both sides quantize exactly alike (contracts.md §3).
 - Encoders: position as integer counts (counts per revolution, joint side or motor side
   through the URDF gear ratio, sign kept), velocity as integer counts/s.

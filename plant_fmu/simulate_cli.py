@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.fmu import ArmFmu, PlantOutputs
+from hil.plant.fmu import ArmFmu, PlantOutputs
 
 CASES = ("free-fall", "hold", "energy", "contact")
 

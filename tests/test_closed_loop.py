@@ -9,11 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from hil.closed_loop import environment_at, run_closed_loop
 from hil.errors import SafetyStop
 from hil.model import ArmModel
 from hil.scenario import EnvironmentConfig, SensorConfig, TorqueConfig
 from hil.sensors import Measurement, SensorSuite
+from hil.sim.closed_loop import environment_at, run_closed_loop
 
 
 @dataclass(frozen=True)

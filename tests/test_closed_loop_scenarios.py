@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from controller import make_controller
-from hil.closed_loop import Trace, run_closed_loop
-from hil.fmu import ArmFmu
-from hil.metrics import contact_force_n
+from hil.analysis.metrics import contact_force_n
 from hil.model import ArmModel, load_arm
+from hil.plant.fmu import ArmFmu
 from hil.scenario import Scenario, load_scenario, parse_overrides, plant_parameters
 from hil.sensors import SensorSuite
+from hil.sim.closed_loop import Trace, run_closed_loop
 
 pytestmark = [pytest.mark.slow, pytest.mark.fmu]
 

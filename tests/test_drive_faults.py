@@ -8,7 +8,6 @@ from collections import deque
 
 import can
 
-from hil.faults import FaultPlan, FaultRule, FaultyBus
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State as S
 from hil.fieldbus.drive import (
@@ -19,6 +18,7 @@ from hil.fieldbus.drive import (
     JointSample,
     consumer_heartbeat_entry,
 )
+from hil.transport.faults import FaultPlan, FaultRule, FaultyBus
 
 MS = 1_000_000
 MASTER = 0x7F

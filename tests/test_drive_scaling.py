@@ -21,15 +21,15 @@ import pytest
 from drive_server import DriveServer
 
 from controller import make_controller
-from hil.busset import BusSet
-from hil.controller_node import ControllerNode
+from hil.control.node import ControllerNode
 from hil.errors import ConfigError
 from hil.fieldbus.drive import DriveConfig, EmulatedDrive, u32_ratio
 from hil.fieldbus.layout import load_layout
 from hil.model import load_arm
-from hil.plant_node import drive_configs
+from hil.plant.node import drive_configs
 from hil.scenario import load_scenario
 from hil.sensors import SensorSuite
+from hil.transport.busset import BusSet
 
 SCENARIO = "plane_4_1"
 

@@ -12,12 +12,12 @@ import can
 import numpy as np
 import pytest
 
-from hil.busset import BusSet
 from hil.model import load_arm
 from hil.recording import Recorder, open_recording
 from hil.scenario import load_scenario
 from hil.sensors import INT16_MAX, INT32_MAX, SensorSuite
 from hil.transport import zenoh_bus as zb
+from hil.transport.busset import BusSet
 from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
 
 

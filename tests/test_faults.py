@@ -1,4 +1,4 @@
-"""Fault injection (`hil.faults`): each fault kind, seeding, events, the TOML plan format."""
+"""Fault injection (`hil.transport.faults`): each fault kind, seeding, events, the TOML plan format."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import can
 import pytest
 
 from hil.errors import ConfigError
-from hil.faults import FaultEvent, FaultPlan, FaultRule, FaultyBus
 from hil.fieldbus import pdo
+from hil.transport.faults import FaultEvent, FaultPlan, FaultRule, FaultyBus
 
 
 class ListBus(can.BusABC):

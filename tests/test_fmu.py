@@ -21,8 +21,8 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
 from hil.errors import FmuError
-from hil.fmu import ArmFmu
 from hil.model import ArmModel, load_arm
+from hil.plant.fmu import ArmFmu
 
 pytestmark = pytest.mark.fmu
 

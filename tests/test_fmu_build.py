@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 import plant_fmu.build as fb
-from hil.fmu import ArmFmu
 from hil.model import load_arm
+from hil.plant.fmu import ArmFmu
 
 pytestmark = pytest.mark.fmu
 

@@ -1,6 +1,6 @@
 """The two-process HIL against the in-process closed loop: bit for bit, per transport.
 
-`hil run` in lock-step mode must reproduce `hil.closed_loop` exactly: the same torque
+`hil run` in lock-step mode must reproduce `hil.sim.closed_loop` exactly: the same torque
 commands (0x6071 per-mille) and the same joint positions (0x6064 counts) on the wire, cycle
 for cycle, read back from the controller's and the plant's MCAP recordings. The virtual
 transport runs both nodes as threads of this process; Zenoh runs them as two processes on
@@ -17,15 +17,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.analysis.wirelog import control_view, wire_cycles
 from hil.apps import run as run_app
 from hil.apps.sim import run_one
-from hil.closed_loop import Trace
 from hil.fieldbus.layout import load_layout
 from hil.model import load_arm
 from hil.recording.reader import open_recording
 from hil.scenario import load_scenario
 from hil.sensors import SensorSuite
-from hil.wirelog import control_view, wire_cycles
+from hil.sim.closed_loop import Trace
 
 pytestmark = pytest.mark.fmu
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hil.closed_loop import Trace
-from hil.metrics import compute_metrics, markdown_table
+from hil.analysis.metrics import compute_metrics, markdown_table
+from hil.sim.closed_loop import Trace
 
 
 def _trace(t: np.ndarray, force_n: np.ndarray, pen: np.ndarray, tau: np.ndarray, sat: np.ndarray) -> Trace:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.fmu import ArmFmu
-from hil.pyplant import PyArmPlant, substeps
+from hil.plant.fmu import ArmFmu
+from hil.plant.pyplant import PyArmPlant, substeps
 
 
 def test_substeps_tolerates_float_ratio() -> None:

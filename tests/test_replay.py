@@ -150,14 +150,14 @@ def test_check_controller_kind_from_metadata_or_option(zenoh_run: Path, tmp_path
 @pytest.mark.fmu
 def test_check_tampered_frame(zenoh_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from hil.analysis.context import run_info
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.recording import open_recording
-    from hil.wirelog import control_view, wire_cycles
 
     src = zenoh_run / "controller.mcap"
     r = open_recording(src)
     view = control_view(wire_cycles(r, run_info(r).layout, "controller"))  # type: ignore[arg-type]
     dst = tmp_path / "tampered.mcap"
-    # u_k travels in the command frame of group first_group + k + 1 (hil.wirelog).
+    # u_k travels in the command frame of group first_group + k + 1 (hil.analysis.wirelog).
     old, new = _tamper(src, dst, view.first_group + TAMPER_CYCLE + 1, TAMPER_JOINT, 25)
     json_out = tmp_path / "diff.json"
     assert _replay([str(dst), "--check", "--controller", "iftc", "-q", "--json", str(json_out)]) == 1
@@ -179,11 +179,11 @@ def test_check_changed_gain(zenoh_run: Path, tmp_path: Path) -> None:
     from controller import make_controller
     from hil.analysis.context import run_info
     from hil.analysis.replay import replay_commands, velocity_from_position
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.apps._common import load_arms
     from hil.recording import open_recording
     from hil.scenario import parse_overrides
     from hil.sensors import SensorSuite
-    from hil.wirelog import control_view, wire_cycles
 
     src = zenoh_run / "controller.mcap"
     r = open_recording(src)

@@ -1,4 +1,4 @@
-"""Tests of hil.rt: the loop's scheduling logic on a fake clock, and the real-time setup.
+"""Tests of hil.control.rt: the loop's scheduling logic on a fake clock, and the real-time setup.
 
 Timing on this VM is noisy, so the logic (deadline grid, overrun detection and skipping,
 no drift, stats) is checked on an injected fake clock with exact expected values; the only
@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
-from hil.rt import (
+from hil.control.rt import (
     CycleTiming,
     FixedPeriodLoop,
     GcPause,
@@ -30,6 +29,7 @@ from hil.rt import (
     get_timer_slack_ns,
     make_sleep_until,
 )
+from hil.errors import ConfigError
 
 P = 1_000_000  # 1 ms period, ns
 T0 = 10_000_000_000  # fake clock origin, ns
@@ -330,7 +330,7 @@ def test_timer_slack_applies_in_this_thread() -> None:
 
 _CHILD = textwrap.dedent("""
     import json, os, resource, sys
-    from hil.rt import RtConfig, RtSetupError, apply_process_rt, get_timer_slack_ns
+    from hil.control.rt import RtConfig, RtSetupError, apply_process_rt, get_timer_slack_ns
     from hil.procstats import read_status
     drop = sys.argv[1] == "drop"
     if drop:
@@ -396,7 +396,7 @@ def test_privileged_setup_applies_every_step_as_root() -> None:
 def test_pm_qos_request_is_written_held_and_refused_clearly(tmp_path: Path) -> None:
     """The PM QoS request is the int32 cyclictest writes; a device that cannot be opened is
     reported (not raised) with what to do."""
-    from hil import rt
+    from hil.control import rt
 
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")

@@ -12,7 +12,7 @@ classical layout `canbusload`) listen on the same vcan interfaces. The tests the
 - candump's log equals, frame for frame and in order, what the project recorded in MCAP
   and exports with `hil export --to x.log`;
 - `cantools decode` with the project's DBC gives the same positions / F/T counts as the
-  MCAP's decoded channels, and the same torque commands as `hil.wirelog`;
+  MCAP's decoded channels, and the same torque commands as `hil.analysis.wirelog`;
 - canbusload (worst-case stuffing, the project's formula) counts the same frames and bits
   as the project, and its load per control cycle is the layout's figure within 3 %.
 
@@ -40,9 +40,9 @@ import numpy as np
 import pytest
 
 if TYPE_CHECKING:
-    from hil.closed_loop import Trace
+    from hil.analysis.wirelog import ControlView
     from hil.scenario import Scenario
-    from hil.wirelog import ControlView
+    from hil.sim.closed_loop import Trace
 
 pytestmark = pytest.mark.vcan
 
@@ -298,9 +298,9 @@ def reference() -> Iterator[tuple[Scenario, Trace]]:
 
 
 def _view(run: HilRun, process: str = "controller") -> ControlView:
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.fieldbus.layout import load_layout
     from hil.recording.reader import open_recording
-    from hil.wirelog import control_view, wire_cycles
 
     rec = open_recording(run.out / f"{process}.mcap")
     return control_view(wire_cycles(rec, load_layout(run.layout, check=False), process))
@@ -484,7 +484,7 @@ def test_cantools_decode_matches_recorded_signals(fd_run: HilRun) -> None:
 
     dbc = REPO / "hil" / "data" / "canfd_1bus.dbc"
     decoded = _cantools_decode(dbc, fd_run.candump)  # type: ignore[arg-type]
-    # Group by the FD command frame (it is also the SYNC), as hil.wirelog does.
+    # Group by the FD command frame (it is also the SYNC), as hil.analysis.wirelog does.
     groups: list[dict[str, dict[str, int]]] = []
     for name, sigs in decoded:
         if name == "FD_COMMAND":

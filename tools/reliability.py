@@ -25,7 +25,7 @@ growth, overruns and frame loss.
     python tools/reliability.py [--quick] [--out DIR] [--doc docs/reliability.md]
     python tools/reliability.py --soak 10
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -54,13 +54,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from hil.analysis.wirelog import control_view, wire_cycles  # noqa: E402
 from hil.errors import ConfigError, HilError, RecordingError  # noqa: E402
-from hil.faults import FaultPlan, FaultyBus  # noqa: E402
 from hil.fieldbus import pdo  # noqa: E402
 from hil.fieldbus.cia402 import CW_QUICK_STOP, State, state_from_statusword  # noqa: E402
 from hil.fieldbus.layout import Layout, load_layout  # noqa: E402
 from hil.recording.reader import FrameRecord, Recording, open_recording  # noqa: E402
-from hil.wirelog import control_view, wire_cycles  # noqa: E402
+from hil.transport.faults import FaultPlan, FaultyBus  # noqa: E402
 
 SCENARIO = "plane_4_1"
 PERIOD_MS = 1.0  # plane_4_1's control period
@@ -882,7 +882,7 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
         "- *Detected (by)*: a drive's non-zero EMCY in the plant's recording and/or the "
         "controller's `safe_stop` event, in the order they happened; for counted faults the "
         "controller's `unexpected_frame` / `duplicate_frame` events.",
-        "- *Torque off*: the first SYNC group of the plant's recording (`hil.wirelog`) in "
+        "- *Torque off*: the first SYNC group of the plant's recording (`hil.analysis.wirelog`) in "
         "which every drive reports torque actual 0 and a state other than OPERATION ENABLED "
         "(TPDO), or the moment every drive has sent its fault EMCY (a faulted drive drops "
         "torque at once), whichever is first; in SYNC groups after the fault's group and in "

@@ -4,7 +4,7 @@ Library code behind `hil report` and `hil replay` (the programs are in `hil/apps
 function works from one process's MCAP file, normally the controller's, because a
 recording from real hardware has no plant process; a plant file beside it only adds its
 own timing. Nothing here imports `controller/`: the replay takes any object with
-`update(Measurement) -> tau_nm` (`hil.closed_loop.ControllerLike`).
+`update(Measurement) -> tau_nm` (`hil.sim.closed_loop.ControllerLike`).
 
     info = run_info(rec)                      # scenario, layout, period, controller kind
     timing = controller_timing(cycles, info.period_ns)

@@ -1,7 +1,7 @@
 """Control metrics of a run from the controller's own recording (no plant file needed).
 
-`hil.metrics.compute_metrics` works on a closed-loop `Trace`; this module builds one from
-the signals the controller recorded every cycle (`hil.controller_node`): the decoded
+`hil.analysis.metrics.compute_metrics` works on a closed-loop `Trace`; this module builds one from
+the signals the controller recorded every cycle (`hil.control.node`): the decoded
 joint state with the commanded torque (`/controller/joint_state`, effort = the control
 law's output), the measured wrench (`/controller/wrench_measured`) and the task state
 (`/controller/task_state`: X, X_c, X_d, F_d and the internals, among them the measured
@@ -19,13 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.closed_loop import Trace
+from hil.analysis.metrics import RunMetrics, compute_metrics
 from hil.errors import RecordingError
-from hil.metrics import RunMetrics, compute_metrics
 from hil.recording import schemas as S
 from hil.recording.reader import Recording
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
+from hil.sim.closed_loop import Trace
 
 TOPIC_JOINT_STATE = "/controller/joint_state"
 TOPIC_WRENCH = "/controller/wrench_measured"
@@ -108,7 +108,7 @@ def read_control_signals(rec: Recording) -> ControlSignals:
 
 
 def trace_from_signals(sig: ControlSignals, sc: Scenario, sensors: SensorSuite) -> Trace:
-    """A `hil.closed_loop.Trace` of the controller's view of the run (see module docstring)."""
+    """A `hil.sim.closed_loop.Trace` of the controller's view of the run (see module docstring)."""
     if "F_e_W" not in sig.internals:
         raise RecordingError("the recording has no F_e_W controller internal (measured wrench in "
                              "world axes): record with internals on to get control metrics")
@@ -136,7 +136,7 @@ def trace_from_signals(sig: ControlSignals, sc: Scenario, sensors: SensorSuite) 
 
 
 def control_metrics(trace: Trace, sc: Scenario, controller: str) -> RunMetrics:
-    """`hil.metrics.compute_metrics` with the scenario's events, F_d, normal and side."""
+    """`hil.analysis.metrics.compute_metrics` with the scenario's events, F_d, normal and side."""
     if trace.t_s.size < 2:
         raise RecordingError(f"only {trace.t_s.size} control cycle(s) recorded: too few for metrics")
     # A truncated run keeps the segments that started before it broke off.

@@ -16,10 +16,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from hil.analysis.busload import BusLoadStats
+from hil.analysis.metrics import contact_force_n
 from hil.analysis.stats import histogram
 from hil.analysis.timing import ControllerTiming, PlantTiming
-from hil.closed_loop import Trace
-from hil.metrics import contact_force_n
+from hil.sim.closed_loop import Trace
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

@@ -1,10 +1,10 @@
 """Replay of a recording: closed-loop regression check against a controller, and frame playback.
 
 Check (`hil replay --check`): the feedback each control cycle got is taken from the
-recorded frames (`hil.wirelog.control_view`: wire integers per cycle, aligned with the
+recorded frames (`hil.analysis.wirelog.control_view`: wire integers per cycle, aligned with the
 control cycles), decoded exactly as the controller process decodes it
 (`SensorSuite.measurement`, plus the backward-difference velocity on layouts without a
-velocity TPDO, as `hil.controller_node` does), and fed to a freshly built controller. Its
+velocity TPDO, as `hil.control.node` does), and fed to a freshly built controller. Its
 commands, encoded to per-mille, are compared with the commands the recording shows on
 the wire; where the recording also has the control law's float output (joint_state
 effort) that is compared too, bit for bit. A controller of this version on a lock-step
@@ -26,12 +26,12 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from hil.closed_loop import ControllerLike
+from hil.analysis.wirelog import ControlView
 from hil.errors import ConfigError, SafetyStop
 from hil.fieldbus.layout import Layout
 from hil.recording.reader import FrameRecord, Recording
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
-from hil.wirelog import ControlView
+from hil.sim.closed_loop import ControllerLike
 
 # ----------------------------------------------------------------------------- check
 

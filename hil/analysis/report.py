@@ -23,6 +23,7 @@ import numpy as np
 from hil.analysis.busload import BusLoadStats, bus_loads
 from hil.analysis.context import RunInfo, run_info
 from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
+from hil.analysis.metrics import RunMetrics
 from hil.analysis.timing import (
     ControllerTiming,
     PlantTiming,
@@ -30,13 +31,12 @@ from hil.analysis.timing import (
     is_feedback_id,
     plant_timing,
 )
-from hil.closed_loop import Trace
 from hil.errors import HilError
-from hil.metrics import RunMetrics
 from hil.model import load_arm
 from hil.recording import schemas as S
 from hil.recording.reader import ReadReport, open_recording
 from hil.sensors import SensorSuite
+from hil.sim.closed_loop import Trace
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ Both processes of a run are started with the same scenario, overrides, layout an
 arguments, so they agree on scaling, timing and buses by construction; `hil run` passes its
 own arguments through to both.
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -20,16 +20,16 @@ from pathlib import Path
 
 import can
 
-from hil.buses import TRANSPORTS, ZENOH_TRANSPORTS, TransportConfig, parse_channel_map
+from hil.control.rt import GC_MODES
 from hil.errors import ConfigError
 from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.layout import Layout, load_layout
 from hil.model import ArmModel, load_arm
 from hil.recording.provenance import attachment_from_file, collect_provenance
 from hil.recording.recorder import Recorder
-from hil.rt import GC_MODES
 from hil.scenario import Scenario, load_scenario, parse_overrides
 from hil.sensors import SensorSuite
+from hil.transport.buses import TRANSPORTS, ZENOH_TRANSPORTS, TransportConfig, parse_channel_map
 
 DEFAULT_LAYOUT = "canfd_1bus"
 GIL_SWITCH_INTERVAL_S = 50e-6
@@ -115,7 +115,7 @@ def hold_pm_qos(latency_us: int | None) -> None:
     """--cpu-dma-latency-us: refused cleanly (exit 2) when the device cannot be written."""
     if latency_us is None:
         return
-    from hil.rt import hold_cpu_dma_latency
+    from hil.control.rt import hold_cpu_dma_latency
 
     step = hold_cpu_dma_latency(latency_us)
     if step.status != "applied":
@@ -157,7 +157,7 @@ def wrap_faults(raw: dict[str, can.BusABC], path: Path | None, process: str,
     every injected fault becomes an MCAP event."""
     if path is None:
         return raw
-    from hil.faults import FaultEvent, FaultPlan, FaultyBus
+    from hil.transport.faults import FaultEvent, FaultPlan, FaultyBus
 
     try:
         text = path.read_text()

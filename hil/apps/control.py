@@ -4,7 +4,7 @@ the chosen control law at a fixed period (lock-step or real time) over the buses
 Exit code 0 on a completed run, 3 on a safe stop (watchdog, drive fault, limit), 1 on any
 other error; the arm is commanded torque-off in every case.
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -30,12 +30,12 @@ from hil.apps._common import (
     tune_interpreter,
     wrap_faults,
 )
-from hil.buses import open_layout_buses
-from hil.busset import BusSet
-from hil.controller_node import ControllerNode, SafetyLimits, result_summary
+from hil.control.node import ControllerNode, SafetyLimits, result_summary
+from hil.control.rt import RtConfig, apply_process_rt
 from hil.errors import ConfigError, HilError, SafetyStop
 from hil.procstats import RssSampler
-from hil.rt import RtConfig, apply_process_rt
+from hil.transport.buses import open_layout_buses
+from hil.transport.busset import BusSet
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

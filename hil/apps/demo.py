@@ -6,7 +6,7 @@ seeds must give the same wire values, bit for bit), prints the control metrics a
 the paper-style plots and the recording's report. Everything lands in `--out`
 (default out/demo).
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -49,16 +49,16 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.analysis.metrics import markdown_table
+    from hil.analysis.sim_plots import plot_scenario
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.apps import run as run_app
     from hil.apps.sim import metrics_of, run_one
     from hil.fieldbus.layout import load_layout
-    from hil.metrics import markdown_table
     from hil.model import load_arm
-    from hil.plots import plot_scenario
     from hil.recording.reader import open_recording
     from hil.scenario import load_scenario, parse_overrides
     from hil.sensors import SensorSuite
-    from hil.wirelog import control_view, wire_cycles
 
     rargs = _run_args(args)
     sc = load_scenario(rargs.scenario, parse_overrides(rargs.overrides))

@@ -28,13 +28,13 @@ from hil.apps._common import (
     tune_interpreter,
     wrap_faults,
 )
-from hil.buses import open_layout_buses
-from hil.busset import BusSet
 from hil.errors import HilError, Terminated
 from hil.model import ArmModel
-from hil.plant_node import PlantNode
+from hil.plant.node import PlantNode
 from hil.procstats import RssSampler
 from hil.scenario import Scenario
+from hil.transport.buses import open_layout_buses
+from hil.transport.busset import BusSet
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
         return make_plant(sc, arm, "fmu")
     import numpy as np
 
-    from hil.fmu import ArmFmu
+    from hil.plant.fmu import ArmFmu
     from hil.scenario import plant_parameters
 
     params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])

@@ -12,7 +12,7 @@ python-can bus (`--interface virtual|socketcan|zenoh|...`, or python-can's confi
 at the recorded pace (`--speed`) or `--stepped`, like canplayer; bounded by the
 recording's end, `--max-frames` and `--max-seconds`.
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -89,9 +89,9 @@ def _progress(args: argparse.Namespace, what: str) -> Callable[[int, int], None]
 
 def run_check(args: argparse.Namespace) -> int:
     from controller import make_controller
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.apps._common import load_arms
     from hil.sensors import SensorSuite
-    from hil.wirelog import control_view, wire_cycles
 
     rec = open_recording(args.recording, verify=True)  # damage known before the warning below
     if not rec.report.complete:

@@ -8,7 +8,7 @@ tail of its error output. With `--transport virtual` both run as threads of this
 (python-can's virtual bus is in-process only). Each process writes its own MCAP into
 `--out` (plant.mcap, controller.mcap).
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 
@@ -294,10 +294,10 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         wrap_faults,
     )
     from hil.apps.plant import make_fmu_plant
-    from hil.buses import open_layout_buses
-    from hil.busset import BusSet
-    from hil.controller_node import ControllerNode, SafetyLimits, result_summary
-    from hil.plant_node import PlantNode
+    from hil.control.node import ControllerNode, SafetyLimits, result_summary
+    from hil.plant.node import PlantNode
+    from hil.transport.buses import open_layout_buses
+    from hil.transport.busset import BusSet
 
     sc = scenario_of(args)
     layout = layout_of(args, sc)

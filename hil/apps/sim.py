@@ -1,10 +1,10 @@
 """`hil sim`: run scenarios x controllers in the in-process closed loop; metrics and plots.
 
 The composition root of the simulation: it loads each scenario (TOML, with `--set`
-overrides), builds the plant (the FMU through `hil.fmu.ArmFmu`, the reference; or the
-pure-Python `hil.pyplant.PyArmPlant` with `--plant py`), the sensor models and, for each
+overrides), builds the plant (the FMU through `hil.plant.fmu.ArmFmu`, the reference; or the
+pure-Python `hil.plant.pyplant.PyArmPlant` with `--plant py`), the sensor models and, for each
 controller kind, the controller on its own arm model (payload mismatch is a scenario
-field), and runs `hil.closed_loop.run_closed_loop`. It writes `metrics.md`, `metrics.csv`
+field), and runs `hil.sim.closed_loop.run_closed_loop`. It writes `metrics.md`, `metrics.csv`
 and per-scenario PNGs (`<scenario>_{position,error,force,torques,overview}.png`) into the
 output directory (default `out/sim/`), with a progress bar on stderr.
 """
@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.closed_loop import Trace, run_closed_loop
+from hil.analysis.metrics import RunMetrics, compute_metrics, csv_text, markdown_table
 from hil.errors import ConfigError
-from hil.metrics import RunMetrics, compute_metrics, csv_text, markdown_table
 from hil.model import ArmModel, load_arm
 from hil.scenario import (
     CONTROLLER_KINDS,
@@ -32,6 +31,7 @@ from hil.scenario import (
     shipped_scenarios,
 )
 from hil.sensors import SensorSuite
+from hil.sim.closed_loop import Trace, run_closed_loop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,11 +73,11 @@ def make_plant(sc: Scenario, arm: ArmModel, kind: str) -> object:
     params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])
     q0, dq0 = np.array(sc.start.q_rad), np.array(sc.start.dq_rad_s)
     if kind == "fmu":
-        from hil.fmu import ArmFmu
+        from hil.plant.fmu import ArmFmu
         from plant_fmu.build import ensure_built
 
         return ArmFmu(ensure_built(), parameters=params, q0_rad=q0, dq0_rad_s=dq0)
-    from hil.pyplant import PyArmPlant
+    from hil.plant.pyplant import PyArmPlant
 
     return PyArmPlant(parameters=params, q0_rad=q0, dq0_rad_s=dq0)
 
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             traces[kind] = tr
             rows.append(metrics_of(sc, kind, tr))
         if not args.no_plots:
-            from hil.plots import plot_scenario
+            from hil.analysis.sim_plots import plot_scenario
 
             plot_paths += plot_scenario(args.out, sc.scenario.name, traces, normal=sc.environment.normal,
                                         side=sc.environment.material_side, desired_force_n=sc.task.desired_force_n)

@@ -6,6 +6,6 @@ configuration (socketcan, pcan, kvaser, gs_usb, virtual, ...), plus `zenoh`
 `zenoh_config` builds loopback-only Zenoh configs; `bridge.CanBridge` forwards frames
 between two buses.
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """

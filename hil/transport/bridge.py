@@ -12,7 +12,7 @@ must have `receive_own_messages` off (checked). The bridge never stamps frames: 
 destination bus does what its interface does with `msg.timestamp` (ZenohBus carries it as
 the sender timestamp).
 
-Zenoh sessions are opened only through hil.buses / hil.transport.zenoh_config: multicast
+Zenoh sessions are opened only through hil.transport.buses / hil.transport.zenoh_config: multicast
 scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 """
 

@@ -18,8 +18,8 @@ import numpy as np
 import pinocchio as pin
 
 from hil.errors import ConfigError
-from hil.fmu import N_JOINTS, PlantOutputs
 from hil.model import load_arm
+from hil.plant.fmu import N_JOINTS, PlantOutputs
 
 DEFAULT_PARAMETERS: dict[str, float | int | bool] = {
     "env_normal_x": 0.0, "env_normal_y": 1.0, "env_normal_z": 0.0,

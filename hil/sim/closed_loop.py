@@ -1,7 +1,7 @@
 """The in-process closed loop: controller and plant stepped at one fixed control period.
 
 This is the reference every HIL transport must reproduce bit for bit (contracts.md §3).
-The plant (`hil.fmu.ArmFmu`, or anything with its API) and the controller (anything with
+The plant (`hil.plant.fmu.ArmFmu`, or anything with its API) and the controller (anything with
 `update(Measurement) -> tau_nm`) are injected; this module imports neither `controller/`
 nor `plant_fmu/`. One cycle k, at t_k = k * period_ns:
 

@@ -5,7 +5,7 @@ each bus, both directions, are merged in time order and cut at every SYNC (or th
 command frame, which is also the SYNC). The command of group s is the RPDO (or FD slot)
 each drive latched at SYNC s; its feedback is the TPDOs and F/T frames that followed SYNC s.
 Control cycle 0 is the first group whose feedback shows every drive OPERATION ENABLED
-(`hil.controller_node`), so `control_view` lines the groups up with the closed loop's
+(`hil.control.node`), so `control_view` lines the groups up with the closed loop's
 cycles: feedback k = group k0 + k, command u_k = group k0 + k + 1.
 """
 

@@ -21,7 +21,7 @@ Lock-step mode sends u_k as soon as it is computed and records the cycle while t
 steps, then waits for the feedback (up to `feedback_timeout_s`), so a run is
 deterministic and runs as fast as the machine allows. Real-time mode sends u_k on the next
 period's tick, as a fieldbus master sends SYNC, paced on absolute deadlines
-(`hil.rt.FixedPeriodLoop`); it counts late or missing feedback and stops the arm when it
+(`hil.control.rt.FixedPeriodLoop`); it counts late or missing feedback and stops the arm when it
 is missing for `watchdog_cycles` cycles. Any error ends in a safe stop:
 quick stop controlword and zero torque to every drive, then the error is raised.
 """
@@ -39,8 +39,7 @@ from typing import Literal
 import can
 import numpy as np
 
-from hil.busset import BusSet
-from hil.closed_loop import ControllerLike
+from hil.control.rt import GC_MODES, FixedPeriodLoop, GcMode, GcPause, RtConfig
 from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
@@ -52,9 +51,10 @@ from hil.fieldbus.pdo_map import pdo_objects
 from hil.model import ArmModel
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import ControllerCycle, JointState, Wrench
-from hil.rt import GC_MODES, FixedPeriodLoop, GcMode, GcPause, RtConfig
 from hil.scenario import SafetyConfig, Scenario
 from hil.sensors import DriveFeedback, Measurement, SensorSuite
+from hil.sim.closed_loop import ControllerLike
+from hil.transport.busset import BusSet
 
 log = logging.getLogger(__name__)
 
@@ -243,7 +243,7 @@ class ControllerNode:
         self.heartbeat_ns = heartbeat_ms * 1_000_000
         self.consumer_heartbeat_ms = consumer_heartbeat_ms
         self.sdo_timeout_s = sdo_timeout_s
-        # The cyclic GC is paused over the control loop (hil.rt.GcPause): its passes were
+        # The cyclic GC is paused over the control loop (hil.control.rt.GcPause): its passes were
         # 0.1-35 ms stalls inside cycles. Reference counting still frees the loop's objects.
         self.gc = GcPause(enabled=gc_mode == "pause")
         self.keep_wire_log = keep_wire_log
@@ -645,7 +645,7 @@ class ControllerNode:
         if n_cycles <= 0:
             raise ConfigError(f"n_cycles = {n_cycles}: must be > 0")
         # The GC's full pass before the loop took up to 115 ms: do it before the first
-        # heartbeat, which starts the drives' consumer timeout (hil.rt.GcPause.prepare).
+        # heartbeat, which starts the drives' consumer timeout (hil.control.rt.GcPause.prepare).
         self.gc.prepare()
         try:
             return self._run(n_cycles)

@@ -75,7 +75,7 @@ _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 _OUTPUT_FIELDS = ("t_s", "q_rad", "dq_rad_s", "ddq_rad_s2", "tau_applied_nm", "wrench_W", "wrench_S",
                   "p_WE", "quat_WE", "v_WE", "penetration_m", "energy_kinetic_j", "energy_potential_j")
 if tuple(f.name for f in fields(PlantOutputs)) != _OUTPUT_FIELDS:
-    raise FmuError("hil.fmu: outputs_from_buffer fills PlantOutputs field by field; update _OUTPUT_FIELDS "
+    raise FmuError("hil.plant.fmu: outputs_from_buffer fills PlantOutputs field by field; update _OUTPUT_FIELDS "
                    "and outputs_from_buffer to the dataclass's new field list")
 _new_record = object.__new__
 _c_double = ctypes.c_double

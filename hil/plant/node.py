@@ -10,7 +10,7 @@ the CAN FD command frame that doubles as SYNC, seen on every bus of the layout):
     wire = sensors.encode_feedback(y, torques, rng)      # counts, counts/s, per-mille, F/T counts
     send each drive's TPDOs and the sensor's frames
 
-which is the canonical cycle of `hil/closed_loop.py` split at the bus, so a lock-step run
+which is the canonical cycle of `hil/sim/closed_loop.py` split at the bus, so a lock-step run
 reproduces the in-process closed loop bit for bit. "running" starts at the first SYNC at
 which every drive latched OPERATION ENABLED (control cycle 0); before it, and whenever a
 drive leaves OPERATION ENABLED afterwards, the joints' holding brakes hold the arm: the FMU
@@ -36,8 +36,7 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.busset import BusSet
-from hil.closed_loop import PlantLike, environment_at
+from hil.control.rt import GC_MODES, GcMode, GcPause, make_sleep_until
 from hil.errors import ConfigError, HilTimeoutError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
@@ -46,9 +45,10 @@ from hil.fieldbus.ftsensor import FtSensorEmulator
 from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import JointState, PlantCycle, Wrench
-from hil.rt import GC_MODES, GcMode, GcPause, make_sleep_until
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
+from hil.sim.closed_loop import PlantLike, environment_at
+from hil.transport.busset import BusSet
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +136,7 @@ class PlantNode:
         self.recorder = recorder
         self.period_s = scenario.scenario.period_s
         self.period_ns = round(self.period_s * 1e9)
-        # The cyclic GC stays out of the serve loop (hil.rt.GcPause), as in the controller.
+        # The cyclic GC stays out of the serve loop (hil.control.rt.GcPause), as in the controller.
         self.gc = GcPause(enabled=gc_mode == "pause")
         cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs,
                              sync_timeout_ms=sync_timeout_ms)

@@ -18,8 +18,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
-from hil.closed_loop import Trace
-from hil.metrics import contact_force_n
+from hil.analysis.metrics import contact_force_n
+from hil.sim.closed_loop import Trace
 
 COLORS = {"ic": "tab:blue", "avic": "tab:orange", "iftc": "tab:green"}
 LABELS = {"ic": "IC", "avic": "AVIC", "iftc": "IFTC"}
