@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
+from hil.types import LatencyStats
+
+__all__ = ["BenchReport", "BenchRow", "LatencyStats"]  # LatencyStats lives in hil.types
 
 
 @dataclass(frozen=True)
@@ -68,29 +70,3 @@ def _fmt(x: float) -> str:
     if x == 0 or 0.01 <= abs(x) < 1e6:
         return f"{x:.4g}"
     return f"{x:.3e}"
-
-
-@dataclass(frozen=True)
-class LatencyStats:
-    """Order statistics of a sample of durations, in microseconds."""
-
-    n: int
-    median_us: float
-    p99_us: float
-    p999_us: float
-    max_us: float
-    mean_us: float
-
-    @classmethod
-    def from_ns(cls, samples_ns: np.ndarray | list[int]) -> LatencyStats:
-        a = np.asarray(samples_ns, dtype=np.float64) / 1e3
-        if a.size == 0:
-            raise ValueError("LatencyStats needs at least one sample")
-        return cls(
-            n=int(a.size),
-            median_us=float(np.median(a)),
-            p99_us=float(np.percentile(a, 99)),
-            p999_us=float(np.percentile(a, 99.9)),
-            max_us=float(a.max()),
-            mean_us=float(a.mean()),
-        )

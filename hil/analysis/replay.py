@@ -3,8 +3,9 @@
 Check (`hil replay --check`): the feedback each control cycle got is taken from the
 recorded frames (`hil.analysis.wirelog.control_view`: wire integers per cycle, aligned with the
 control cycles), decoded exactly as the controller process decodes it
-(`SensorSuite.measurement`, plus the backward-difference velocity on layouts without a
-velocity TPDO, as `hil.control.node` does), and fed to a freshly built controller. Its
+(`hil.control.step.ControlStep`, the step the controller process runs, with the
+backward-difference velocity on layouts without a velocity TPDO), and fed to a freshly
+built controller: the one control loop over the recording as its hardware. Its
 commands, encoded to per-mille, are compared with the commands the recording shows on
 the wire; where the recording also has the control law's float output (joint_state
 effort) that is compared too, bit for bit. A controller of this version on a lock-step
@@ -19,6 +20,9 @@ ends: at the last frame, after `max_frames`, or after `max_s` seconds.
 
 from __future__ import annotations
 
+__all__ = ["CommandDiff", "RecordedFeedback", "ReplayedCommands", "compare_commands", "format_diff",
+           "play_frames", "replay_commands", "select_frames", "velocity_from_position"]
+
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -27,45 +31,75 @@ import can
 import numpy as np
 
 from hil.analysis.wirelog import ControlView
-from hil.errors import ConfigError, SafetyStop
-from hil.fieldbus.layout import Layout
+from hil.control.gc_pause import GcPause
+from hil.control.loop import ControlLoop, LockStep
+from hil.control.step import ControlStep, StepOutput, velocity_from_position
+from hil.errors import ConfigError
 from hil.recording.reader import FrameRecord, Recording
-from hil.sensors import DriveFeedback, Measurement, SensorSuite
-from hil.sim.closed_loop import ControllerLike
+from hil.recording.schemas import ControllerCycle
+from hil.sensors import DriveFeedback, SensorSuite
+from hil.types import ControllerLike
 
 # ----------------------------------------------------------------------------- check
 
 
-def velocity_from_position(layout: Layout) -> bool:
-    """The controller differentiates positions when some bus carries no velocity."""
-    return not all(b.velocity_tpdo or b.fd_packed for b in layout.buses)
+class RecordedFeedback:
+    """A recording as `hil.control.hardware.Hardware`: cycle k's feedback is the recorded
+    wire integers of cycle k; commands are not sent anywhere (`ReplayedCommands` keeps them)."""
+
+    def __init__(self, view: ControlView) -> None:
+        self.view = view
+        self._k = 0
+
+    def _feedback(self, k: int) -> DriveFeedback:
+        v = self.view
+        return DriveFeedback(v.position_counts[k].copy(), v.velocity_counts_s[k].copy(),
+                             v.torque_actual_permille[k].copy(), v.ft_counts[k].copy())
+
+    def start(self) -> DriveFeedback:
+        self._k = 0
+        return self._feedback(0)
+
+    def read(self, deadline_ns: int) -> DriveFeedback | None:
+        self._k += 1
+        return self._feedback(self._k) if self._k < self.view.n_cycles else None
+
+    def write(self, command_wire: np.ndarray) -> None:
+        return None  # a recording takes no commands
+
+    def stop(self, reason: str | None) -> None:
+        return None
+
+    def missing(self) -> str:
+        return f"the recording ends after {self.view.n_cycles} cycles"
+
+
+class ReplayedCommands:
+    """The replayed commands (per-mille) and control-law outputs (N.m), per cycle."""
+
+    def __init__(self, n: int) -> None:
+        self.wire = np.zeros((n, 6), np.int64)
+        self.tau = np.zeros((n, 6), np.float64)
+
+    def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None:
+        self.wire[k] = out.cmd_wire
+        self.tau[k] = out.u_nm
 
 
 def replay_commands(view: ControlView, sensors: SensorSuite, controller: ControllerLike,
                     period_ns: int, *, differentiate_position: bool,
                     progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(per-mille commands (N, 6) int64, control-law output (N, 6) N.m) for the recorded feedback."""
+    """(per-mille commands (N, 6) int64, control-law output (N, 6) N.m) for the recorded
+    feedback: the one control loop over the recording, lock-step, without safety limits."""
     n = view.n_cycles
-    wire = np.zeros((n, 6), np.int64)
-    tau = np.zeros((n, 6), np.float64)
-    prev_q: np.ndarray | None = None
-    period_s = period_ns * 1e-9
-    for k in range(n):
-        fb = DriveFeedback(view.position_counts[k].copy(), view.velocity_counts_s[k].copy(),
-                           view.torque_actual_permille[k].copy(), view.ft_counts[k].copy())
-        meas = sensors.measurement(k * period_ns, fb)
-        if differentiate_position:
-            dq = np.zeros(6) if prev_q is None else (meas.q_rad - prev_q) / period_s
-            prev_q = meas.q_rad
-            meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
-        u = np.asarray(controller.update(meas), dtype=np.float64)
-        if u.shape != (6,) or not np.all(np.isfinite(u)):
-            raise SafetyStop(f"replay cycle {k}: the controller returned {u}")
-        tau[k] = u
-        wire[k] = sensors.encode_command(u)
-        if progress is not None and (k % 500 == 0 or k == n - 1):
-            progress(k + 1, n)
-    return wire, tau
+    out = ReplayedCommands(n)
+    if n == 0:
+        return out.wire, out.tau
+    step = ControlStep(controller, sensors, period_ns, velocity_from_position=differentiate_position,
+                       label="replay cycle")
+    ControlLoop(RecordedFeedback(view), step, LockStep(period_ns), recorders=(out,),
+                gc=GcPause(enabled=False), progress=progress, progress_every=500).run(n)
+    return out.wire, out.tau
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import can
 
-from hil.control.rt import GC_MODES
 from hil.errors import ConfigError
 from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.layout import Layout, load_layout
@@ -35,7 +34,9 @@ DEFAULT_LAYOUT = "canfd_1bus"
 GIL_SWITCH_INTERVAL_S = 50e-6
 
 
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
+def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -> None:
+    """Scenario, layout and transport flags (the run options are `hil.options`'); a
+    process (`per_process`) also gets `--record`."""
     p.add_argument("scenario", help="scenario name (hil/scenarios/*.toml) or path to a TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set scenario.duration_s=2 (repeatable)")
@@ -56,18 +57,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="socketcan: layout bus -> interface, e.g. can0=vcan0,can1=vcan1 (default vcanN)")
     p.add_argument("--bus-config", default=None,
                    help="transport 'config': TOML with [buses.<name>] python-can settings per bus")
-    p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
+    if per_process:
+        p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
     p.add_argument("--faults", type=Path, default=None,
                    help="fault plan TOML: its [plant] / [controller] table is injected on that "
                         "process's buses (docs/faults.md)")
-    p.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
-    p.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
-                   help="PM QoS: hold /dev/cpu_dma_latency at US while running (0: idle CPUs "
-                        "poll, as cyclictest does; cheap hand-overs between CPUs; needs root)")
-    p.add_argument("--gc", choices=GC_MODES, default="pause",
-                   help="cyclic garbage collector during the loop: 'pause' (default: collect and "
-                        "freeze before, none during, measure what is left after) or 'default' "
-                        "(CPython's automatic passes, 0.1-35 ms each on this VM)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
 
@@ -115,7 +109,7 @@ def hold_pm_qos(latency_us: int | None) -> None:
     """--cpu-dma-latency-us: refused cleanly (exit 2) when the device cannot be written."""
     if latency_us is None:
         return
-    from hil.control.rt import hold_cpu_dma_latency
+    from hil.control.process_rt import hold_cpu_dma_latency
 
     step = hold_cpu_dma_latency(latency_us)
     if step.status != "applied":
@@ -131,7 +125,7 @@ def pin_cpu(cpu: int | None) -> None:
 
 
 def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argparse.Namespace,
-                  process: str, fmu_path: Path | None = None) -> Recorder | None:
+                  process: str, fmu_path: Path | None = None, cpu: int | None = None) -> Recorder | None:
     if path is None:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,10 +138,10 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     dbc = EDS_PATH.parent / f"{layout.name}.dbc"
     if dbc.is_file():
         attachments.append(attachment_from_file(dbc, "text/plain"))
-    # The writer thread goes to another CPU than the pinned loop: on this 2-vCPU kind a
-    # writer sharing the loop's CPU halved the lock-step speed.
+    # The writer process goes to another CPU than the pinned loop (`cpu`): on this 2-vCPU
+    # kind a writer sharing the loop's CPU halved the lock-step speed.
     n_cpu = os.cpu_count() or 1
-    writer_cpu = (args.cpu + 1) % n_cpu if args.cpu is not None and n_cpu > 1 else None
+    writer_cpu = (cpu + 1) % n_cpu if cpu is not None and n_cpu > 1 else None
     return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu)
 
 

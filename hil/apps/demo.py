@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import HilError
+from hil.options import RunOptions, add_option_flags
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout", default="canfd_1bus")
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_option_flags(parser, "run")
 
 
 def _run_args(args: argparse.Namespace) -> argparse.Namespace:
@@ -43,6 +45,7 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
             "--layout", args.layout, "--out", str(args.out), "--progress"]
     for o in args.overrides:
         argv += ["--set", o]
+    argv += RunOptions.from_args(args).to_argv("run")
     if args.duration is not None:
         argv += ["--set", f"scenario.duration_s={args.duration}"]
     return p.parse_args(argv)
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     sc = load_scenario(rargs.scenario, parse_overrides(rargs.overrides))
     print(f"hil demo: {sc.scenario.name} ({sc.scenario.duration_s:g} s at {sc.scenario.period_s * 1e3:g} ms), "
           f"{args.controller.upper()}, plant and controller processes over {args.transport}, "
-          f"layout {args.layout}, lock-step", file=sys.stderr)
+          f"layout {args.layout}, {rargs.mode}", file=sys.stderr)
     outcome = run_app.execute(rargs, show_progress=True)
     if outcome.returncode != 0:
         print(f"hil demo: the HIL run failed: {outcome.message}", file=sys.stderr)

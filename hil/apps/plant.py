@@ -30,6 +30,7 @@ from hil.apps._common import (
 )
 from hil.errors import HilError, Terminated
 from hil.model import ArmModel
+from hil.options import RunOptions, add_option_flags
 from hil.plant.node import PlantNode
 from hil.procstats import RssSampler
 from hil.scenario import Scenario
@@ -41,17 +42,7 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
-    parser.add_argument("--fmu", type=Path, default=None,
-                        help="FMU to run (default: the project's arm FMU, built if needed)")
-    parser.add_argument("--idle-timeout", type=float, default=20.0,
-                        help="give up when no SYNC arrives for this long, s (default 20)")
-    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
-                        help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
-    parser.add_argument("--sync-timeout-ms", type=int, default=0,
-                        help="drives fault (EMCY 0x8100) when no SYNC arrives for this long (0: off)")
-    parser.add_argument("--bus-timing", choices=("instant", "model"), default="instant",
-                        help="instant: replies leave at once (as vcan / Zenoh deliver); model: each "
-                             "reply leaves when a real bus of the layout would have delivered it")
+    add_option_flags(parser, "plant")
     parser.add_argument("--summary-json", default=None, help="write the plant's run summary as JSON here")
 
 
@@ -78,28 +69,29 @@ def on_sigterm(_sig: int, _frame: object) -> NoReturn:
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
+    opts = RunOptions.from_args(args)  # the validator: exit 2 with the flag named
     tune_interpreter()
-    pin_cpu(args.cpu)
-    hold_pm_qos(args.cpu_dma_latency_us)
+    pin_cpu(opts.cpu)
+    hold_pm_qos(opts.cpu_dma_latency_us)
     sc = scenario_of(args)
     layout = layout_of(args, sc)
     arm, _ = load_arms(sc)
     sensors = sensors_of(sc, arm)
-    plant = make_fmu_plant(sc, arm, args.fmu)
+    plant = make_fmu_plant(sc, arm, opts.fmu)
     fmu_path = getattr(plant, "path", None)
-    rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path)
+    rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path, cpu=opts.cpu)
     raw, release = open_layout_buses(layout, transport_of(args), "plant")
     buses = BusSet(wrap_faults(raw, args.faults, "plant", rec), recorder=rec, process="plant")
     rc = 0
     signal.signal(signal.SIGTERM, on_sigterm)
     try:
         node = PlantNode(sc, layout, buses, plant, sensors, recorder=rec,
-                         rpdo_timeout_syncs=args.rpdo_timeout_syncs,
-                         sync_timeout_ms=args.sync_timeout_ms,
-                         bus_timing=args.bus_timing == "model", gc_mode=args.gc)
+                         rpdo_timeout_syncs=opts.rpdo_timeout_syncs,
+                         sync_timeout_ms=opts.sync_timeout_ms,
+                         bus_timing=opts.bus_timing == "model", gc_mode=opts.gc)
         rss = RssSampler(interval_s=0.5).start()
         try:
-            result = node.run(idle_timeout_s=args.idle_timeout)
+            result = node.run(idle_timeout_s=opts.idle_timeout_s)
         finally:
             rss.stop()
         mem = rss.steady_growth()

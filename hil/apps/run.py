@@ -15,6 +15,7 @@ scouting and gossip off, explicit tcp/127.0.0.1 endpoints.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -29,6 +30,7 @@ from typing import TextIO
 
 from hil.apps._common import add_run_arguments, setup_logging
 from hil.errors import ConfigError, HilError
+from hil.options import RunOptions, add_option_flags
 
 
 @dataclass(frozen=True)
@@ -40,11 +42,9 @@ class RunOutcome:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_run_arguments(parser)
+    add_run_arguments(parser, per_process=False)
     parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
-    parser.add_argument("--fifo", type=int, default=None, metavar="PRIO",
-                        help="real-time mode: SCHED_FIFO priority of the controller")
+    add_option_flags(parser, "run")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder for the MCAP files (default out/<scenario>_<controller>_<transport>)")
     parser.add_argument("--no-record", action="store_true", help="do not write MCAP files")
@@ -55,25 +55,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "keeps its caches, hand-overs stay cheap), else both on CPU 0")
     parser.add_argument("--timeout", type=float, default=None,
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
-    parser.add_argument("--rpdo-timeout-syncs", type=int, default=0,
-                        help="drives fault (EMCY 0x8250) after this many SYNCs without RPDO (0: off)")
-    parser.add_argument("--watchdog-cycles", type=int, default=None,
-                        help="real-time: safe stop after this many cycles of missing feedback "
-                             "(default: the scenario's safety.watchdog_cycles, 3)")
-    parser.add_argument("--sync-timeout-ms", type=int, default=0,
-                        help="plant drives fault (EMCY 0x8100) when no SYNC arrives for this long (0: off)")
-    parser.add_argument("--heartbeat-ms", type=int, default=50, help="master heartbeat period, ms (0: none)")
-    parser.add_argument("--consumer-heartbeat-ms", type=int, default=500,
-                        help="drives fault (EMCY 0x8130) after this long without the master's heartbeat, ms")
-    parser.add_argument("--fmu", type=Path, default=None, help="plant FMU (default: the project's, built if needed)")
-    parser.add_argument("--feedback-timeout", type=float, default=5.0,
-                        help="lock-step: safe stop when a cycle's feedback takes longer, s (default 5)")
-    parser.add_argument("--idle-timeout", type=float, default=20.0,
-                        help="the plant gives up when no SYNC arrives for this long, s")
-    parser.add_argument("--bus-timing", choices=("instant", "model"), default="instant",
-                        help="plant: replies at once (instant) or when a real bus of the layout "
-                             "would have delivered them (model; for real-time runs)")
     parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
+    # Per-process flags of `hil control` / `hil plant` that a supervisor of two processes
+    # cannot honour as such: refused with what to use instead (check_refused), not ignored.
+    for flag in ("--record", "--cpu"):
+        parser.add_argument(flag, dest=f"refused_{flag[2:]}", default=None, help=argparse.SUPPRESS)
+
+
+_REFUSED = {
+    "record": "--record is per process; `hil run` writes DIR/plant.mcap and DIR/controller.mcap "
+              "with --out DIR (or nothing with --no-record)",
+    "cpu": "--cpu pins one process; `hil run` places both with --cpus PLANT,CONTROLLER (or 'none')",
+}
+
+
+def check_refused(args: argparse.Namespace) -> None:
+    for name, message in _REFUSED.items():
+        if getattr(args, f"refused_{name}", None) is not None:
+            raise ConfigError(message)
+
+
+def options_of(args: argparse.Namespace) -> RunOptions:
+    """The run options of `args`, validated; the per-process flags refused."""
+    check_refused(args)
+    return RunOptions.from_args(args)
 
 
 def placement(args: argparse.Namespace) -> tuple[int | None, int | None, int | None]:
@@ -115,7 +120,6 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
         argv += ["--bus-config", args.bus_config]
     if pm_qos_us is not None:
         argv += ["--cpu-dma-latency-us", str(pm_qos_us)]
-    argv += ["--gc", args.gc]
     if args.verbose:
         argv.append("-v")
     return argv
@@ -184,6 +188,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
 
     sc = load_scenario(args.scenario, parse_overrides(args.overrides))  # fail early on bad config
+    options_of(args)
     out = args.out or Path("out") / f"{sc.scenario.name}_{args.controller}_{args.transport}"
     out.mkdir(parents=True, exist_ok=True)
     endpoint = args.endpoint
@@ -192,21 +197,12 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     key_prefix = args.key_prefix if args.key_prefix != "hil/can" else f"hil/can/run{os.getpid()}"
     cpu_p, cpu_c, pm_qos_us = placement(args)
     common = _common_argv(args, endpoint, key_prefix, pm_qos_us)
-    plant_argv = ["plant", *common, "--rpdo-timeout-syncs", str(args.rpdo_timeout_syncs),
-                  "--idle-timeout", str(args.idle_timeout),
-                  "--summary-json", str(out / "plant_summary.json"),
-                  "--sync-timeout-ms", str(args.sync_timeout_ms), "--bus-timing", args.bus_timing]
-    if args.fmu is not None:
-        plant_argv += ["--fmu", str(args.fmu)]
-    ctrl_argv = ["control", *common, "--controller", args.controller, "--mode", args.mode,
+    # The run options, each process its own (placement is --cpus / PM QoS above).
+    opts = dataclasses.replace(options_of(args), cpu=None, cpu_dma_latency_us=None)
+    plant_argv = ["plant", *common, *opts.to_argv("plant"),
+                  "--summary-json", str(out / "plant_summary.json")]
+    ctrl_argv = ["control", *common, "--controller", args.controller, *opts.to_argv("control"),
                  "--summary-json", str(out / "summary.json")]
-    if args.fifo is not None:
-        ctrl_argv += ["--fifo", str(args.fifo)]
-    if args.watchdog_cycles is not None:
-        ctrl_argv += ["--watchdog-cycles", str(args.watchdog_cycles)]
-    ctrl_argv += ["--feedback-timeout", str(args.feedback_timeout),
-                  "--heartbeat-ms", str(args.heartbeat_ms),
-                  "--consumer-heartbeat-ms", str(args.consumer_heartbeat_ms)]
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
@@ -238,7 +234,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
                 # After a safe stop the controller NMT-stops the drives and the plant ends by
                 # itself; give it its idle timeout before asking (SIGTERM closes its MCAP).
                 try:
-                    plant.wait(timeout=args.idle_timeout + 5.0)
+                    plant.wait(timeout=opts.idle_timeout_s + 5.0)
                 except subprocess.TimeoutExpired:
                     plant.terminate()
                     try:
@@ -307,7 +303,14 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     out.mkdir(parents=True, exist_ok=True)
     tc = transport_of(args)
     tc = type(tc)(kind="virtual", virtual_prefix=f"run{time.monotonic_ns()}")
-    plant = make_fmu_plant(sc, arm, args.fmu)
+    opts = options_of(args)
+    threads = {"--fifo": opts.fifo_priority is not None, "--mlockall": opts.mlockall,
+               "--cpus": args.cpus != "auto", "--cpu-dma-latency-us": opts.cpu_dma_latency_us is not None,
+               "--timeout": args.timeout is not None}
+    if any(threads.values()):
+        raise ConfigError(f"{', '.join(f for f, on in threads.items() if on)}: not for --transport "
+                          "virtual, which runs both nodes as threads of this process (use zenoh)")
+    plant = make_fmu_plant(sc, arm, opts.fmu)
     rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
     rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
     pbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "plant")[0], args.faults, "plant", rec_p),
@@ -319,9 +322,10 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     def serve() -> None:
         try:
             PlantNode(sc, layout, pbus, plant, sensors, recorder=rec_p,
-                      rpdo_timeout_syncs=args.rpdo_timeout_syncs,
-                      sync_timeout_ms=args.sync_timeout_ms,
-                      bus_timing=args.bus_timing == "model").run(idle_timeout_s=args.idle_timeout)
+                      rpdo_timeout_syncs=opts.rpdo_timeout_syncs,
+                      sync_timeout_ms=opts.sync_timeout_ms,
+                      bus_timing=opts.bus_timing == "model",
+                      gc_mode=opts.gc).run(idle_timeout_s=opts.idle_timeout_s)
         except BaseException as exc:
             errors["plant"] = exc
 
@@ -330,11 +334,9 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     summary: dict[str, object] = {}
     try:
         ctrl = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
-        node = ControllerNode(sc, layout, cbus, ctrl, sensors, recorder=rec_c, mode=args.mode,
-                              feedback_timeout_s=args.feedback_timeout,
-                              safety=SafetyLimits.from_config(sc.safety, ctrl_arm),
-                              heartbeat_ms=args.heartbeat_ms,
-                              consumer_heartbeat_ms=args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0)
+        node = ControllerNode(sc, layout, cbus, ctrl, sensors, options=opts, recorder=rec_c,
+                              safety=SafetyLimits.from_config(sc.safety, ctrl_arm,
+                                                              watchdog_cycles=opts.watchdog_cycles))
         result = node.run(sc.n_steps)
         summary = dict(result_summary(result), controller=args.controller, scenario=sc.scenario.name,
                        layout=layout.name, transport="virtual")

@@ -1,0 +1,493 @@
+"""The CANopen master as `hil.control.hardware.Hardware`: everything between the control
+step and the buses, from boot to safe stop.
+
+The same code drives emulated drives today and real CiA 402 drives tomorrow: all it assumes
+is the layout (which node IDs on which bus), the EDS and the F/T layout.
+
+`start()`, per bus: NMT reset communication until every node's boot-up heartbeat is seen
+(this also finds a plant that started before us), SDO configuration through python
+canopen (identity, PDO mapping, 0x6060 = 10 CST, 0x6072/0x6076 checked against the
+scenario's torque scaling, position and velocity units, polarity), NMT start, then the
+CiA 402 enable sequence over the cyclic frames; the first feedback in which every drive
+reports OPERATION ENABLED is control cycle 0's. `write(cmd)`: each drive's RPDO
+(controlword + target torque) and SYNC on every bus, plus the master's heartbeat when due.
+`read(deadline)`: frames until every TPDO and the F/T frames of the cycle are in (None
+at the deadline); a bus error or malformed frame, an EMCY, a drive leaving OPERATION
+ENABLED or a node's heartbeat leaving OPERATIONAL raises `SafetyStop`; strays and repeats
+are counted (`anomalies`) and recorded. `stop(None)`: disable, NMT stop; `stop(reason)`:
+quick stop and zero torque to every drive, then NMT stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import can
+import numpy as np
+
+from hil.control.step import velocity_from_position
+from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
+from hil.fieldbus import pdo
+from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
+from hil.fieldbus.drive import EDS_PATH
+from hil.fieldbus.ftsensor import FtDecoder
+from hil.fieldbus.layout import Layout
+from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
+from hil.fieldbus.pdo_map import pdo_objects
+from hil.recording.recorder import Recorder
+from hil.sensors import DriveFeedback, SensorSuite
+from hil.transport.busset import BusSet
+
+log = logging.getLogger(__name__)
+
+MASTER_NODE_ID = 0x7F  # the controller's node id for its heartbeat (0x77F)
+
+
+class _BusCycle:
+    """Per-bus codec + which layout joints its slots are."""
+
+    def __init__(self, name: str, node_ids: Sequence[int], joints: Sequence[int], *,
+                 fd_packed: bool, velocity_tpdo: bool, sync_counter: bool) -> None:
+        self.name = name
+        self.node_ids = tuple(node_ids)
+        self.joints = tuple(joints)
+        self.codec = CyclicCodec(node_ids, fd_packed=fd_packed, velocity_tpdo=velocity_tpdo,
+                                 sync_counter=sync_counter)
+
+
+class CanopenMaster:
+    """A CANopen master over `buses` for the drives and the F/T sensor of `layout`.
+
+    Timeouts in seconds; `heartbeat_ms` is the master's own heartbeat period (0: none),
+    `consumer_heartbeat_ms` what every drive's 0x1016 is set to (0: not written).
+    """
+
+    def __init__(self, layout: Layout, buses: BusSet, sensors: SensorSuite, *,
+                 recorder: Recorder | None = None, feedback_timeout_s: float = 5.0,
+                 boot_timeout_s: float = 30.0, sdo_timeout_s: float = 2.0,
+                 heartbeat_ms: int = 0, consumer_heartbeat_ms: int = 0,
+                 eds_path: Path = EDS_PATH) -> None:
+        if not boot_timeout_s > 0:
+            raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
+        missing = [b.name for b in layout.buses if b.name not in buses.buses]
+        if missing:
+            raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
+        ft_bus = layout.ft_bus()
+        if ft_bus is None or ft_bus.ft_sensor is None:
+            raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
+        self.layout = layout
+        self.buses = buses
+        self.sensors = sensors
+        self.recorder = recorder
+        self.feedback_timeout_s = feedback_timeout_s
+        self.boot_timeout_s = boot_timeout_s
+        self.eds_path = eds_path
+        # CANopen heartbeat of the master (node MASTER_NODE_ID): the drives consume it
+        # (0x1016, written at set-up) and fault if it stops, e.g. when this process dies.
+        self.heartbeat_ns = heartbeat_ms * 1_000_000
+        self.consumer_heartbeat_ms = consumer_heartbeat_ms
+        self.sdo_timeout_s = sdo_timeout_s
+        self._next_heartbeat_ns = 0
+        self.cycles = [
+            _BusCycle(b.name, b.node_ids, b.joints, fd_packed=b.fd_packed,
+                      velocity_tpdo=b.velocity_tpdo, sync_counter=b.sync_counter)
+            for b in layout.buses
+        ]
+        self.ft_bus = ft_bus.name
+        self.ft = FtDecoder(ft_bus.ft_sensor)
+        self.all_nodes = tuple(n for b in layout.buses for n in b.node_ids)
+        self.drive_infos: dict[int, DriveInfo] = {}
+        self._cws: dict[str, list[int]] = {c.name: [0] * len(c.node_ids) for c in self.cycles}
+        self._pos = np.zeros(6, np.int64)
+        self._vel = np.zeros(6, np.int64)
+        self._tq = np.zeros(6, np.int64)
+        self._states: list[State] = [State.NOT_READY_TO_SWITCH_ON] * 6
+        self._emcy: list[pdo.Emcy] = []
+        self.velocity_from_position = velocity_from_position(layout)
+        self.anomalies: dict[str, int] = {}
+        self._k = 0  # the control cycle whose feedback is awaited
+        self._bus_fault: str | None = None
+        self._seen_this_cycle: set[int] = set()
+        self._running = False  # control cycles under way (node guarding armed)
+        self._node_set = frozenset(self.all_nodes)
+        self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
+        self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
+        # Frames this master sends itself (a bus that echoes them must not count them as strays).
+        self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID} | {
+            base + n for n in self.all_nodes for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE, pdo.SDO_TX_BASE)}
+
+    # --- the Hardware protocol ----------------------------------------------------------
+
+    def start(self) -> DriveFeedback:
+        """Boot, configure and enable every drive; the feedback of control cycle 0."""
+        self.wait_for_boot()
+        self.configure()
+        fb = self.enable()
+        self._ft_expected = self.ft.counter  # the sample of control cycle 0
+        self._running = True
+        self._k = 0
+        # Every drive is enabled: from now on every command frame says "enable operation"
+        # (stop replaces it).
+        for c in self.cycles:
+            self._cws[c.name] = [CW_ENABLE_OPERATION] * len(c.node_ids)
+        return fb
+
+    def write(self, command_wire: np.ndarray) -> None:
+        self._send_cycle(command_wire)
+
+    def read(self, deadline_ns: int) -> DriveFeedback | None:
+        """The next cycle's feedback, None when incomplete at `deadline_ns`; a fault of the
+        bus or a drive raises `SafetyStop`."""
+        self._k += 1
+        k = self._k
+        if not self._wait_feedback(deadline_ns):
+            if self._bus_fault is not None:
+                raise SafetyStop(f"cycle {k}: {self._bus_fault}")
+            return None
+        fb = self._collect()
+        if self._bus_fault is not None:
+            raise SafetyStop(f"cycle {k}: {self._bus_fault}")
+        if self._emcy:
+            e = self._emcy[0]
+            raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
+        if any(s != State.OPERATION_ENABLED for s in self._states):
+            raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
+        return fb
+
+    def missing(self) -> str:
+        return f"drives {[c.codec.feedback.complete for c in self.cycles]}, F/T {self.ft.complete}"
+
+    def stop(self, reason: str | None) -> None:
+        """None: the last feedback, then torque off and NMT stop; else a safe stop."""
+        if reason is not None:
+            self.safe_stop(reason)
+            return
+        try:
+            self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
+        except BaseException as exc:
+            self.safe_stop(f"{type(exc).__name__}: {exc}")
+            raise
+        self.finish()
+
+    # --- set-up -------------------------------------------------------------------------
+
+    def wait_for_boot(self) -> None:
+        """NMT reset communication until every node has sent its boot-up heartbeat."""
+        for name in self.buses.names:
+            wait = getattr(self.buses.bus(name), "wait_for_peer", None)
+            if wait is None and hasattr(self.buses.bus(name), "inner"):
+                wait = getattr(self.buses.bus(name).inner, "wait_for_peer", None)  # type: ignore[attr-defined]
+            if wait is not None:
+                wait(self.boot_timeout_s)
+        deadline = time.monotonic() + self.boot_timeout_s
+        seen: set[int] = set()
+        while time.monotonic() < deadline:
+            for name in self.buses.names:
+                self.buses.send(name, pdo.encode_nmt(pdo.NMT_RESET_COMMUNICATION, 0))
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end and len(seen) < len(self.all_nodes):
+                for name in self.buses.names:
+                    msg = self.buses.bus(name).recv(0.01)
+                    if msg is None:
+                        continue
+                    if (msg.arbitration_id & 0x780) == pdo.HEARTBEAT_BASE and len(msg.data) == 1 \
+                            and msg.data[0] == pdo.HB_BOOTUP:
+                        seen.add(msg.arbitration_id & 0x7F)
+            if seen >= set(self.all_nodes):
+                return
+        raise HilTimeoutError(
+            f"no boot-up from node(s) {sorted(set(self.all_nodes) - seen)} within "
+            f"{self.boot_timeout_s:.0f} s: is the plant (or are the drives) on the same buses?")
+
+    def configure(self) -> None:
+        """SDO set-up of every drive; the drives' torque scaling must be the scenario's."""
+        consumer = (MASTER_NODE_ID, self.consumer_heartbeat_ms) if self.consumer_heartbeat_ms > 0 else None
+        bus_cfg = {b.name: b for b in self.layout.buses}
+        for c in self.cycles:
+            # The PDO configuration the hand-packed cyclic frames assume, checked on every drive.
+            pdos = {n: pdo_objects(n, **bus_cfg[c.name].drive_profile(n))  # type: ignore[arg-type]
+                    for n in c.node_ids}
+            infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
+                                     consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s,
+                                     pdo_config=pdos)
+            self.drive_infos.update(infos)
+            for j, nid in zip(c.joints, c.node_ids, strict=True):
+                info = infos[nid]
+                rated_mnm = round(self.sensors.torque.rated_nm[j] * 1000.0)
+                if info.rated_torque_mnm != rated_mnm or \
+                        info.max_torque_permille != self.sensors.torque.max_permille[j]:
+                    raise ConfigError(
+                        f"drive {nid} (joint {j + 1}) reports 0x6076 rated torque "
+                        f"{info.rated_torque_mnm} mN.m and 0x6072 max {info.max_torque_permille} "
+                        f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
+                        f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
+                        "max_permille to the drive's values (and sensors.torque.side = \"motor\" "
+                        "for a drive behind a gearbox, the default: 0x6076 is the motor's torque)")
+                self._check_position_scale(j, info)
+        for name in self.buses.names:
+            self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))
+
+    def _check_position_scale(self, j: int, info: DriveInfo) -> None:
+        """The drive's position units per joint revolution (CiA 402 factor group) must be the
+        scenario's encoder counts, or every position and velocity would be decoded wrong."""
+        if info.polarity:
+            # CiA 402 0x607E inverts position (bit 7) and velocity (bit 6), on some drives the
+            # torque too; the scenario's directions come from the URDF's gear signs instead,
+            # and a sign read wrong closes the position loop with positive feedback.
+            raise ConfigError(
+                f"drive {info.node_id} (joint {j + 1}) has polarity 0x607E = 0x{info.polarity:02X} "
+                "(bit 7: position inverted, bit 6: velocity inverted); set it to 0 on the drive "
+                "and state the direction by the sign of the joint's gear ratio in the URDF")
+        enc = self.sensors.encoder
+        if enc.ideal:
+            return  # lossless float bits on the wire: no counts to scale (an emulated drive)
+        want = enc.counts_per_joint_rev(j)
+        got = info.position_units_per_rev()
+        if got is None:
+            self._setup_warning(
+                "position_scale_unchecked",
+                f"drive {info.node_id} (joint {j + 1}) states no position scaling (no 0x6092 "
+                "feed constant, no 0x608F encoder resolution): the scenario's "
+                f"{want:.9g} counts per joint revolution are trusted unchecked")
+            return
+        have, source = got
+        # Half a count per joint revolution: a drive that rounds 8206562.0992 (a 17-bit
+        # encoder behind a 62.6111 gear) to an integer feed constant still passes.
+        if abs(have - want) > 0.5:
+            raise ConfigError(
+                f"drive {info.node_id} (joint {j + 1}) has {have:.9g} position units per joint "
+                f"revolution ({source}), the scenario decodes positions with {want:.9g} counts "
+                "per joint revolution; set sensors.encoder.counts_per_rev / side to the "
+                "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092 or 0x6093) to the "
+                "scenario's")
+        self._check_velocity_units(j, info, have)
+
+    def _check_velocity_units(self, j: int, info: DriveInfo, units_per_rev: float) -> None:
+        """0x606C is decoded in position units per second: the velocity factor 0x6096 must
+        then be the position factor (both turn user units into increments), or velocities
+        (the inner loop's damping and the TDE) would be off by the ratio of the two."""
+        vf = info.velocity_factor
+        inc = info.increments_per_rev()
+        where = f"drive {info.node_id} (joint {j + 1})"
+        if vf is None or inc is None or not vf[1]:
+            self._setup_warning(
+                "velocity_units_unchecked",
+                f"{where}: velocity units not stated (no 0x6096 velocity factor, or no 0x608F "
+                "to compare it with): 0x606C is read as position units per second, unchecked")
+            return
+        want = inc[0] / units_per_rev  # increments per position unit
+        have = vf[0] / vf[1]
+        if abs(have - want) > 1e-6 * want:
+            raise ConfigError(
+                f"{where} has velocity factor 0x6096 = {vf[0]} / {vf[1]} = {have:.9g} increments "
+                f"per velocity unit, but {want:.9g} increments per position unit, so 0x606C is "
+                "not in position units per second as the controller decodes it; set 0x6096 "
+                "to the position factor (encoder resolution x gear ratio / feed constant)")
+
+    def _setup_warning(self, kind: str, message: str) -> None:
+        """A set-up finding that does not stop the run: logged, and an MCAP event."""
+        log.warning(message)
+        if self.recorder is not None:
+            self.recorder.event(kind, message, level="warning", process="controller")
+
+    # --- one cycle's frames ---------------------------------------------------------------
+
+    def _heartbeat(self) -> None:
+        if self.heartbeat_ns <= 0:
+            return
+        now = time.monotonic_ns()
+        if now >= self._next_heartbeat_ns:
+            hb = pdo.encode_heartbeat(MASTER_NODE_ID, pdo.HB_OPERATIONAL)
+            for name in self.buses.names:
+                self.buses.send(name, hb)
+            self._next_heartbeat_ns = now + self.heartbeat_ns
+
+    def _send_cycle(self, torque_wire: np.ndarray) -> None:
+        self._heartbeat()
+        for c in self.cycles:
+            tq = [int(torque_wire[j]) for j in c.joints]
+            self.buses.send_all(c.name, c.codec.cycle_frames(self._cws[c.name], tq))
+        self.ft.reset()
+        self._seen_this_cycle.clear()
+        if self._ft_expected is not None:
+            self._ft_expected = (self._ft_expected + 1) & 0xFFFF
+
+    def _feedback_complete(self) -> bool:
+        return self.ft.complete and all(c.codec.feedback.complete for c in self.cycles)
+
+    def _on_frame(self, bus_name: str, msg: can.Message) -> None:
+        """One received frame: feedback, F/T, EMCY, or something to count and report.
+
+        A malformed frame from a drive or the sensor (wrong length, bad payload) and a bus
+        error frame are faults of the bus: the run stops on them (`self._bus_fault`). Frames
+        of IDs this master does not expect (strays, spoofing) and repeats within one cycle
+        are counted and recorded, never used.
+        """
+        if msg.is_error_frame:
+            self._bus_fault = self._bus_fault or (
+                f"bus {bus_name}: error frame 0x{msg.arbitration_id:X} (bus-off / error passive?)")
+            return
+        cid = msg.arbitration_id
+        try:
+            for c in self.cycles:
+                if c.name == bus_name:
+                    fb = c.codec.feedback
+                    if cid in self._seen_this_cycle:
+                        self._note("duplicate_frame", f"bus {bus_name}: 0x{cid:03X} twice in cycle")
+                    if fb.on_frame(msg):
+                        self._seen_this_cycle.add(cid)
+                        return
+                    break
+            if bus_name == self.ft_bus and self.ft.on_frame(msg):
+                if cid == self._ft_b_id and self._ft_expected is not None:
+                    self._check_sample_counter()
+                return
+        except FrameError as exc:
+            self._bus_fault = self._bus_fault or f"bus {bus_name}: malformed frame 0x{cid:03X}: {exc}"
+            return
+        base = cid & 0x780
+        if base == pdo.EMCY_BASE and cid != pdo.SYNC_ID and len(msg.data) == 8:
+            emcy = pdo.decode_emcy(msg)
+            if emcy.error_code != pdo.EMCY_NO_ERROR:
+                self._emcy.append(emcy)
+            return
+        if base == pdo.HEARTBEAT_BASE:
+            node = cid & 0x7F
+            if self._running and node in self._node_set and len(msg.data) == 1 \
+                    and msg.data[0] != pdo.HB_OPERATIONAL:
+                # A drive that restarted (boot-up 0x00) or left OPERATIONAL mid-run no longer
+                # executes our commands as configured: stop, as a CANopen master's node guard does.
+                state = {pdo.HB_BOOTUP: "boot-up (it restarted)", pdo.HB_STOPPED: "STOPPED",
+                         pdo.HB_PRE_OPERATIONAL: "PRE-OPERATIONAL"}.get(msg.data[0], f"0x{msg.data[0]:02X}")
+                self._bus_fault = self._bus_fault or f"node {node} heartbeat reports {state}"
+            return
+        if cid in self._own_ids:
+            return
+        self._note("unexpected_frame", f"bus {bus_name}: frame 0x{cid:X} (len {len(msg.data)}) not "
+                   "expected by this master: ignored (stray or spoofed?)")
+
+    def _check_sample_counter(self) -> None:
+        """The F/T sensor's sample counter tags the SYNC a reply set belongs to. A reply to an
+        older SYNC (it came late, after this cycle's SYNC went out) is stale: forget what was
+        collected since the previous set, so this cycle completes only with fresh frames and
+        a late cycle can never shift the feedback by one period for good."""
+        got, want = self.ft.counter, self._ft_expected
+        assert want is not None
+        ahead = (got - want) & 0xFFFF
+        if ahead == 0:
+            return
+        if ahead < 0x8000:  # the sensor skipped ahead (a SYNC we sent was lost): resync
+            self._ft_expected = got
+            self._note("sample_counter_jump", f"F/T sample counter {got}, expected {want}")
+            return
+        self._note("stale_feedback", f"reply set of an earlier SYNC (F/T counter {got}, expected "
+                   f"{want}) arrived late: discarded")
+        for c in self.cycles:
+            c.codec.feedback.reset()
+        self.ft.reset()
+        self._seen_this_cycle.clear()
+
+    def _note(self, kind: str, message: str) -> None:
+        """Count an anomaly; record the first few of each kind (a flood must not flood the MCAP)."""
+        n = self.anomalies.get(kind, 0) + 1
+        self.anomalies[kind] = n
+        if self.recorder is not None and (n <= 10 or n % 1000 == 0):
+            self.recorder.event(kind, f"{message} (#{n})", level="warning", process="controller")
+
+    def _wait_feedback(self, deadline_ns: int) -> bool:
+        """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes."""
+        while not self._feedback_complete():
+            now = time.monotonic_ns()
+            left_ns = deadline_ns - now
+            if left_ns <= 0 or self._bus_fault is not None:
+                return False
+            if self.heartbeat_ns > 0:
+                # A long wait (a stalled plant) must not silence the master's heartbeat.
+                self._heartbeat()
+                left_ns = min(left_ns, max(self._next_heartbeat_ns - now, 0))
+            item = self.buses.recv(max(left_ns, 0) * 1e-9)
+            if item is not None:
+                self._on_frame(*item)
+        return True
+
+    def _collect(self) -> DriveFeedback:
+        for c in self.cycles:
+            fb = c.codec.feedback
+            for slot, j in enumerate(c.joints):
+                self._pos[j] = fb.position_counts[slot]
+                self._vel[j] = fb.velocity_counts_s[slot]
+                self._tq[j] = fb.torque_permille[slot]
+            for slot, st in enumerate(fb.states()):
+                self._states[c.joints[slot]] = st
+        return DriveFeedback(self._pos.copy(), self._vel.copy(), self._tq.copy(),
+                             np.asarray(self.ft.wrench_counts, dtype=np.int64))
+
+    def enable(self) -> DriveFeedback:
+        """CiA 402 enable sequence; returns the feedback of control cycle 0."""
+        deadline = time.monotonic() + self.boot_timeout_s
+        zeros = self.sensors.zero_torque_wire()
+        while True:
+            self._send_cycle(zeros)
+            ok = self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
+            if ok:
+                fb = self._collect()
+                if all(s == State.OPERATION_ENABLED for s in self._states):
+                    return fb
+                for c in self.cycles:
+                    self._cws[c.name] = [next_controlword(self._states[j], cw)
+                                         for j, cw in zip(c.joints, self._cws[c.name], strict=True)]
+            if time.monotonic() > deadline:
+                raise HilTimeoutError(
+                    f"drives not OPERATION ENABLED within {self.boot_timeout_s:.0f} s "
+                    f"(states {[s.name for s in self._states]}, feedback complete={ok})")
+
+    def safe_stop(self, reason: str) -> None:
+        """Quick stop + zero torque to every drive (twice: a lost frame must not leave torque on)."""
+        log.error("safe stop: %s", reason)
+        self._running = False
+        if self.recorder is not None:
+            self.recorder.event("safe_stop", reason, level="error", process="controller")
+        zeros = self.sensors.zero_torque_wire()
+        for c in self.cycles:
+            self._cws[c.name] = [CW_QUICK_STOP] * len(c.node_ids)
+        for _ in range(2):
+            try:
+                self._send_cycle(zeros)
+            except HilError as exc:
+                log.error("safe stop: could not send: %s", exc)
+        # Let the quick stop latch (one more SYNC), then NMT-stop the nodes: the plant ends.
+        try:
+            self._wait_feedback(time.monotonic_ns() + int(0.2e9))
+            self._send_cycle(zeros)
+            for name in self.buses.names:
+                self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
+        except HilError as exc:
+            log.error("safe stop: could not stop the nodes: %s", exc)
+        self._drain_rx()
+
+    def finish(self) -> None:
+        """End of run: disable the drives (torque off), then NMT stop every node."""
+        self._running = False
+        zeros = self.sensors.zero_torque_wire()
+        for c in self.cycles:
+            self._cws[c.name] = [0] * len(c.node_ids)
+        self._send_cycle(zeros)
+        self._wait_feedback(time.monotonic_ns() + int(0.5e9))
+        for name in self.buses.names:
+            self.buses.send(name, pdo.encode_nmt(pdo.NMT_STOP, 0))
+        self._drain_rx()
+
+    def _drain_rx(self, quiet_s: float = 0.02, max_s: float = 0.2) -> None:
+        """Read (and so record) what is still queued after the last NMT stop: frames that
+        reached the socket after the last feedback, e.g. the drives' heartbeats, were on the
+        bus and belong in the MCAP. Stops after `quiet_s` without a frame, at most `max_s`."""
+        end = time.monotonic() + max_s
+        try:
+            while time.monotonic() < end:
+                if self.buses.recv(quiet_s) is None:
+                    return
+        except (HilError, can.CanError, OSError) as exc:
+            log.warning("after the run: could not read the remaining frames: %s", exc)
