@@ -40,6 +40,7 @@ from hil.errors import ConfigError, RecordingError
 from hil.fieldbus.layout import load_layout
 from hil.recording.reader import open_recording
 from hil.scenario import CONTROLLER_KINDS, parse_overrides
+from hil.transport.batch import wait_for_peer
 from hil.transport.bus import BusSpec, open_bus
 
 
@@ -161,9 +162,8 @@ def run_play(args: argparse.Namespace) -> int:
                    zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None)
     bus = open_bus(spec, where="--to")
     try:
-        wait = getattr(bus, "wait_for_peer", None)
-        if wait is not None and args.wait_peer > 0:
-            wait(args.wait_peer)
+        if args.wait_peer > 0:
+            wait_for_peer(bus, args.wait_peer)
         res = play_frames(frames, bus, speed=args.speed, stepped=args.stepped,
                           max_frames=args.max_frames, max_s=args.max_seconds,
                           progress=None if args.quiet else _progress(args, "frame"))

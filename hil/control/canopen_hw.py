@@ -177,11 +177,8 @@ class CanopenMaster:
     def wait_for_boot(self) -> None:
         """NMT reset communication until every node has sent its boot-up heartbeat."""
         for name in self.buses.names:
-            wait = getattr(self.buses.bus(name), "wait_for_peer", None)
-            if wait is None and hasattr(self.buses.bus(name), "inner"):
-                wait = getattr(self.buses.bus(name).inner, "wait_for_peer", None)  # type: ignore[attr-defined]
-            if wait is not None:
-                wait(self.boot_timeout_s)
+            # Zenoh: frames sent before discovery matched are lost (through every wrapper).
+            self.buses.wait_for_peer(name, self.boot_timeout_s)
         deadline = time.monotonic() + self.boot_timeout_s
         seen: set[int] = set()
         while time.monotonic() < deadline:

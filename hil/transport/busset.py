@@ -1,10 +1,11 @@
 """Several named python-can buses read as one stream, and every frame handed to the recorder.
 
 A process of the HIL owns one bus per layout bus ("can0", "can1", ...). With one bus the
-reader calls `bus.recv(timeout)` directly (no thread hop: on this 2-vCPU machine waking
-another thread costs more than the frame); a bus that offers `recv_batch` (ZenohBus) hands
-over all frames of one transport message at once, so a cycle's eight feedback frames cost
-one trip through the bus layers instead of eight. With several, one reader thread per bus feeds
+reader receives on the bus directly (no thread hop: on this 2-vCPU machine waking
+another thread costs more than the frame), through the declared batch interface
+(`hil.transport.batch.BatchBus`): ZenohBus hands over all frames of one transport message
+at once, so a cycle's eight feedback frames cost one trip through the bus layers instead
+of eight; a plain bus gives one frame per call. With several, one reader thread per bus feeds
 a single queue, so the node's loop still blocks on one call. Every frame received or sent
 goes to the optional Recorder with its monotonic and wall-clock times and, where the
 transport stamps one (SocketCAN's kernel time), the hardware/kernel timestamp.
@@ -17,31 +18,23 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 
 import can
 
 from hil.errors import TransportError
 from hil.recording.recorder import Recorder
+from hil.transport.batch import BatchBus, recv_batch, send_batch, wait_for_peer
 
 log = logging.getLogger(__name__)
 
 
-def send_batch(bus: can.BusABC, msgs: list[can.Message]) -> None:
-    """Send frames back to back; one transport message where the bus can (ZenohBus)."""
-    batch = getattr(bus, "send_batch", None)
-    if batch is not None:
-        batch(msgs)
-        return
-    for m in msgs:
-        bus.send(m)
-
-
-class RecordedBus(can.BusABC):
+class RecordedBus(BatchBus):
     """A python-can Bus that hands every frame it sends or receives to a Recorder.
 
     Wrapping at the Bus API means third-party users of the bus (canopen's SDO client during
-    set-up) are recorded too, not only the node's own cyclic frames.
+    set-up) are recorded too, not only the node's own cyclic frames. The batch interface is
+    forwarded to `inner` (`hil.transport.batch`), recorded the same way.
     """
 
     def __init__(self, inner: can.BusABC, recorder: Recorder, name: str, process: str) -> None:
@@ -49,7 +42,7 @@ class RecordedBus(can.BusABC):
         self._recorder = recorder
         self._rx = recorder.frame_channel(name, "rx", process)
         self._tx = recorder.frame_channel(name, "tx", process)
-        self.channel_info = f"recorded:{getattr(inner, 'channel_info', name)}"
+        self.channel_info = f"recorded:{inner.channel_info}"
         super().__init__(channel=name)
 
     # A sent frame is stamped BEFORE it goes out: the reply can be received (and stamped by
@@ -74,11 +67,16 @@ class RecordedBus(can.BusABC):
             self._recorder.frame(self._rx, msg, time.monotonic_ns(), time.time_ns(), hw_ns)
         return msg, True
 
-    def record_rx(self, msgs: Sequence[can.Message]) -> None:
-        """Record frames received from `inner` past this wrapper (BusSet's batch path)."""
-        now_m, now_w = time.monotonic_ns(), time.time_ns()
-        self._recorder.frames(self._rx, msgs, now_m, now_w,
-                              [int(m.timestamp * 1e9) if m.timestamp else None for m in msgs])
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        msgs = recv_batch(self.inner, timeout)
+        if msgs:
+            now_m, now_w = time.monotonic_ns(), time.time_ns()
+            self._recorder.frames(self._rx, msgs, now_m, now_w,
+                                  [int(m.timestamp * 1e9) if m.timestamp else None for m in msgs])
+        return msgs
+
+    def wait_for_peer(self, timeout_s: float) -> bool:
+        return wait_for_peer(self.inner, timeout_s)
 
     def shutdown(self) -> None:
         super().shutdown()
@@ -104,9 +102,6 @@ class BusSet:
         }
         self.names = tuple(self.buses)
         self._single = self.buses[self.names[0]] if len(self.names) == 1 else None
-        # Batch path of a single bus: the raw bus's recv_batch, recorded here.
-        self._raw0 = buses[self.names[0]]
-        self._recorded0 = self._single if isinstance(self._single, RecordedBus) else None
         self._ready: deque[can.Message] = deque()
         self._queue: queue.SimpleQueue[tuple[str, can.Message]] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -137,31 +132,18 @@ class BusSet:
             if msg is not None:
                 self._queue.put((name, msg))
 
-    def _recv_batch(self, timeout_s: float | None) -> can.Message | None:
-        msgs = self._raw0.recv_batch(timeout_s)  # type: ignore[attr-defined]
-        if not msgs:
-            return None
-        if self._recorded0 is not None:
-            self._recorded0.record_rx(msgs)
-        if len(msgs) > 1:
-            self._ready.extend(msgs[1:])
-        return msgs[0]
-
     def recv(self, timeout_s: float | None) -> tuple[str, can.Message] | None:
         if self._single is not None:
             if self._ready:
                 self.received += 1
                 return self.names[0], self._ready.popleft()
-            raw = self._raw0
-            if getattr(raw, "recv_batch", None) is not None and getattr(raw, "_filters", None) is None \
-                    and not getattr(raw, "receive_own_messages", False):
-                msg = self._recv_batch(timeout_s)
-            else:
-                msg = self._single.recv(timeout_s)
-            if msg is None:
+            msgs = recv_batch(self._single, timeout_s)
+            if not msgs:
                 return None
+            if len(msgs) > 1:
+                self._ready.extend(msgs[1:])
             self.received += 1
-            return self.names[0], msg
+            return self.names[0], msgs[0]
         if not self._threads:
             self._start_readers()
         try:
@@ -171,6 +153,10 @@ class BusSet:
             return None
         self.received += 1
         return item
+
+    def wait_for_peer(self, bus_name: str, timeout_s: float) -> bool:
+        """Wait until a peer listens on the bus (Zenoh discovery), through every wrapper."""
+        return wait_for_peer(self.buses[bus_name], timeout_s)
 
     def send(self, bus_name: str, msg: can.Message) -> None:
         try:

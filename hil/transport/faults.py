@@ -38,6 +38,7 @@ from typing import Any, Literal
 import can
 
 from hil.errors import ConfigError
+from hil.transport.batch import BatchBus, send_batch, wait_for_peer
 
 log = logging.getLogger(__name__)
 
@@ -284,12 +285,15 @@ class _Dir:
     pending: deque[can.Message] = field(default_factory=deque)  # rx: frames to deliver next
 
 
-class FaultyBus(can.BusABC):
+class FaultyBus(BatchBus):
     """A python-can Bus applying a `FaultPlan` to `inner` (see the module docstring).
 
     `seed` (default: the plan's) makes the faults reproducible; `on_event` receives every
     `FaultEvent`; `clock_ns` is the clock of `start_s` and of the events (monotonic ns).
-    `shutdown()` shuts `inner` down too (as `RecordedBus` does).
+    `shutdown()` shuts `inner` down too (as `RecordedBus` does). The batch interface
+    (`hil.transport.batch.BatchBus`) is forwarded: a batch goes through the fault pipeline
+    and on to `inner` as one batch, `wait_for_peer` waits for `inner`'s peer; received
+    frames go through the pipeline one at a time.
     """
 
     def __init__(self, inner: can.BusABC, plan: FaultPlan, seed: int | None = None, *,
@@ -302,7 +306,7 @@ class FaultyBus(can.BusABC):
         self.on_event = on_event
         self._clock = clock_ns
         self._t0 = clock_ns()
-        self.name = name or str(getattr(inner, "channel_info", "bus"))
+        self.name = name or str(inner.channel_info)
         self._sync_ids = frozenset(plan.sync_ids)
         self._lock = threading.Lock()
         self.cycle = 0
@@ -313,7 +317,7 @@ class FaultyBus(can.BusABC):
             self._dirs[d] = _Dir(d, [
                 _RuleState(r, i, random.Random(f"hil.faults:{self.seed}:{i}:{d}"))
                 for i, r in enumerate(plan.rules) if r.applies_to(d)])
-        self.channel_info = f"faulty:{getattr(inner, 'channel_info', self.name)}"
+        self.channel_info = f"faulty:{inner.channel_info}"
         super().__init__(channel=self.name, can_filters=can_filters)
 
     # --- the fault pipeline (called with the lock held) ----------------------------------
@@ -481,11 +485,13 @@ class FaultyBus(can.BusABC):
 
     def send_batch(self, msgs: list[can.Message]) -> None:
         frames = self._process("tx", msgs)
-        batch = getattr(self.inner, "send_batch", None)
-        if batch is not None and frames and not any(f.is_error_frame for f in frames):
-            batch(frames)
+        if frames and not any(f.is_error_frame for f in frames):
+            send_batch(self.inner, frames)
         else:
             self._send_frames(frames, None)
+
+    def wait_for_peer(self, timeout_s: float) -> bool:
+        return wait_for_peer(self.inner, timeout_s)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         d = self._dirs["rx"]

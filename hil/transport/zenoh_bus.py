@@ -64,6 +64,7 @@ from can.bus import CanProtocol
 
 from hil.errors import ConfigError, FrameError
 from hil.transport import zenoh_config as zc
+from hil.transport.batch import BatchBus
 
 log = logging.getLogger(__name__)
 
@@ -283,7 +284,7 @@ def validate_message(msg: can.Message) -> None:
                          f"is not one of {sorted(FD_LENGTHS)}")
 
 
-class ZenohBus(can.BusABC):
+class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
     """A python-can bus whose frames travel over Zenoh (see the module docstring).
 
     :param channel: bus name; the key expression is `<key_prefix>/<channel>`.
