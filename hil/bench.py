@@ -1,24 +1,23 @@
 """`hil bench`: run every benchmark of the project and write docs/performance.md.
 
-Benchmarks are scripts under `bench/` (each also runs on its own with `python bench/X.py`).
-They are listed here explicitly, in the order they appear in the report. Each exposes
-`run(quick: bool) -> hil.benchreport.BenchReport`. The report opens with the machine it
-ran on, because numbers from this 2-vCPU VM only compare within one run.
+Benchmarks are scripts under `bench/`, listed here explicitly, in the order they appear in
+the report. Each is run as what it is, a script (`python bench/X.py [--quick]`, in a
+process of its own, so one benchmark's threads, real-time settings or imports cannot
+change the next one's numbers); it prints its `hil.benchreport.BenchReport` as Markdown
+on stdout, which becomes its section. The report opens with the machine it ran on,
+because numbers from this 2-vCPU VM only compare within one run.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
 
-from hil.benchreport import BenchReport
 from hil.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,17 +44,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="report file to write (default docs/performance.md)")
 
 
-def _load(name: str) -> ModuleType:
+def run_script(name: str, quick: bool) -> str:
+    """One benchmark script's Markdown section (its stdout); its progress goes to stderr."""
     path = BENCH_DIR / BENCHMARKS[name]
     if not path.is_file():
         raise ConfigError(f"benchmark {name!r}: script {path} does not exist")
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    # Registered before it runs: dataclasses and multiprocessing look modules up by name.
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p))
+    r = subprocess.run([sys.executable, str(path), *(["--quick"] if quick else [])], cwd=REPO,
+                       env=env, stdout=subprocess.PIPE, text=True, check=False)
+    if r.returncode != 0:
+        raise RuntimeError(f"{path.name} exited with {r.returncode}")
+    return r.stdout.strip()
 
 
 def cpu_model() -> str:
@@ -92,13 +92,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{i}/{len(names)}] benchmark {name} ...", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         try:
-            report: BenchReport = _load(name).run(quick=args.quick)
-        except Exception as exc:  # a broken benchmark must not hide the others' numbers
+            md = run_script(name, args.quick)
+        except (RuntimeError, OSError) as exc:  # a broken benchmark must not hide the others' numbers
             failed.append(name)
             sections.append(f"## {name}\n\nFAILED: {type(exc).__name__}: {exc}\n")
             print(f"  failed: {exc}", file=sys.stderr)
             continue
-        md = report.to_markdown()
         print(md)
         sections.append(md)
         print(f"  done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)

@@ -111,7 +111,7 @@ def test_recorder_process_writes_every_record_and_reports_counts(tmp_path: Path)
     path = tmp_path / "many.mcap"
     msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(8)))
     n = 5000
-    with Recorder(path, batch_records=64) as rec:
+    with Recorder(path) as rec:
         ch = rec.frame_channel("can0", "tx", "plant")
         for i in range(n):
             assert rec.frame(ch, msg, i, 1_700_000_000_000_000_000 + i)

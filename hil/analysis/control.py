@@ -25,7 +25,7 @@ from hil.recording import schemas as S
 from hil.recording.reader import Recording
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
-from hil.sim.closed_loop import Trace
+from hil.types import Trace
 
 TOPIC_JOINT_STATE = "/controller/joint_state"
 TOPIC_WRENCH = "/controller/wrench_measured"

@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import html as _h
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from hil.analysis.report import Report
+from hil.analysis.report_model import (
+    BUS_HEAD,
+    TIMING_HEAD,
+    Report,
+    bus_rows,
+    metric_rows,
+    round_trip_split,
+    timing_rows,
+)
 
 _STYLE = """body{font-family:sans-serif;max-width:1100px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:2px 8px}
@@ -22,15 +28,6 @@ def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def render(r: Report, images: Sequence[tuple[str, str]]) -> str:
-    from hil.analysis.report import (
-        BUS_HEAD,
-        TIMING_HEAD,
-        bus_rows,
-        metric_rows,
-        round_trip_split,
-        timing_rows,
-    )
-
     i = r.info
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>hil report: "
              f"{_h.escape(r.path)}</title><style>{_STYLE}</style></head><body>",

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from hil.sim.closed_loop import Trace
+from hil.types import Trace
 
 
 @dataclass(frozen=True)

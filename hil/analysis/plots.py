@@ -19,7 +19,7 @@ from hil.analysis.busload import BusLoadStats
 from hil.analysis.metrics import contact_force_n
 from hil.analysis.stats import histogram
 from hil.analysis.timing import ControllerTiming, PlantTiming
-from hil.sim.closed_loop import Trace
+from hil.types import Trace
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

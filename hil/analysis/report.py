@@ -10,22 +10,33 @@ without internals has no F_e_W) carries the reason instead of failing the whole 
 
 from __future__ import annotations
 
+__all__ = ["Report", "build_report", "report_json", "text_summary", "write_report"]
+
 import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hil.analysis.busload import BusLoadStats, bus_loads
-from hil.analysis.context import RunInfo, run_info
+from hil.analysis.busload import bus_loads
+from hil.analysis.context import run_info
 from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
 from hil.analysis.metrics import RunMetrics
+from hil.analysis.report_model import (
+    BUS_HEAD,
+    TIMING_HEAD,
+    Report,
+    _table,
+    bus_rows,
+    metric_rows,
+    round_trip_split,
+    timing_rows,
+)
 from hil.analysis.timing import (
-    ControllerTiming,
     PlantTiming,
     controller_timing,
     is_feedback_id,
@@ -33,37 +44,13 @@ from hil.analysis.timing import (
 )
 from hil.errors import HilError
 from hil.model import load_arm
-from hil.recording import schemas as S
 from hil.recording.reader import ReadReport, open_recording
 from hil.sensors import SensorSuite
-from hil.sim.closed_loop import Trace
+from hil.types import Trace
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str], None]
-
-
-@dataclass(frozen=True)
-class Report:
-    path: str
-    read: ReadReport
-    info: RunInfo
-    controller: ControllerTiming | None
-    plant_path: str | None
-    plant_read: ReadReport | None
-    plant: PlantTiming | None
-    buses: tuple[BusLoadStats, ...]
-    metrics: RunMetrics | None
-    metrics_note: str  # why metrics are missing, or what they are computed from
-    events: tuple[S.Event, ...]
-    dropped_records: int  # recorder queue overflow, from the last RecorderStats
-    notes: tuple[str, ...]
-    elapsed_s: float
-    trace: Trace | None = field(default=None, repr=False)
-
-    @property
-    def truncated(self) -> bool:
-        return not self.read.complete
 
 
 def _plant_sibling(path: Path) -> Path | None:
@@ -157,72 +144,6 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
 
 
 # ----------------------------------------------------------------------------- output
-
-
-def _table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
-    w = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
-    fmt = "  ".join(f"{{:{'<' if i == 0 else '>'}{n}}}" for i, n in enumerate(w))
-    return [fmt.format(*head), *(fmt.format(*r) for r in rows)]
-
-
-TIMING_HEAD = ("[us]", "n", "median", "p99", "p99.9", "max")
-BUS_HEAD = ("bus", "frames/cycle", "layout", "time/cycle [us]", "layout [us]", "load", "max load")
-
-
-def round_trip_split(r: Report) -> str | None:
-    """Where the median round trip goes: the plant's turnaround and the rest (transport both
-    ways and the controller's receive path); each measured on one process's own clock."""
-    if r.controller is None or r.plant is None or not r.plant.turnaround.n \
-            or not r.controller.latency.n:
-        return None
-    lat, turn = r.controller.latency.median, r.plant.turnaround.median
-    return (f"round trip split (medians): SYNC -> feedback {lat:.0f} us = plant turnaround "
-            f"{turn:.0f} us (FMU step {r.plant.fmu_step.median:.0f} us) + transport both ways, "
-            f"with each side's send and receive, {lat - turn:.0f} us")
-
-
-def timing_rows(r: Report) -> list[tuple[str, ...]]:
-    rows: list[tuple[str, ...]] = []
-    if r.controller is not None:
-        rows += [d.row() for d in r.controller.distributions()]
-    if r.plant is not None:
-        rows += [r.plant.sync_interval.row(), r.plant.fmu_step.row()]
-        if r.plant.turnaround.n:
-            rows.append(r.plant.turnaround.row())
-    return rows
-
-
-def bus_rows(r: Report) -> list[tuple[str, ...]]:
-    def us(v: float | None) -> str:
-        return "-" if v is None else f"{v / 1e3:.1f}"
-
-    def pct(v: float | None) -> str:
-        return "-" if v is None else f"{100 * v:.1f} %"
-
-    return [(b.bus, f"{b.frames_per_cycle_median:g} ({b.frames_per_cycle_min}-{b.frames_per_cycle_max})",
-             "-" if b.layout_frames_per_cycle is None else str(b.layout_frames_per_cycle),
-             us(b.time_per_cycle_median_ns), us(b.layout_cycle_time_ns), pct(b.load_median),
-             pct(b.load_max)) for b in r.buses]
-
-
-def metric_rows(r: Report) -> list[tuple[str, str]]:
-    m = r.metrics
-    if m is None:
-        return []
-
-    def t(v: float | None) -> str:
-        return "never" if v is None else f"{v:.3f} s"
-
-    return [
-        ("force settling per segment", " / ".join(t(s.settle_force_s) for s in m.segments)),
-        ("penetration settling", " / ".join(t(s.settle_pen_s) for s in m.segments)),
-        ("overshoot", f"{m.max_overshoot_mm:.3f} mm"),
-        ("force RMS error", f"{m.force_rms_error_n:.4f} N"),
-        ("force peak error", f"{m.force_peak_error_n:.3f} N"),
-        ("steady-state force error", f"{m.steady_force_error_n:+.4f} N (band +-{m.band_n:.2f} N)"),
-        ("peak |tau| j1..j6", " ".join(f"{v:.1f}" for v in m.peak_tau_nm) + " N.m"),
-        ("saturated", f"{m.saturation_time_s:.3f} s"),
-    ]
 
 
 def text_summary(r: Report) -> str:

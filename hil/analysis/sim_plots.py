@@ -19,7 +19,7 @@ import numpy as np
 from matplotlib.axes import Axes
 
 from hil.analysis.metrics import contact_force_n
-from hil.sim.closed_loop import Trace
+from hil.types import Trace
 
 COLORS = {"ic": "tab:blue", "avic": "tab:orange", "iftc": "tab:green"}
 LABELS = {"ic": "IC", "avic": "AVIC", "iftc": "IFTC"}

@@ -21,8 +21,8 @@ from pathlib import Path
 import can
 
 from hil.errors import ConfigError
-from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.layout import Layout, load_layout
+from hil.fieldbus.profile import EDS_PATH
 from hil.model import ArmModel, load_arm
 from hil.recording.provenance import attachment_from_file, collect_provenance
 from hil.recording.recorder import Recorder

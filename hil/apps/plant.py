@@ -12,7 +12,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from hil.apps._common import (
     add_run_arguments,
@@ -29,11 +29,10 @@ from hil.apps._common import (
     wrap_faults,
 )
 from hil.errors import HilError, Terminated
-from hil.model import ArmModel
 from hil.options import RunOptions, add_option_flags
+from hil.plant.factory import make_fmu_plant
 from hil.plant.node import PlantNode
 from hil.procstats import RssSampler
-from hil.scenario import Scenario
 from hil.transport.buses import open_layout_buses
 from hil.transport.busset import BusSet
 
@@ -44,21 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     add_option_flags(parser, "plant")
     parser.add_argument("--summary-json", default=None, help="write the plant's run summary as JSON here")
-
-
-def make_fmu_plant(sc: Scenario, arm: ArmModel, fmu_path: Path | None) -> Any:
-    from hil.apps.sim import make_plant
-
-    if fmu_path is None:
-        return make_plant(sc, arm, "fmu")
-    import numpy as np
-
-    from hil.plant.fmu import ArmFmu
-    from hil.scenario import plant_parameters
-
-    params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])
-    return ArmFmu(fmu_path, parameters=params, q0_rad=np.array(sc.start.q_rad),
-                  dq0_rad_s=np.array(sc.start.dq_rad_s))
 
 
 def on_sigterm(_sig: int, _frame: object) -> NoReturn:

@@ -289,8 +289,8 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         transport_of,
         wrap_faults,
     )
-    from hil.apps.plant import make_fmu_plant
     from hil.control.node import ControllerNode, SafetyLimits, result_summary
+    from hil.plant.factory import make_fmu_plant
     from hil.plant.node import PlantNode
     from hil.transport.buses import open_layout_buses
     from hil.transport.busset import BusSet

@@ -17,17 +17,15 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from hil.analysis.metrics import RunMetrics, compute_metrics, csv_text, markdown_table
 from hil.errors import ConfigError
 from hil.model import ArmModel, load_arm
+from hil.plant.factory import make_plant
 from hil.scenario import (
     CONTROLLER_KINDS,
     Scenario,
     load_scenario,
     parse_overrides,
-    plant_parameters,
     shipped_scenarios,
 )
 from hil.sensors import SensorSuite
@@ -67,19 +65,6 @@ class _Progress:
         if done >= self.total:
             sys.stderr.write("\n")
         sys.stderr.flush()
-
-
-def make_plant(sc: Scenario, arm: ArmModel, kind: str) -> object:
-    params = plant_parameters(sc, [d.viscous_nm_s_rad for d in arm.drives], [d.coulomb_nm for d in arm.drives])
-    q0, dq0 = np.array(sc.start.q_rad), np.array(sc.start.dq_rad_s)
-    if kind == "fmu":
-        from hil.plant.fmu import ArmFmu
-        from plant_fmu.build import ensure_built
-
-        return ArmFmu(ensure_built(), parameters=params, q0_rad=q0, dq0_rad_s=dq0)
-    from hil.plant.pyplant import PyArmPlant
-
-    return PyArmPlant(parameters=params, q0_rad=q0, dq0_rad_s=dq0)
 
 
 def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel | None = None,

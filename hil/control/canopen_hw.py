@@ -32,11 +32,11 @@ from hil.control.step import velocity_from_position
 from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
-from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
 from hil.fieldbus.pdo_map import pdo_objects
+from hil.fieldbus.profile import EDS_PATH
 from hil.recording.recorder import Recorder
 from hil.sensors import DriveFeedback, SensorSuite
 from hil.transport.busset import BusSet

@@ -26,9 +26,9 @@ from hil.control.pacing import RtConfig
 from hil.control.records import JOINT_NAMES, McapCycles, WireLog
 from hil.control.safety import SafetyLimits
 from hil.control.step import ControlStep
-from hil.fieldbus.drive import EDS_PATH
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import DriveInfo
+from hil.fieldbus.profile import EDS_PATH
 from hil.options import RunOptions
 from hil.recording.recorder import Recorder
 from hil.scenario import Scenario

@@ -62,13 +62,10 @@ from hil.errors import ConfigError, FrameError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import Cia402StateMachine, State
 from hil.fieldbus.pdo_map import PdoEntry, pdo_objects
+from hil.fieldbus.profile import DEVICE_TYPE, EDS_PATH, MODE_CST, SUPPORTED_MODES  # noqa: F401 - re-exported
 
 log = logging.getLogger(__name__)
 
-EDS_PATH = Path(__file__).resolve().parent.parent / "data" / "cia402_drive.eds"
-MODE_CST = 10
-DEVICE_TYPE = 0x00020192  # CiA 402, servo drive
-SUPPORTED_MODES = (0, MODE_CST)  # 0 = no mode assigned (power-on value)
 _ABORT_VALUE_RANGE = 0x06090030
 U32_MAX = 0xFFFF_FFFF
 

@@ -36,8 +36,8 @@ from hil.fieldbus.cia402 import (
     State,
     state_from_statusword,
 )
-from hil.fieldbus.drive import DEVICE_TYPE, EDS_PATH, MODE_CST
 from hil.fieldbus.pdo_map import COB_ID_INVALID, PdoEntry
+from hil.fieldbus.profile import DEVICE_TYPE, EDS_PATH, MODE_CST
 
 
 @dataclass(frozen=True)

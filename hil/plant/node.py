@@ -43,12 +43,13 @@ from hil.fieldbus.cia402 import State
 from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample, u32_ratio
 from hil.fieldbus.ftsensor import FtSensorEmulator
 from hil.fieldbus.layout import BusTimeModel, Layout
+from hil.plant.environment import environment_at
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import JointState, PlantCycle, Wrench
 from hil.scenario import Scenario
 from hil.sensors import SensorSuite
-from hil.sim.closed_loop import PlantLike, environment_at
 from hil.transport.busset import BusSet
+from hil.types import PlantLike
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,7 @@
 """Recording: every CAN frame and per-cycle record into MCAP, off the control thread.
 
-- `Recorder` (recorder.py): bounded queue + writer thread, crash-safe chunking.
+- `Recorder` (recorder.py): a preallocated ring shipped by a timer thread to a writer
+  process of its own (`writer_process.py`), bounded, crash-safe chunking.
 - `open_recording`, `recover` (reader.py): indexed reading of finished files, record-by-
   record recovery of truncated ones with the break offset reported.
 - `schemas`: the JSON Schemas and record dataclasses shared by writer and reader.

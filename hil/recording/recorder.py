@@ -105,7 +105,6 @@ class RecorderConfig:
     flush_interval_ms: int = 250  # finish a chunk at least this often (0: off)
     queue_max: int = 200_000  # records in flight at most (~10 s of a 1 kHz 6-joint run)
     compression: str = "lz4"  # "lz4" (fast), "zstd" (smaller, slower chunk finish), "none"
-    slice_records: int = 32  # unused since the writer is a process (kept for old configs)
     stats_interval_ms: int = 1000  # how often a RecorderStats record is written
     cpu: int | None = None  # pin the writer process to this CPU (None: leave as is)
     # Niceness of the writer process: it shares a CPU with the other HIL process's loop and
@@ -116,7 +115,6 @@ class RecorderConfig:
     # woken Zenoh thread could wait out the writer's slice: 1.5-4 ms feedback delays in
     # ~7 % of real-time cycles, 3.6 % with SCHED_IDLE (10 s `hil run --mode realtime`, side by side).
     writer_idle: bool = True
-    batch_records: int = 64  # unused since the ring ships raw records (kept for old configs)
     ship_interval_ms: int = 20  # the timer thread ships what is pending this often
     # A record call ships itself only when this many records wait (the timer thread is
     # starved): shipping on the loop thread woke the writer every few cycles and cost
@@ -133,15 +131,10 @@ class RecorderConfig:
             raise ConfigError(f"Recorder queue_max={self.queue_max}: must be >= 1")
         if self.compression not in W.COMPRESSION:
             raise ConfigError(f"Recorder compression={self.compression!r}: choose from {list(W.COMPRESSION)}")
-        if self.slice_records < 1:
-            raise ConfigError(f"Recorder slice_records={self.slice_records}: must be >= 1")
         if not 0 <= self.writer_nice <= 19:
             raise ConfigError(f"Recorder writer_nice={self.writer_nice}: must be 0..19")
-        if self.batch_records < 1:
-            raise ConfigError(f"Recorder batch_records={self.batch_records}: must be >= 1")
-        if self.hot_ship_records < self.batch_records:
-            raise ConfigError(f"Recorder hot_ship_records={self.hot_ship_records}: must be >= "
-                              f"batch_records={self.batch_records}")
+        if self.hot_ship_records < 1:
+            raise ConfigError(f"Recorder hot_ship_records={self.hot_ship_records}: must be >= 1")
         if self.ship_interval_ms < 1:
             raise ConfigError(f"Recorder ship_interval_ms={self.ship_interval_ms}: must be >= 1")
         if self.ring_bytes < 64 * 1024:

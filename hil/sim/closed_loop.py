@@ -34,10 +34,11 @@ from hil.control.gc_pause import GcPause
 from hil.control.loop import ControlLoop, LockStep
 from hil.control.step import ControlStep, StepOutput
 from hil.errors import ConfigError
+from hil.plant.environment import EnvironmentSample, environment_at
 from hil.recording.schemas import ControllerCycle
 from hil.scenario import EnvironmentConfig
 from hil.sensors import DriveFeedback, SensorSuite
-from hil.sim.plant_hw import EnvironmentSample, InProcessPlant, PlantDiverged, _get, environment_at
+from hil.sim.plant_hw import InProcessPlant, PlantDiverged, _get
 from hil.types import ControllerLike, PlantLike, Trace
 
 __all__ = ["ControllerLike", "EnvironmentSample", "PlantLike", "Trace", "TraceRecorder",

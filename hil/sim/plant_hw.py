@@ -15,26 +15,12 @@ noted in `diverged_at_s` and, with `stop_on_divergence`, ends the run (`PlantDiv
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from hil.plant.environment import EnvironmentSample, environment_at
 from hil.scenario import EnvironmentConfig
 from hil.sensors import DriveFeedback, SensorSuite
 from hil.types import PlantLike
-
-
-@dataclass(frozen=True)
-class EnvironmentSample:
-    surface_pos_m: float
-    surface_vel_m_s: float
-    stiffness_n_m: float
-    damping_n_s_m: float
-
-
-def environment_at(env: EnvironmentConfig, t_s: float) -> EnvironmentSample:
-    pos, vel = env.surface(t_s)
-    return EnvironmentSample(pos, vel, env.stiffness(t_s), env.damping_n_s_m)
 
 
 class PlantDiverged(Exception):
