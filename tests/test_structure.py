@@ -42,3 +42,159 @@ def test_the_law_call_check_finds_a_call() -> None:
         f = Path(d) / "m.py"
         f.write_text("def f(controller, self, m):\n    controller.update(m)\n    self.controller.update(m)\n")
         assert _law_calls(f) == [2, 3]
+
+
+# --------------------------------------------------------------------------- import graph
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path, known: set[str], *, module_level_only: bool = False) -> set[str]:
+    """Modules `path` imports: `import a.b`, `from a.b import c` (-> a.b.c when that is a
+    module of `known`); blocks under `if TYPE_CHECKING:` do not count; with
+    `module_level_only`, imports inside functions do not either."""
+    out: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        for ch in ast.iter_child_nodes(node):
+            if isinstance(ch, ast.If) and "TYPE_CHECKING" in ast.unparse(ch.test):
+                continue
+            if module_level_only and isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            if isinstance(ch, ast.Import):
+                out.update(a.name for a in ch.names)
+            elif isinstance(ch, ast.ImportFrom) and ch.module and ch.level == 0:
+                for a in ch.names:
+                    sub = f"{ch.module}.{a.name}"
+                    out.add(sub if sub in known else ch.module)
+            visit(ch)
+
+    visit(ast.parse(path.read_text()))
+    return out
+
+
+def _graph(base: Path) -> dict[str, set[str]]:
+    files = {_module_name(p): p for p in _py_files(base)}
+    known = set(files)
+    return {m: {i for i in _imports(p, known) if i in known and i != m} for m, p in files.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circles_in_hil() -> None:
+    assert _cycles(_graph(HIL)) == []
+
+
+def test_the_cycle_finder_finds_a_circle() -> None:
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+# What controller/ may use of hil/: the shared types, the arm model, the measurement it
+# is given, the scenario's controller configuration, and the error type it raises.
+CONTROLLER_MAY_IMPORT = {"hil.types", "hil.model", "hil.sensors", "hil.scenario", "hil.errors"}
+
+
+def test_controller_imports_only_types_model_and_config_from_hil() -> None:
+    known = {_module_name(p) for p in _py_files(HIL)} | {"hil"}
+    bad = {(_module_name(p), i) for p in _py_files(ROOT / "controller")
+           for i in _imports(p, known) if (i == "hil" or i.startswith("hil.")) and i not in CONTROLLER_MAY_IMPORT}
+    assert not bad, f"controller/ imports from hil/ beyond {sorted(CONTROLLER_MAY_IMPORT)}: {sorted(bad)}"
+
+
+def test_no_module_of_hil_outside_apps_imports_controller_at_module_level() -> None:
+    """The runtimes get the law injected; only the programs (hil/apps) build one, and only
+    inside a function (a plant process never loads the controller)."""
+    bad = [_module_name(p) for p in _py_files(HIL) if "apps" not in p.relative_to(HIL).parts
+           and any(i == "controller" or i.startswith("controller.")
+                   for i in _imports(p, set(), module_level_only=True))]
+    assert not bad, bad
+
+
+def test_the_module_level_check_sees_a_top_level_import(tmp_path: Path) -> None:
+    f = tmp_path / "m.py"
+    f.write_text('"""doc."""\nimport controller\n\n\ndef g():\n    from controller import x\n')
+    assert _imports(f, set(), module_level_only=True) == {"controller"}
+    f.write_text('"""doc."""\n\n\ndef g():\n    from controller import x\n')
+    assert _imports(f, set(), module_level_only=True) == set()
+
+
+# ----------------------------------------------------------------------- docs in the code
+
+
+def test_every_module_opens_with_a_docstring() -> None:
+    missing = [p.relative_to(ROOT).as_posix() for base in ("hil", "controller", "plant_fmu", "tools", "bench")
+               for p in _py_files(ROOT / base) if not ast.get_docstring(ast.parse(p.read_text()))]
+    assert not missing, missing
+
+
+MAX_FUNCTION_LINES = 60
+REASON = "# long function:"
+
+
+def _long_without_reason(path: Path) -> list[str]:
+    """Functions over MAX_FUNCTION_LINES lines without a `# long function: why` comment on
+    the line above them (above their decorators)."""
+    lines = path.read_text().splitlines()
+    out = []
+    for node in ast.walk(ast.parse("\n".join(lines))):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno is not None \
+                and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES:
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            above = lines[first - 2].strip() if first >= 2 else ""
+            if not (above.startswith(REASON) and len(above) > len(REASON) + 3):
+                out.append(f"{path.as_posix()}:{node.lineno} {node.name} "
+                           f"({node.end_lineno - node.lineno + 1} lines)")
+    return out
+
+
+def test_no_long_function_in_hil_without_a_reason_next_to_it() -> None:
+    bad = [f for p in _py_files(HIL) for f in _long_without_reason(p)]
+    assert not bad, f"split these or say why next to them ({REASON} ...): {bad}"
+
+
+def test_the_long_function_check_can_fail(tmp_path: Path) -> None:
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    f = tmp_path / "m.py"
+    f.write_text(f'"""doc."""\n\n\ndef f():\n{body}\n')
+    assert len(_long_without_reason(f)) == 1
+    f.write_text(f'"""doc."""\n\n\n{REASON} a reason.\ndef f():\n{body}\n')
+    assert _long_without_reason(f) == []

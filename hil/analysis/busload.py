@@ -76,6 +76,7 @@ def _timer(bus: BusConfig | None) -> Callable[[FrameRecord], float] | None:
     return t
 
 
+# long function: one pass over the frames, per-cycle sums in locals.
 def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, period_ns: int,
              window_ns: tuple[int, int] | None = None) -> BusLoadStats:
     """Load of one bus from its recorded frames (any order: sorted here by monotonic time)."""

@@ -61,6 +61,7 @@ def _plant_sibling(path: Path) -> Path | None:
     return None
 
 
+# long function: one section after the other, each with its own fallback reason.
 def build_report(path: str | Path, *, plant_path: str | Path | None = None, find_plant: bool = True,
                  controller: str | None = None, progress: Progress | None = None) -> Report:
     t_start = time.perf_counter()

@@ -60,6 +60,7 @@ class ControlView:
         return int(self.position_counts.shape[0])
 
 
+# long function: one pass over the recorded frames, per-cycle state in locals (large files).
 def wire_cycles(rec: Recording, layout: Layout, process: str | None = None) -> WireCycles:
     """Decode every bus of `layout` from `rec` into per-SYNC groups (see module docstring)."""
     per_bus: list[dict[str, np.ndarray]] = []

@@ -52,6 +52,7 @@ def _progress(done: int, total: int) -> None:
     print(f"progress {done}/{total}", file=sys.stderr, flush=True)
 
 
+# long function: the controller process's wiring and its summary, one sequence to read top-down.
 def run(args: argparse.Namespace) -> int:
     from controller import make_controller
 

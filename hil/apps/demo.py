@@ -51,6 +51,7 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+# long function: the demo's steps in the order the README describes.
 def run(args: argparse.Namespace) -> int:
     from hil.analysis.metrics import markdown_table
     from hil.analysis.sim_plots import plot_scenario

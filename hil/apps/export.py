@@ -130,6 +130,7 @@ def _parse_candump_line(line: str, lineno: int, src: Path) -> tuple[can.Message,
     return msg, m.group("chan"), int(m.group("sec")) * 1_000_000_000 + int(frac)
 
 
+# long function: a line parser with one message per malformed field.
 def import_candump(src: str | Path, dst: str | Path, *, process: str = "candump",
                    on_error: str = "stop") -> ImportResult:
     """Write every frame of the candump -L log `src` into a finished MCAP `dst`.

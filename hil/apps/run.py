@@ -183,6 +183,7 @@ def _draw_progress(log_path: Path, t_start: float) -> None:
     sys.stderr.flush()
 
 
+# long function: the supervisor: start both, watch, stop, collect; one sequence to read top-down.
 def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunOutcome:
     from hil.scenario import load_scenario, parse_overrides
     from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint
@@ -277,6 +278,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     return RunOutcome(0, summary, out, "ok")
 
 
+# long function: both nodes as threads: the wiring of two processes in one place.
 def run_in_process(args: argparse.Namespace) -> RunOutcome:
     """`--transport virtual`: both nodes as threads on python-can's in-process bus."""
     from controller import make_controller

@@ -316,6 +316,7 @@ class FixedPeriodLoop:
 
     # The two generators below are the hot path: locals instead of attributes on purpose.
 
+    # long function: the real-time hot path: locals instead of attributes, no calls split off.
     def _paced(self, n_cycles: int | None, duration_ns: int | None,
                start_ns: int | None) -> Iterator[CycleTiming]:
         cfg = self.cfg

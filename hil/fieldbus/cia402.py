@@ -149,6 +149,7 @@ class Cia402StateMachine:
         self.state = State.SWITCH_ON_DISABLED
         return 1
 
+    # long function: the CiA 402 transition table, one case per transition.
     def apply_controlword(self, cw: int, *, reset_inhibited: bool = False) -> int | None:
         """Apply one controlword; returns the transition number (3+4 returns 4).
 

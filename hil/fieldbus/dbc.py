@@ -38,6 +38,7 @@ def _sig(
     )
 
 
+# long function: one DBC message per frame kind of the layout, spelled out.
 def layout_messages(layout: Layout) -> list[Message]:
     msgs: dict[int, Message] = {}
     for bus in layout.buses:

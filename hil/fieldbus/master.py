@@ -98,6 +98,7 @@ class DriveInfo:
         return inc[0], inc[1] + " (no 0x6092 or 0x6093: positions in increments)"
 
 
+# long function: the SDO set-up sequence of a drive, in the order CiA 301/402 prescribe.
 def configure_drives(
     bus: can.BusABC,
     node_ids: Sequence[int],

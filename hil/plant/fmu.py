@@ -109,6 +109,7 @@ def outputs_from_buffer(t_s: float, y: np.ndarray) -> PlantOutputs:
 class ArmFmu:
     """One instance of the arm FMU, stepped from Python with a lean per-step path."""
 
+    # long function: loads the FMU and binds its ctypes fast path in one place (the order matters).
     def __init__(self, fmu_path: Path, *, parameters: Mapping[str, float | int | bool] | None = None,
                  q0_rad: np.ndarray | None = None, dq0_rad_s: np.ndarray | None = None,
                  start_time_s: float = 0.0, instance_name: str = "arm") -> None:

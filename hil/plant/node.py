@@ -276,6 +276,7 @@ class PlantNode:
         with self.gc:
             return self._serve(idle_timeout_s, max_syncs)
 
+    # long function: the plant's per-SYNC hot path: locals instead of attributes, no calls split off.
     def _serve(self, idle_timeout_s: float, max_syncs: int | None) -> PlantResult:
         for name, h in self.hosts.items():
             self.buses.send_all(name, h.start())

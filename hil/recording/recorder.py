@@ -164,6 +164,7 @@ class Recorder:
     RecordingError.
     """
 
+    # long function: sets up the ring, the writer process and the timer thread in the order they depend on.
     def __init__(
         self,
         path: str | os.PathLike[str],

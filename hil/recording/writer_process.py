@@ -365,6 +365,7 @@ class RawDecoder:
         return enq, dropped, high, out
 
 
+# long function: the writer process's one receive-decode-write loop; its locals are the hot path.
 def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
     """Read messages from `in_fd` until the clean close or end of input; 0 on success."""
     buf = bytearray()

@@ -382,6 +382,7 @@ class FaultyBus(BatchBus):
         # A SYNC's own cycle work (released delayed frames, strays) follows the SYNC.
         return frames + tail if is_sync else tail + frames
 
+    # long function: one branch per fault kind, the same RNG draw order for reproducibility.
     def _apply_rule(self, d: _Dir, rs: _RuleState, m: can.Message, is_sync: bool,
                     elapsed: int, evs: list[FaultEvent]) -> list[can.Message]:
         r = rs.rule

@@ -309,6 +309,7 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
         (None: on, unless `zenoh_config` is given; see `hil.transport.zenoh_config`).
     """
 
+    # long function: one option per python-can/Zenoh setting, validated where it is read.
     def __init__(
         self,
         channel: Any = "bus0",

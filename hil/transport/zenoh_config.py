@@ -206,6 +206,7 @@ def _apply_tls(cfg: zenoh.Config, root_ca: str | Path | None, cert: str | Path |
     _insert(cfg, prefix + "verify_name_on_connect", bool(verify_name))
 
 
+# long function: every Zenoh setting the project fixes, each with why, in one place.
 def zenoh_config(
     *,
     mode: str | None = None,
