@@ -315,7 +315,7 @@ def run(quick: bool = False) -> BenchReport:
         "zenoh-python only (publisher put, subscriber FIFO recv), two spawned processes, the "
         "project's config: tcp/127.0.0.1, peer mode, multicast and gossip off, lowlatency transport",
         f"PM QoS for the first placement: {qos_note}",
-        "perf-notes measured the same bare round trip at 45 us median on one CPU; the ceiling "
+        "docs/design.md, Performance measured the same bare round trip at 45 us median on one CPU; the ceiling "
         "moves with the machine, which is why it is measured in the same run as anything it bounds",
         f"overrun bound: round trips longer than 1 ms - fastest FMU step ({fmu.min():.0f} us) - "
         f"fastest kinematics ({kin.min():.0f} us), per placement: "

@@ -303,7 +303,7 @@ def run(quick: bool) -> BenchReport:
         f"throughput: burst of {c.burst} frames; zenoh received {z_got}/{c.burst} "
         f"(sequence gaps {z_lost}), virtual {v_got}/{c.burst}",
         "ratio column = unpinned / pinned: how much pinning both ends to one CPU helps "
-        "(this 2-vCPU VM wakes a thread on the other vCPU slowly; see perf-notes)",
+        "(this 2-vCPU VM wakes a thread on the other vCPU slowly; see docs/design.md, Performance)",
         f"machine: {os.cpu_count()} CPUs, benchmark wall time {elapsed_s:.1f} s"
         + (" (quick mode: p99.9 of a short run is close to its max)" if quick else ""),
     )

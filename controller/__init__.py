@@ -2,7 +2,7 @@
 
 Depends on `hil/` only (the arm model and the config schema `hil.scenario.ControllerConfig`).
 `make_controller(kind, cfg, arm, period_s)` returns an object with `update(Measurement) ->
-tau_nm` and `internals()`; see `controller/api.py` (contracts.md §4).
+tau_nm` and `internals()`; see `controller/api.py` (docs/contracts.md §4).
 """
 
 from controller.api import Controller, Measurement

@@ -1,4 +1,4 @@
-"""The controller API of contracts.md §4: one measurement in, one torque command out.
+"""The controller API of docs/contracts.md §4: one measurement in, one torque command out.
 
 `Measurement` is what the controller process decodes from the wire each cycle; a
 `Controller` is pure (no I/O, no clocks, no sleeping): all its state is explicit in the

@@ -3,7 +3,7 @@
 Each is an outer loop (`controller/outer.py`: IC = eq. 14, AVIC = adaptive variable
 impedance, IFTC = eq. 14 on the force error with K_d = 0 along force axes) in front of
 the same finite-time + time-delay-estimation inner loop (`controller/inner.py`), as
-control-notes prescribes for a like-for-like comparison. A cycle is: kinematics of the
+docs/design.md, Control prescribes for a like-for-like comparison. A cycle is: kinematics of the
 measured q, X_c'' from the outer loop with the measured (world-rotated) force, the inner
 loop's torque, then the outer loop integrates X_c to the next sample.
 """

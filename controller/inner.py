@@ -5,7 +5,7 @@
     u = Xc'' - K_p Sat(Sig(e)^a1) - K_b Sat(Sig(e')^a2),  e = X - X_c      (20, with Xc'')
     H_hat = tau_{t-L} - (J^T F_e)_{t-L} - Mbar qdd_{t-L}                    (21, 22)
 
-Corrections from control-notes: eq. 20 takes the second derivative of X_c; both contact
+Corrections from docs/design.md, Control: eq. 20 takes the second derivative of X_c; both contact
 terms of eqs. 19 and 22 are kept (eq. 23 drops one and double-counts the force), or both
 dropped (`contact_terms = False`, pure TDE). J* = J^T (J J^T)^-1 is applied through one
 `numpy.linalg.solve`, never a pseudo-inverse. The 3-D position task adds null-space joint

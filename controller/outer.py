@@ -5,10 +5,10 @@ period L with semi-implicit Euler (velocity first, then position):
 
 - IC, eq. 14 as written (pure impedance, cannot track a force):
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') + K_d (Xc - Xd) = -F_e
-- IFTC force axes (control-notes 3: the force error, and K_d = 0 along force axes):
+- IFTC force axes (docs/design.md, control correction 3: the force error, and K_d = 0 along force axes):
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') = -(F_e - F_d)
 - AVIC force axes (adaptive variable impedance, Jung, Hsia and Bonitz 2004 / Duan et al.
-  2018 in the working form of control-notes): zero stiffness and an adaptive term,
+  2018 in the working form of docs/design.md, Control): zero stiffness and an adaptive term,
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') = (F_d - F_e) + B_d Phi,
   Phi_{k+1} = Phi_k + sigma (F_d - F_e)_k / B_d.
   The product B_d Phi is kept (never divided by a velocity). Against a spring wall

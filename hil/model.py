@@ -1,7 +1,7 @@
 """The arm model, loaded from the project's one URDF file.
 
 `hil/models/puma560_paper.urdf` is the single source of truth for the paper's Table 1 arm
-(Corke's puma560 reading, see control-notes). Pinocchio parses the kinematics, inertias,
+(Corke's puma560 reading, see docs/design.md, Control). Pinocchio parses the kinematics, inertias,
 joint limits and friction; this module adds what URDF has no standard field for but the
 file still carries in its `<transmission>` elements: the gear ratio and motor inertia of
 each joint, from which the reflected armature Jm G^2 enters `model.armature`. The

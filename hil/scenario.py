@@ -46,7 +46,7 @@ class ControllerConfig:
     k_d_n_m: tuple[float, ...] = _six(10.0)
     k_p: tuple[float, ...] = _six(500.0)
     k_b: tuple[float, ...] = _six(20.0)
-    # 0.5 limit-cycles at 1 ms (control-notes); 0.7 is quiet.
+    # 0.5 limit-cycles at 1 ms (docs/design.md, Control); 0.7 is quiet.
     alpha1: float = 0.7
     use_sat: bool = True  # eq. 16 Sat() around both Sig terms
     # "pos2": (q_k - 2q_{k-1} + q_{k-2})/L^2 (default, stable to Mbar/M ~ 2);
@@ -137,7 +137,7 @@ class EnvironmentConfig:
     # Piecewise-constant K_e: stiffness_n_m[i] holds from stiffness_switch_s[i-1] (exclusive).
     stiffness_n_m: tuple[float, ...] = (1000.0,)
     stiffness_switch_s: tuple[float, ...] = ()
-    no_pull: bool = True  # clamp F >= 0: a surface cannot pull (control-notes 7)
+    no_pull: bool = True  # clamp F >= 0: a surface cannot pull (docs/design.md, control correction 7)
 
     def __post_init__(self) -> None:
         _check_len("environment.normal", self.normal, 3)
@@ -483,7 +483,7 @@ __all__ = [
 
 def plant_parameters(sc: Scenario, viscous_nm_s_rad: Sequence[float],
                      coulomb_nm: Sequence[float]) -> dict[str, float | int | bool]:
-    """FMU parameters (contracts.md §1) of a scenario; friction = friction_scale x the URDF's."""
+    """FMU parameters (docs/contracts.md §1) of a scenario; friction = friction_scale x the URDF's."""
     env, pl = sc.environment, sc.plant
     params: dict[str, float | int | bool] = {
         "env_normal_x": env.normal[0], "env_normal_y": env.normal[1], "env_normal_z": env.normal[2],

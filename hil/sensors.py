@@ -1,7 +1,7 @@
 """Drive and sensor models: what goes on the wire (integers) and how the controller decodes it.
 
 Shared by the in-process closed loop (`hil/sim/closed_loop.py`) and, later, the plant and
-controller processes of the HIL, so both sides quantize exactly alike (contracts.md §3).
+controller processes of the HIL, so both sides quantize exactly alike (docs/contracts.md §3).
 - Encoders: position as integer counts (counts per revolution, joint side or motor side
   through the URDF gear ratio, sign kept), velocity as integer counts/s.
 - Drive torque (CiA 402): INT16 per-mille of the rated torque 0x6076, clamped at the max
@@ -181,7 +181,7 @@ class FtSensorModel:
 
 @dataclass(frozen=True)
 class Measurement:
-    """What the controller gets each cycle (contracts.md §4; `controller.Measurement` is this class).
+    """What the controller gets each cycle (docs/contracts.md §4; `controller.Measurement` is this class).
 
     Defined here, beside the decoder that produces it, so that the closed loop and the
     controller process build it without importing `controller/`.

@@ -1,4 +1,4 @@
-"""Bus time per cycle with worst-case stuffing vs the fieldbus-notes table and length.h."""
+"""Bus time per cycle with worst-case stuffing vs the docs/design.md fieldbus table and length.h."""
 
 from __future__ import annotations
 

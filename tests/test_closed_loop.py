@@ -1,4 +1,4 @@
-"""The canonical cycle (contracts.md §3) with a scripted plant: order of calls, integer wire,
+"""The canonical cycle (docs/contracts.md §3) with a scripted plant: order of calls, integer wire,
 torque actual = last command, clamping, bit-for-bit determinism."""
 
 from __future__ import annotations

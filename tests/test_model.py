@@ -27,6 +27,6 @@ def test_mass_matrix_spd_over_random_configurations(arm: ArmModel) -> None:
         eig = np.linalg.eigvalsh(M)
         # Armature keeps the smallest eigenvalue near the wrist rotors' 0.17 kg m^2.
         assert eig.min() > 0.1, eig
-    # The diagonal at q0 quoted in control-notes (armature included).
+    # The diagonal at q0 quoted in docs/design.md, Control (armature included).
     M0 = pin.crba(arm.model, data, np.zeros(6))
     np.testing.assert_allclose(np.diag(M0)[:3], [18.8, 19.6, 1.23], rtol=0.02)

@@ -5,6 +5,7 @@ long functions say why they are long."""
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -198,3 +199,41 @@ def test_the_long_function_check_can_fail(tmp_path: Path) -> None:
     assert len(_long_without_reason(f)) == 1
     f.write_text(f'"""doc."""\n\n\n{REASON} a reason.\ndef f():\n{body}\n')
     assert _long_without_reason(f) == []
+
+
+# ------------------------------------------------------------------------ doc references
+
+_PATH_RE = re.compile(r"(?<![\w./-])((?:hil|docs|tests|bench|tools|controller|plant_fmu)/[\w./-]*\w)")
+_OUTSIDE_RE = re.compile(r"\.\./shared|/work/|[a-z]+-notes\b")
+
+
+# Words of the docs that look like paths but are not: the Zenoh key prefix and the
+# placeholder of "run one test file".
+_NOT_PATHS = {"hil/can", "tests/test_x.py"}
+
+
+def _doc_files() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_every_path_the_docs_name_is_in_the_repository() -> None:
+    """Paths like `hil/control/step.py` or `docs/contracts.md` in README.md and docs/
+    resolve (globs and generated outputs under out/ and build/ aside)."""
+    missing = []
+    for doc in _doc_files():
+        for n, line in enumerate(doc.read_text().splitlines(), 1):
+            for m in _PATH_RE.finditer(line):
+                path = m.group(1).rstrip(".")
+                if "*" in path or "<" in path or path in _NOT_PATHS:
+                    continue
+                if not (ROOT / path).exists():
+                    missing.append(f"{doc.name}:{n}: {path}")
+    assert not missing, missing
+
+
+def test_no_doc_or_code_refers_to_notes_outside_the_repository() -> None:
+    bad = [f"{p.relative_to(ROOT)}:{n}" for p in [*_doc_files(), *_py_files(HIL), *_py_files(ROOT / "controller"),
+                                                  *_py_files(ROOT / "tests"), *_py_files(ROOT / "bench")]
+           if p.name != "test_structure.py"
+           for n, line in enumerate(p.read_text().splitlines(), 1) if _OUTSIDE_RE.search(line)]
+    assert not bad, bad

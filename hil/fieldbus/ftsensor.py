@@ -1,6 +1,6 @@
 """6-axis force/torque sensor frames: the ATI Net F/T CAN layout, emulator and decoder.
 
-Layout (ATI Net F/T, CAN interface, as summarised in fieldbus-notes): the master sends a
+Layout (ATI Net F/T, CAN interface, as summarised in docs/design.md, Fieldbus): the master sends a
 request frame at the sensor's base ID (1 byte, opcode 0x01 "read long data"); the sensor
 answers with two 8-byte frames,
 

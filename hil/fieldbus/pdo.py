@@ -1,7 +1,7 @@
 """Hand-packed cyclic CANopen frames (the fast path) and the NMT/heartbeat/EMCY frames.
 
 The cyclic path does not go through canopen's PDO machinery (measured 3-4x slower, see
-fieldbus-notes): each frame is one precompiled `struct.Struct`, little-endian as CANopen
+docs/design.md, Fieldbus): each frame is one precompiled `struct.Struct`, little-endian as CANopen
 requires. Layouts (byte offsets are the PDO mapping objects of `hil/data/cia402_drive.eds`):
 
 - SYNC 0x080: empty, or 1-byte counter 1..240 (CiA 301 0x1019)

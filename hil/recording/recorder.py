@@ -1,6 +1,6 @@
 """MCAP recorder: the control thread packs records into a ring, a writer PROCESS encodes and writes.
 
-Why this shape (measured, see ../shared/design/perf-notes.md and bench/bench_recording.py):
+Why this shape (measured, see docs/design.md, Performance, and bench/bench_recording.py):
 `mcap.Writer.add_message` plus the JSON encoding costs ~5 us per record and finishing a
 chunk stalls 0.1-0.5 ms, so none of it may run on the control thread. It may not run on
 another thread of the control process either: such a writer thread held the GIL most of

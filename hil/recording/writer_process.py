@@ -1,6 +1,6 @@
 """The recorder's writer PROCESS: JSON encoding and MCAP writing outside the control process.
 
-Why a process (measured on the 2-vCPU VMs, see docs and perf-notes): the JSON + `mcap`
+Why a process (measured on the 2-vCPU VMs, see docs and docs/design.md, Performance): the JSON + `mcap`
 writer costs ~5 us per record in Python. As a thread of the control process it held the
 GIL most of the time in a lock-step run, and every GIL re-acquisition of the loop thread
 (after the FMU step, a queue wait, a Zenoh put) waited for it: lock-step ran at ~0.7x real
