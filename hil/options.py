@@ -175,6 +175,6 @@ def add_option_flags(parser: argparse.ArgumentParser, role: Role) -> None:
             kw["type"] = spec.kind
         if spec.choices is not None:
             kw["choices"] = spec.choices
-        if spec.metavar is not None:
-            kw["metavar"] = spec.metavar
+        if spec.choices is None:
+            kw["metavar"] = spec.metavar or spec.flag.lstrip("-").upper().replace("-", "_")
         parser.add_argument(spec.flag, **kw)  # type: ignore[arg-type]

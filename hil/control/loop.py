@@ -33,8 +33,6 @@ from hil.options import Mode
 from hil.recording.schemas import ControllerCycle
 from hil.sensors import DriveFeedback
 
-MODES: tuple[str, ...] = ("lockstep", "realtime")
-
 
 class CycleRecorder(Protocol):
     """Something that keeps each cycle (an MCAP, a wire log, a trace)."""
