@@ -115,3 +115,15 @@ def test_missing_feedback_is_a_safe_stop_naming_the_limit(pacing: LockStep | Non
         loop.run(5)
     assert hw.calls[-1] == "safe_stop" and hw.calls.count("safe_stop") == 1 and "stop" not in hw.calls
     assert loop.partial_summary()["cycles"] == 2
+
+
+def test_the_three_hardwares_implement_the_protocol() -> None:
+    """mypy checks the assignment against the Protocol; the loop below checks the names."""
+    from hil.analysis.replay import RecordedFeedback
+    from hil.control.canopen_hw import CanopenMaster
+    from hil.control.hardware import Hardware
+    from hil.sim.plant_hw import InProcessPlant
+
+    kinds: list[type[Hardware]] = [CanopenMaster, InProcessPlant, RecordedFeedback, Script]
+    for cls in kinds:
+        assert all(callable(getattr(cls, m)) for m in ("start", "read", "write", "stop", "missing")), cls
