@@ -87,3 +87,14 @@ def test_hil_run_hands_each_process_its_options() -> None:
     back_p = RunOptions.from_args(_parser(plant_app).parse_args(["plane_4_1", *plant]))
     assert (back_c.mode, back_c.watchdog_cycles, back_c.heartbeat_ms, back_c.gc) == ("realtime", 7, 20, "default")
     assert (back_p.bus_timing, back_p.idle_timeout_s, back_p.gc) == ("model", 3.0, "default")
+
+
+@pytest.mark.parametrize("argv, flag", [(["--transport", "zenoh", "--channels", "can0=vcan0"], "--channels"),
+                                        (["--transport", "virtual", "--zenoh-transport", "universal"],
+                                         "--zenoh-transport")])
+def test_a_transport_flag_for_another_transport_is_refused(argv: list[str], flag: str) -> None:
+    from hil.apps._common import transport_of
+
+    args = _parser(control_app).parse_args(["plane_4_1", *argv])
+    with pytest.raises(ConfigError, match=f"{flag}: not for --transport"):
+        transport_of(args)

@@ -90,6 +90,13 @@ def layout_of(args: argparse.Namespace, sc: Scenario) -> Layout:
 
 
 def transport_of(args: argparse.Namespace) -> TransportConfig:
+    # A transport flag for another transport would be accepted and then do nothing: refuse it.
+    unused = [flag for flag, value, kinds in (
+        ("--channels", args.channels, ("socketcan",)), ("--bus-config", args.bus_config, ("config",)),
+        ("--zenoh-config", args.zenoh_config, ("zenoh",)),
+        ("--zenoh-transport", args.zenoh_transport, ("zenoh",))) if value is not None and args.transport not in kinds]
+    if unused:
+        raise ConfigError(f"{', '.join(unused)}: not for --transport {args.transport}")
     zt = args.zenoh_transport
     return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint,
                            zenoh_config=args.zenoh_config, key_prefix=args.key_prefix,
