@@ -69,7 +69,8 @@ class TraceRecorder:
         scalars["ke"][k] = ek.stiffness_n_m
         rec["q"][k], rec["dq"][k], rec["p"][k] = _get(y, "q_rad"), _get(y, "dq_rad_s"), _get(y, "p_WE")
         rec["wW"][k], rec["wS"][k] = _get(y, "wrench_W"), out.meas.wrench_S
-        rec["tr"][k], rec["ta"][k] = out.u_nm, self.sensors.decode_command(out.cmd_wire)
+        # Lock-step wrote (and the plant applied) this cycle's command before the record.
+        rec["tr"][k], rec["ta"][k] = out.u_nm, self.hw.applied_nm
         self.cmd_wire[k] = out.cmd_wire
         self.sat[k] = self.sensors.torque.saturated(out.u_nm)
         self.compute_ns[k] = cycle.compute_ns

@@ -56,6 +56,7 @@ class InProcessPlant:
         # The truth behind the last sample, for a trace (the plant's state moves on in write).
         self.sampled_y: object = None
         self.sampled_env = environment_at(env, 0.0)
+        self.applied_nm = np.zeros(6)
 
     def _set_environment(self, e: EnvironmentSample) -> None:
         self.plant.set_environment(e.surface_pos_m, e.surface_vel_m_s, e.stiffness_n_m, e.damping_n_s_m)
@@ -97,5 +98,6 @@ class InProcessPlant:
 
     def _step(self, command_wire: np.ndarray) -> None:
         tau = self.sensors.decode_command(command_wire)
+        self.applied_nm = tau  # what the drives applied over the last step, for a trace
         self._y = self.plant.step(tau, self.period_s)
         self._torque_actual = command_wire  # 0x6077 reported at the next SYNC
