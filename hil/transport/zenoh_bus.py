@@ -574,6 +574,9 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
         pending = self._pending
         while pending:
             out.append(pending.popleft())
+        if self._filters is not None:
+            # As recv() judges every frame (own ones too) by the current filters.
+            out = [m for m in out if self._matches_filters(m)]
         return out
 
     # -- transmit path -------------------------------------------------------------------
