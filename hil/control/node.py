@@ -15,7 +15,7 @@ safe stop: quick stop controlword and zero torque to every drive, then the error
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,7 +90,8 @@ class ControllerNode:
         self.step = ControlStep(controller, sensors, self.period_ns,
                                 velocity_from_position=self.hw.velocity_from_position,
                                 safety=self.safety)
-        rt = rt or RtConfig(period_ns=self.period_ns)
+        # The loop runs at the scenario's period whatever period a given RtConfig states.
+        rt = RtConfig(period_ns=self.period_ns) if rt is None else replace(rt, period_ns=self.period_ns)
         pacing: Pacing = (RealTime(rt, self.safety.watchdog_cycles) if options.mode == "realtime"
                           else LockStep(self.period_ns, options.feedback_timeout_s))
         self.recorders: list[CycleRecorder] = []
