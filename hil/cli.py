@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("hil.apps.sim", "run scenarios x controllers in the in-process closed loop"),
     "plant": ("hil.apps.plant", "plant process: emulated CiA 402 drives + F/T sensor around the FMU"),
     "control": ("hil.apps.control", "controller process: fixed-period read -> update -> write"),
+    "sweep": ("hil.apps.sweep", "many runs from one spec on Dask: Parquet/CSV table, plots, resumable"),
     "run": ("hil.apps.run", "start plant + controller for a scenario and supervise them"),
     "demo": ("hil.apps.demo", "the README's main job: scenario 4.1, IFTC, over Zenoh on loopback"),
     "report": ("hil.apps.report", "jitter, bus-load and control report of an MCAP recording"),

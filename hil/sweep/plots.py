@@ -1,0 +1,2 @@
+def write_plots(rows, plan, out):
+    return out / "index.html", []
