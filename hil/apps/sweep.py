@@ -13,8 +13,11 @@ run failed).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
+from types import FrameType
 
 from hil.errors import ConfigError
 
@@ -41,7 +44,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strict", action="store_true", help="exit 1 when any run failed")
 
 
+def _terminate(signum: int, frame: FrameType | None) -> None:
+    # SIGTERM (a supervisor, `kill`) ends the sweep like Ctrl-C: the embedded cluster is
+    # closed on the way out and every finished run is already stored.
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     from hil.sweep.engine import EngineOptions, describe_plan, first_failures, run_plan
     from hil.sweep.spec import load_spec, plan_sweep
 

@@ -247,7 +247,9 @@ def execute_run(task: RunTask, fmu: FmuRef | None) -> dict[str, Any]:
         msg = f"{type(exc).__name__}: {exc}".strip()
         if not isinstance(exc, HilError):
             # Not one of the project's own errors: keep where it came from.
-            msg += " | " + traceback.format_exc(limit=-2).strip().replace("\n", " | ")[-600:]
+            frames = traceback.extract_tb(exc.__traceback__)[-3:]
+            msg += " (at " + " < ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}"
+                                        for f in reversed(frames)) + ")"
         result["error"] = msg[:2000]
     finally:
         if work is not None:
