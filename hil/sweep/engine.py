@@ -53,7 +53,7 @@ class ResultStore:
 
     def get(self, key: str) -> dict[str, Any] | None:
         try:
-            return json.loads(self.path(key).read_text())  # type: ignore[no-any-return]
+            return json.loads(self.path(key).read_text())
         except (OSError, ValueError):
             return None  # absent, or cut by a kill mid-write of an old version: run again
 
@@ -330,7 +330,7 @@ def describe_plan(plan: Plan) -> Iterable[str]:
 
 
 def first_failures(rows: Sequence[dict[str, Any]], n: int = 3) -> list[str]:
-    out = []
+    out: list[str] = []
     for r in rows:
         if r["status"] == STATUS_FAILED and len(out) < n:
             params = {k: v for k, v in r.items() if "." in k and v is not None}

@@ -285,7 +285,7 @@ def _convert(path: str, value: Any, tp: Any) -> Any:
     raise ConfigError(f"{path}: unsupported type {tp}")  # pragma: no cover - schema bug
 
 
-def _build(cls: Any, data: Mapping[str, Any], path: str, skip: set[str] = frozenset()) -> dict[str, Any]:  # type: ignore[assignment]
+def _build(cls: Any, data: Mapping[str, Any], path: str, skip: frozenset[str] | set[str] = frozenset()) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)} - skip
     out: dict[str, Any] = {}
