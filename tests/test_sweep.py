@@ -162,11 +162,19 @@ def test_local_cluster_binds_loopback_and_ships_the_fmu(tmp_path: Path) -> None:
     fake = b"not really an FMU, but its bytes and checksum travel the same way"
     sha = hashlib.sha256(fake).hexdigest()
     with local_cluster(2) as cluster, Client(cluster) as client:
+        import psutil
+
         info = client.scheduler_info()
-        addrs = [info["address"], *info["workers"], *(w.get("nanny") or "tcp://127.0.0.1:0"
-                                                       for w in info["workers"].values())]
-        assert all(a.startswith("tcp://127.0.0.1:") for a in addrs), addrs
-        assert cluster.dashboard_link is None or "127.0.0.1" in cluster.dashboard_link
+        assert info["address"].startswith("tcp://127.0.0.1:") and len(info["workers"]) == 2
+        # Every listening socket of the scheduler (this process), the workers and their
+        # nannies (the workers' parents) is on 127.0.0.1: none on 0.0.0.0 or another interface.
+        pids = {os.getpid()}
+        for pid in client.run(os.getpid).values():
+            pids |= {pid, psutil.Process(pid).ppid()}
+        listening = [c.laddr for pid in pids for c in psutil.Process(pid).net_connections("inet")
+                     if c.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 5 and all(a.ip == "127.0.0.1" for a in listening), listening
+        assert "127.0.0.1" in (cluster.dashboard_link or "127.0.0.1")
         [fut] = client.scatter([fake], broadcast=False)
         client.publish_dataset(fut, name="fmu-test")
         ref = FmuRef(sha256=sha, client_path=str(tmp_path / "not-here.fmu"), dataset="fmu-test")

@@ -4,7 +4,7 @@ Reads and expands the spec (`hil.sweep.spec`: a bad key or value stops here, exi
 skips the runs whose results are already in the output folder, runs the rest on the chosen
 engine (`hil.sweep.engine`: an embedded LocalCluster on 127.0.0.1 by default,
 `--scheduler tcp://HOST:8786` for an existing cluster, `--serial` in this process), and
-writes `results.parquet`, `results.csv`, `sweep.json`, and the plots with `index.html`
+writes `results.parquet`, `results.csv`, `sweep.json`, `summary.md` (seed medians), and the plots with `index.html`
 (`hil.sweep.plots`). A failed run is a row with status "failed" and its error; it never
 stops the sweep, and the exit code is 0 once the sweep has run (1 with `--strict` when a
 run failed).
@@ -74,11 +74,16 @@ def run(args: argparse.Namespace) -> int:
         return 0
     out = args.out or Path("out") / "sweeps" / spec.name
     outcome = run_plan(plan, out, opts, fresh=args.fresh, progress=not args.no_progress)
-    print(f"hil sweep: {outcome.n_ran} run(s) on {outcome.engine} in {outcome.wall_s:.1f} s; "
-          f"{outcome.n_skipped} already done; {outcome.n_failed} of {outcome.n_planned} rows failed")
+    ran = (f"{outcome.n_ran} run(s) on {outcome.engine} in {outcome.wall_s:.1f} s" if outcome.n_ran
+           else "nothing to run")
+    print(f"hil sweep: {ran}; {outcome.n_skipped} already done; {outcome.n_failed} of "
+          f"{outcome.n_planned} rows failed")
     for line in first_failures(outcome.rows):
         print(f"  failed: {line}")
-    print(f"wrote {outcome.parquet} and {outcome.csv}")
+    from hil.sweep.summary import summary_markdown
+
+    (out / "summary.md").write_text(summary_markdown(outcome.rows, plan) + "\n")
+    print(f"wrote {outcome.parquet}, {outcome.csv} and {out / 'summary.md'}")
     if not args.no_plots:
         from hil.sweep.plots import write_plots
 

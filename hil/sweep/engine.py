@@ -128,21 +128,29 @@ class EngineOptions:
 
 def local_cluster(n_workers: int, dashboard: bool = False) -> Any:
     """The embedded cluster: processes, one thread each, everything on 127.0.0.1."""
+    import importlib.util
+
     from distributed import LocalCluster
 
+    if dashboard and importlib.util.find_spec("bokeh") is None:
+        raise ConfigError("--dashboard needs bokeh (pip install 'bokeh>=3.1'), which this project "
+                          "does not install; the sweep's own progress line needs nothing")
     return LocalCluster(
         n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-        protocol="tcp", dashboard_address="127.0.0.1:0" if dashboard else None,
-        worker_dashboard_address=None, silence_logs=logging.ERROR,
+        protocol="tcp", worker_dashboard_address=None, silence_logs=logging.ERROR,
+        # The scheduler's HTTP server (health, metrics; the dashboard when asked) always
+        # runs: on 127.0.0.1 and a free port, never Dask's default 8787 on every interface.
+        dashboard_address="127.0.0.1:0" if dashboard else None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0", "dashboard": dashboard},
         # A worker restarts when it passes 95 % of its share of RAM; runs are small.
         memory_limit="auto")
 
 
 def _run_dask(client: Any, tasks: Sequence[RunTask], on_result: Callable[[dict[str, Any]], None]) -> None:
-    from distributed import as_completed
 
     # The FMU's bytes, published once: a worker without the same file asks for them.
     fmu_ref: FmuRef | None = None
+    published: str | None = None
     if any(t.plant == "fmu" or t.hil for t in tasks):
         ref = client_fmu_ref()
         name = f"hil-fmu-{ref.sha256[:16]}"
@@ -150,7 +158,20 @@ def _run_dask(client: Any, tasks: Sequence[RunTask], on_result: Callable[[dict[s
             data = Path(ref.client_path).read_bytes()
             [fut] = client.scatter([data], broadcast=False)
             client.publish_dataset(fut, name=name)
+            published = name
+            del fut
         fmu_ref = FmuRef(ref.sha256, ref.client_path, dataset=name)
+    try:
+        _submit_all(client, tasks, fmu_ref, on_result)
+    finally:
+        if published is not None:  # an existing cluster outlives the sweep: leave it clean
+            client.unpublish_dataset(published)
+
+
+def _submit_all(client: Any, tasks: Sequence[RunTask], fmu_ref: FmuRef | None,
+                on_result: Callable[[dict[str, Any]], None]) -> None:
+    from distributed import as_completed
+
     futures = {client.submit(execute_run, t, fmu_ref, key=f"hil-run-{t.key}-{time.time_ns()}", pure=False,
                              retries=0): t for t in tasks}
     for fut in as_completed(futures):

@@ -27,6 +27,7 @@ import socket
 import tempfile
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -224,21 +225,25 @@ def execute_run(task: RunTask, fmu: FmuRef | None) -> dict[str, Any]:
                               "artifacts": {}, "worker": f"{socket.gethostname()}:{os.getpid()}"}
     work: Path | None = None
     try:
-        fmu_path = resolve_fmu(fmu) if (fmu is not None and (task.plant == "fmu" or task.hil)) else None
-        if task.hil:
-            assert fmu_path is not None
-            work = Path(tempfile.mkdtemp(prefix="hil-sweep-"))
-            trace, kept = _hil_trace(task, fmu_path, work)
-            from hil.analysis.control import control_metrics
+        with warnings.catch_warnings():
+            # A diverged run's NaN tail makes numpy warn in the metrics; its status says so.
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fmu_path = resolve_fmu(fmu) if (fmu is not None and (task.plant == "fmu" or task.hil)) else None
+            metrics: RunMetrics
+            if task.hil:
+                assert fmu_path is not None
+                work = Path(tempfile.mkdtemp(prefix="hil-sweep-"))
+                trace, kept = _hil_trace(task, fmu_path, work)
+                from hil.analysis.control import control_metrics
 
-            metrics = control_metrics(trace, task.scenario, task.controller)
-        else:
-            trace = closed_loop_trace(task, fmu_path)
-            kept = {}
-            from hil.apps.sim import metrics_of
+                metrics = control_metrics(trace, task.scenario, task.controller)
+            else:
+                trace = closed_loop_trace(task, fmu_path)
+                kept = {}
+                from hil.apps.sim import metrics_of
 
-            metrics = metrics_of(task.scenario, task.controller, trace)
-        result["metrics"] = flat_metrics(metrics, _peak_force(trace, task))
+                metrics = metrics_of(task.scenario, task.controller, trace)
+            result["metrics"] = flat_metrics(metrics, _peak_force(trace, task))
         if task.keep == "traces":
             kept["trace.npz"] = trace_npz(trace)
         result["artifacts"] = kept
