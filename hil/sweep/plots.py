@@ -94,7 +94,18 @@ def _line_plot(path: Path, st: StudySpec, scen: str, key: str, rows: Sequence[di
         ax.fill_between(xs, lo, hi, color=c, alpha=0.2)
     if _is_log(st, key):
         ax.set_xscale("log")
-    ax.set_ylim(bottom=0.0, top=top * 1.08)  # every plotted metric is >= 0
+    xs_all = sorted({x for d in by.values() for x in d})
+    if len(xs_all) <= 12:  # tick the swept values themselves, not the log decades
+        ax.set_xticks(xs_all, [f"{x:.4g}" for x in xs_all])
+        ax.minorticks_off()
+    pos = [v for v in finite if v > 0.0]
+    if col.endswith("error_n") and len(pos) == len(finite) and pos and min(pos) < max(pos) / 300.0 and not any(not math.isfinite(v) for d in by.values()
+                                                        for pts in d.values() for v, _ in pts):
+        # Errors spanning decades (IFTC's mN beside IC's 10 N): a log axis shows both.
+        ax.set_yscale("log")
+        ax.set_ylim(bottom=min(pos) / 2.0, top=max(pos) * 2.0)
+    else:
+        ax.set_ylim(bottom=0.0, top=top * 1.08)  # every plotted metric is >= 0
     ax.set_xlabel(key)
     ax.set_ylabel(label)
     n_seeds = max(len(pts) for d in by.values() for pts in d.values())
