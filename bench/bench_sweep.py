@@ -33,17 +33,6 @@ GOAL_SPEEDUP = 1.8
 GOAL_OVERHEAD = 0.05
 
 
-def _warm_worker() -> str:
-    """Import what a run needs, once per worker process, outside the timed part."""
-    import controller  # noqa: F401
-    import hil.apps.sim
-    import hil.sweep.runner  # noqa: F401
-    from hil.model import load_arm
-
-    load_arm()
-    return "ok"
-
-
 def _tasks(duration_s: float, n: int, first_seed: int) -> list[Any]:
     from hil.sweep.spec import plan_sweep, spec_from_dict
 
@@ -59,11 +48,12 @@ def _dask_wall(tasks: list[Any], n_workers: int) -> tuple[float, float, list[flo
     from distributed import Client
 
     from hil.sweep.engine import _run_dask, local_cluster
+    from hil.sweep.runner import warm_worker
 
     t0 = time.perf_counter()
     with local_cluster(n_workers) as cluster, Client(cluster) as client:
         client.wait_for_workers(n_workers)
-        client.run(_warm_worker)
+        client.run(warm_worker)
         startup = time.perf_counter() - t0
         walls: list[float] = []
 

@@ -19,6 +19,7 @@ to the client with the result and land in `runs/<key>/`. The table (`results.par
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -329,10 +330,15 @@ def run_plan(plan: Plan, out_dir: Path, opts: EngineOptions, *, fresh: bool = Fa
     rows = table_rows(plan, store)
     pq_path, csv_path = write_table(rows, out_dir)
     n_failed = sum(1 for r in rows if r["status"] == STATUS_FAILED)
+    # One entry per invocation, so a resumed sweep keeps the record of the runs that did the work.
+    sessions: list[Any] = []
+    with contextlib.suppress(OSError, ValueError, AttributeError):  # none yet, or unreadable
+        sessions = list(json.loads((out_dir / "sweep.json").read_text()).get("sessions", []))
+    sessions.append({"finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "ran": len(todo),
+                     "skipped_already_done": skipped, "wall_s": wall, "engine": engine})
     (out_dir / "sweep.json").write_text(json.dumps({
         "name": plan.spec.name, "runs_planned": len(plan.runs), "runs_unique": len(plan.tasks),
-        "skipped_already_done": skipped, "ran": len(todo), "failed_rows": n_failed,
-        "wall_s": wall, "engine": engine, "hil": plan.spec.hil}, indent=1) + "\n")
+        "failed_rows": n_failed, "hil": plan.spec.hil, "sessions": sessions}, indent=1) + "\n")
     return SweepOutcome(tuple(rows), len(plan.runs), len(plan.tasks), skipped, len(todo), n_failed,
                         wall, engine, pq_path, csv_path)
 

@@ -62,6 +62,17 @@ def _line_plot(path: Path, st: StudySpec, scen: str, key: str, rows: Sequence[di
                col: str, label: str, absolute: bool) -> bool:
     import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    drew = _draw_line(ax, st, scen, key, rows, col, label, absolute)
+    if drew:
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drew
+
+
+def _draw_line(ax: Any, st: StudySpec, scen: str, key: str, rows: Sequence[dict[str, Any]],
+               col: str, label: str, absolute: bool, small: bool = False) -> bool:
     by: dict[str, dict[float, list[tuple[float, bool]]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
         v = _value(r, col, absolute)
@@ -72,7 +83,6 @@ def _line_plot(path: Path, st: StudySpec, scen: str, key: str, rows: Sequence[di
         return False
     finite = [v for d in by.values() for pts in d.values() for v, _ in pts if math.isfinite(v)]
     top = (max(finite) if finite else 1.0) * 1.15 or 1.0
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for ctrl, d in sorted(by.items()):
         xs = sorted(d)
         c = COLORS.get(ctrl)
@@ -114,9 +124,41 @@ def _line_plot(path: Path, st: StudySpec, scen: str, key: str, rows: Sequence[di
         ax.axhline(top, color="0.6", lw=0.6, ls=":")
         ax.text(ax.get_xlim()[0], top, " x = never settled", va="bottom", fontsize=7, color="0.3")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=6 if small else 8)
+    if small:
+        ax.set_title(f"{st.name}: {label}", fontsize=8)
+        ax.set_ylabel("")
+        ax.tick_params(labelsize=7)
+        ax.xaxis.label.set_size(7)
+    return True
+
+
+def overview_png(path: Path, rows: Sequence[dict[str, Any]], plan: Plan, scen: str,
+                 metrics: Sequence[str] = ("settle_force_s", "steady_force_error_n", "peak_force_n",
+                                           "saturation_time_s")) -> bool:
+    """One figure for one scenario: a row per one-parameter study, a column per metric."""
+    import matplotlib.pyplot as plt
+
+    studies = []
+    for st in plan.spec.studies:
+        rs = [r for r in rows if r["study"] == st.name and r["scenario"] == scen]
+        keys = _varying(st, rs)
+        if len(keys) == 1:
+            studies.append((st, keys[0], rs))
+    if not studies:
+        return False
+    meta = {c: (label, absolute) for c, label, absolute in METRICS}
+    fig, axes = plt.subplots(len(studies), len(metrics), figsize=(3.6 * len(metrics), 2.9 * len(studies)),
+                             squeeze=False)
+    for i, (st, key, rs) in enumerate(studies):
+        for j, col in enumerate(metrics):
+            label, absolute = meta[col]
+            _draw_line(axes[i][j], st, scen, key, rs, col, label, absolute, small=True)
+    n_seeds = len({r["seed"] for r in rows})
+    fig.suptitle(f"{scen}: median over {n_seeds} noise seed(s), band = min..max, x = never settled, "
+                 "o = diverged", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
 
@@ -204,6 +246,11 @@ def write_plots(rows: Sequence[dict[str, Any]], plan: Plan, out_dir: Path) -> tu
             else:
                 imgs.append(f"<p>{len(keys)} varying parameters: no plot (see results.parquet)</p>")
             sections.append(head + "".join(imgs))
+    for scen in sorted({r["scenario"] for r in rows}):
+        name = f"overview_{Path(scen).stem}.png"
+        if overview_png(pdir / name, rows, plan, scen):
+            pngs.append(pdir / name)
+            sections.insert(0, f"<h2>{html.escape(scen)}: overview</h2><img src='plots/{html.escape(name)}'>")
     index = out_dir / "index.html"
     index.write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>hil sweep: "

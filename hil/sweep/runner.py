@@ -94,6 +94,17 @@ def resolve_fmu(ref: FmuRef) -> Path:
     return cache
 
 
+def warm_worker() -> str:
+    """Import what a run needs (client.run on every worker: benchmarks keep imports out of
+    the timed part)."""
+    import controller  # noqa: F401
+    import hil.apps.sim  # noqa: F401
+    from hil.model import load_arm
+
+    load_arm()
+    return "ok"
+
+
 def _never(v: float | None) -> float:
     return math.inf if v is None else float(v)
 
