@@ -269,3 +269,30 @@ def test_shipped_spec_dry_run(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sweep", str(spec), "--dry-run"]) == 0
     n = len(plan_sweep(load_spec(spec)).runs)
     assert capsys.readouterr().out.count("\n") == n
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_hil_fault_plans_are_a_dimension(tmp_path: Path) -> None:
+    # Stray frames with a foreign ID from the plant side: the controller counts them and never
+    # uses them, so the control is unchanged while the run (and its key) differ.
+    (tmp_path / "stray.toml").write_text(
+        '[plant]\nseed = 3\n[[plant.rule]]\nkind = "stray"\nrate = 0.5\nstray_ids = [0x7F0]\ncount = 1\ndlc = 8\n')
+    (tmp_path / "spec.toml").write_text(
+        '[sweep]\nscenarios = ["plane_4_1"]\ncontrollers = ["iftc"]\nhil = true\nkeep = "mcap"\n'
+        'faults = ["none", "stray.toml"]\n[sweep.set]\n"scenario.duration_s" = 0.2\n')
+    plan = plan_sweep(load_spec(tmp_path / "spec.toml"))
+    assert len(plan.runs) == 2 and len(plan.tasks) == 2
+    out = run_plan(plan, tmp_path / "out", EngineOptions(engine="serial"), progress=False)
+    rows = {r["faults"]: r for r in out.rows}
+    assert out.n_failed == 0, [r["error"] for r in out.rows]
+    metric_cols = [k for k in rows["none"] if k.endswith(("_n", "_nm", "_mm")) or k.startswith("settle")]
+    assert _same({k: rows["none"][k] for k in metric_cols}, {k: rows["stray.toml"][k] for k in metric_cols})
+    from hil.recording.reader import open_recording
+
+    def plant_events(row: dict[str, Any]) -> list[Any]:
+        [name] = [a for a in row["artifacts"].split() if a.endswith("plant.mcap")]
+        return list(open_recording(tmp_path / "out" / name).events())
+
+    events, clean = plant_events(rows["stray.toml"]), plant_events(rows["none"])
+    assert len(events) > len(clean)  # the plant recorded the injected faults
