@@ -136,7 +136,16 @@ def local_cluster(n_workers: int, dashboard: bool = False) -> Any:
     if dashboard and importlib.util.find_spec("bokeh") is None:
         raise ConfigError("--dashboard needs bokeh (pip install 'bokeh>=3.1'), which this project "
                           "does not install; the sweep's own progress line needs nothing")
-    return LocalCluster(
+    import dask
+
+    # Dask's statistical profiler samples the worker's threads every 10 ms, competing with the
+    # run for the GIL; a sweep's workers do not need it. The nannies pass this to the workers.
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return _local_cluster(LocalCluster, n_workers, dashboard)
+
+
+def _local_cluster(cls: Any, n_workers: int, dashboard: bool) -> Any:
+    return cls(
         n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
         protocol="tcp", worker_dashboard_address=None, silence_logs=logging.ERROR,
         # The scheduler's HTTP server (health, metrics; the dashboard when asked) always

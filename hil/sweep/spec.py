@@ -244,10 +244,7 @@ class RunTask:
 
 # --- loading -------------------------------------------------------------------------
 
-_TABLE_KEYS = {
-    "": {"sweep", "parameters", "sample", "study"},
-}
-_SWEEP_FIELDS = {f.name for f in dataclasses.fields(SweepSpec)} - {"studies", "base_dir", "name"} | {"name"}
+_TOP_TABLES = ("parameters", "sample", "study", "sweep")
 _STUDY_KEYS = {"name", "parameters", "sample", "set", "scenarios", "controllers"}
 
 
@@ -393,8 +390,8 @@ def _study(where: str, data: Mapping[str, Any], default_name: str) -> StudySpec:
 
 def spec_from_dict(data: Mapping[str, Any], base_dir: Path = Path("."), default_name: str = "sweep") -> SweepSpec:
     for k in data:
-        if k not in _TABLE_KEYS[""]:
-            raise ConfigError(f"unknown table {k!r}; valid: {sorted(_TABLE_KEYS[''])} (see docs/sweeps.md)")
+        if k not in _TOP_TABLES:
+            raise ConfigError(f"unknown table {k!r}; valid: {list(_TOP_TABLES)} (see docs/sweeps.md)")
     sw = data.get("sweep")
     if not isinstance(sw, Mapping):
         raise ConfigError("the spec needs a [sweep] table with at least scenarios = [..]")
