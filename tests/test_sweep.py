@@ -40,7 +40,7 @@ def _metrics_by_point(rows: Any) -> dict[tuple[Any, ...], dict[str, Any]]:
     out = {}
     for r in rows:
         key = (r["controller"], r["seed"], r["plant.payload_mass_kg"])
-        out[key] = {k: v for k, v in r.items() if k not in ("wall_s", "worker", "artifacts")}
+        out[key] = {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s", "worker", "artifacts")}
     return out
 
 

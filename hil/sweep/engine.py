@@ -190,7 +190,7 @@ def _submit_all(client: Any, tasks: Sequence[RunTask], fmu_ref: FmuRef | None,
             res = fut.result()
         except Exception as exc:  # the worker died under the run (KilledWorker, ...)
             res = {"key": t.key, "status": STATUS_FAILED, "error": f"{type(exc).__name__}: {exc}",
-                   "metrics": {}, "artifacts": {}, "wall_s": math.nan, "worker": "?"}
+                   "metrics": {}, "artifacts": {}, "wall_s": math.nan, "cpu_s": math.nan, "worker": "?"}
         on_result(res)
         fut.release()
 
@@ -241,7 +241,7 @@ def run_tasks(tasks: Sequence[RunTask], opts: EngineOptions,
 # --- the table -----------------------------------------------------------------------
 
 BASE_COLUMNS = ("study", "scenario", "controller", "seed", "faults", "status", "error", "wall_s",
-                "worker", "run_key", "artifacts")
+                "cpu_s", "worker", "run_key", "artifacts")
 
 
 def _param_value(v: Any) -> Any:
@@ -272,11 +272,11 @@ def table_rows(plan: Plan, store: ResultStore) -> list[dict[str, Any]]:
             row[k] = _param_value(params[k]) if k in params else None
         if res is None:
             row.update(status=STATUS_FAILED if r.error else "missing", error=r.error, wall_s=math.nan,
-                       worker="", run_key=r.key, artifacts="")
+                       cpu_s=math.nan, worker="", run_key=r.key, artifacts="")
             metrics: dict[str, Any] = {}
         else:
             row.update(status=res["status"], error=res.get("error", ""), wall_s=res.get("wall_s", math.nan),
-                       worker=res.get("worker", ""), run_key=r.key, artifacts=" ".join(res.get("artifacts", [])))
+                       cpu_s=res.get("cpu_s", math.nan), worker=res.get("worker", ""), run_key=r.key, artifacts=" ".join(res.get("artifacts", [])))
             metrics = res.get("metrics", {})
         for m in metric_names:
             row[m] = metrics.get(m, math.nan)

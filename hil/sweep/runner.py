@@ -230,8 +230,8 @@ def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[s
 
 
 def execute_run(task: RunTask, fmu: FmuRef | None) -> dict[str, Any]:
-    """Run one task; a result dict (key, status, error, wall_s, worker, metrics, artifacts)."""
-    t0 = time.perf_counter()
+    """Run one task; a result dict (key, status, error, wall_s, cpu_s, worker, metrics, artifacts)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     result: dict[str, Any] = {"key": task.key, "status": STATUS_FAILED, "error": "", "metrics": {},
                               "artifacts": {}, "worker": f"{socket.gethostname()}:{os.getpid()}"}
     work: Path | None = None
@@ -271,4 +271,8 @@ def execute_run(task: RunTask, fmu: FmuRef | None) -> dict[str, Any]:
         if work is not None:
             shutil.rmtree(work, ignore_errors=True)
     result["wall_s"] = time.perf_counter() - t0
+    # CPU time of the whole worker process over the run (its Dask threads included): on a
+    # shared machine the wall time says how busy the machine was, this says what the run cost
+    # (for a HIL run, the worker's part only: its two processes are not counted).
+    result["cpu_s"] = time.process_time() - c0
     return result
