@@ -138,9 +138,14 @@ def local_cluster(n_workers: int, dashboard: bool = False) -> Any:
                           "does not install; the sweep's own progress line needs nothing")
     import dask
 
-    # Dask's statistical profiler samples the worker's threads every 10 ms, competing with the
-    # run for the GIL; a sweep's workers do not need it. The nannies pass this to the workers.
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
+    # A worker's event-loop thread wakes up on timers and takes the GIL from the run each
+    # time: the statistical profiler (every 10 ms), the event-loop tick monitor (20 ms), the
+    # system monitor (0.5 s). On a loaded machine each hand-over also waits for the OS to
+    # schedule that thread. A sweep's workers need none of them often: profiler off, the
+    # others slowed down. The nannies pass this configuration to their workers.
+    with dask.config.set({"distributed.worker.profile.enabled": False,
+                          "distributed.admin.tick.interval": "1s",
+                          "distributed.admin.system-monitor.interval": "2s"}):
         return _local_cluster(LocalCluster, n_workers, dashboard)
 
 
