@@ -67,25 +67,32 @@ def _bare_kinematics() -> Callable[[], None]:
     return bare_kinematics_cycle()
 
 
-def _iftc_update() -> Callable[[], None]:
+def _law_update(kind: str, task: str) -> Callable[[], None]:
+    """One `update()` of a control law on bench_controller's measurement stream (plane 4.1 gains)."""
     import itertools
+    import math
 
     import numpy as np
     from bench_controller import _measurements
 
     from controller import make_controller
     from hil.model import load_arm
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, parse_overrides
 
-    sc = load_scenario("plane_4_1")
-    ctrl = make_controller("iftc", sc.controller, load_arm(), sc.scenario.period_s)
+    sc = load_scenario("plane_4_1", parse_overrides([f"controller.task={task}"]))
+    ctrl = make_controller(kind, sc.controller, load_arm(), sc.scenario.period_s)
+    q0 = np.zeros(6) if task == "3d" else np.array([0, 0, 0, 0, math.pi / 4, 0])
     # bench_controller's measurement stream, made before the region: only update() is counted.
-    ms = itertools.cycle(_measurements(2000, np.zeros(6)))
+    ms = itertools.cycle(_measurements(2000, q0))
 
     def cycle() -> None:
         ctrl.update(next(ms))
 
     return cycle
+
+
+def _iftc_update() -> Callable[[], None]:
+    return _law_update("iftc", "3d")
 
 
 def _fmu_step() -> Callable[[], None]:
@@ -176,6 +183,9 @@ def _zenoh_codec() -> Callable[[], None]:
 WORKLOADS: dict[str, Callable[[], Callable[[], None]]] = {
     "bare_kinematics": _bare_kinematics,
     "iftc_update": _iftc_update,
+    "ic_update": lambda: _law_update("ic", "3d"),
+    "avic_update": lambda: _law_update("avic", "3d"),
+    "iftc_update_6d": lambda: _law_update("iftc", "6d"),
     "fmu_step": _fmu_step,
     "closed_loop": _closed_loop,
     "zenoh_codec": _zenoh_codec,
@@ -245,6 +255,12 @@ def run(quick: bool = False) -> BenchReport:
     rows = (
         BenchRow("bare Pinocchio kinematics + solve", ipc["bare_kinematics"], "instructions/cycle"),
         BenchRow("IFTC update (3-D task)", ipc["iftc_update"], "instructions/cycle",
+                 baseline=base, baseline_name="bare kinematics"),
+        BenchRow("IC update (3-D task)", ipc["ic_update"], "instructions/cycle",
+                 baseline=base, baseline_name="bare kinematics"),
+        BenchRow("AVIC update (3-D task)", ipc["avic_update"], "instructions/cycle",
+                 baseline=base, baseline_name="bare kinematics"),
+        BenchRow("IFTC update (6-D task)", ipc["iftc_update_6d"], "instructions/cycle",
                  baseline=base, baseline_name="bare kinematics"),
         BenchRow("FMU doStep 1 ms (ArmFmu)", ipc["fmu_step"], "instructions/cycle"),
         BenchRow("in-process closed-loop cycle (sensors, IFTC, FMU)", ipc["closed_loop"], "instructions/cycle",

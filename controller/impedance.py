@@ -40,8 +40,8 @@ class ImpedanceController:
         if not outer.initialized:
             outer.reset(inner.start(m.q_rad, m.dq_rad_s))
         f_w = inner.sense(m.q_rad, m.dq_rad_s, m.wrench_S)
-        xdd_c = outer.step(f_w, t_s)
-        tau = inner.command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer.x_c, outer.xd_c, xdd_c)
+        xdd_c = outer.step(f_w.tolist(), t_s)
+        tau = inner.command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer._x_c, outer._xd_c, xdd_c)
         outer.advance()
         return tau
 
@@ -49,13 +49,21 @@ class ImpedanceController:
         """Views of the current internals, valid until the next `update` (copy to keep them):
         the HIL records every cycle and packs them into one buffer itself."""
         o, i = self.outer, self.inner
+        m = i.m
+        # The laws keep their state in lists: one array of all of them, cut into views.
+        flat = np.array([*o._x_c, *o._xd_c, *o._xdd_c, *o._x_d, *o._f_d, *i._z, *i._u, *i._h_hat,
+                         *i._qdd_est, *i._mbar, *o._phi, *i._tau])
+        x_c, xd_c, xdd_c, x_d, f_d = flat[0:6], flat[6:12], flat[12:18], flat[18:24], flat[24:30]
+        z = 30 + 2 * m
+        e, e_dot, u = flat[30:30 + m], flat[30 + m:z], flat[z:z + m]
+        h_hat, qdd_est, mbar, phi, tau = (flat[z + m + 6 * j:z + m + 6 * j + 6] for j in range(5))
         return {
-            "X": i.x_task(), "Xdot": np.asarray(i.xd),
-            "X_c": o.x_c, "X_c_dot": o.xd_c, "X_c_dd": o.xdd_c,
-            "X_d": o.x_d, "F_d": o.f_d, "F_e_W": i.f_w,
-            "e": i.e, "e_dot": np.asarray(i.ed), "u": np.asarray(i.u),
-            "H_hat": i.h_hat, "qdd_est": i.qdd_est, "Mbar": i.mbar,
-            "phi": o.phi, "tau": i.tau,
+            "X": i.x_task(), "Xdot": i.xd,
+            "X_c": x_c, "X_c_dot": xd_c, "X_c_dd": xdd_c,
+            "X_d": x_d, "F_d": f_d, "F_e_W": i.f_w,
+            "e": e, "e_dot": e_dot, "u": u,
+            "H_hat": h_hat, "qdd_est": qdd_est, "Mbar": mbar,
+            "phi": phi, "tau": tau,
         }
 
 

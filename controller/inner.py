@@ -22,17 +22,46 @@ Mbar/M ~ 2); "eq24" the paper's (q_{k-1} - 2 q_{k-2} + q_{k-3})/L^2 (an extra sa
 delay, stable only for Mbar/M below ~0.8); "vel1" (dq_k - dq_{k-1})/L from the drives'
 velocity. Until a history is available the estimate falls back to "vel1", and on the very
 first sample H_hat is the model's gravity torque (plus the contact term for pure TDE).
+
+Cost: the cycle is dominated by call overhead, not arithmetic (a numpy call on a 6-vector
+costs as much as ~25 Python bytecodes). So element-wise steps run as scalar Python float
+arithmetic on lists, which IEEE-754 makes bit-identical to numpy's element-wise ops; what
+is not element-wise stays on numpy/BLAS exactly as before (the matrix products, Sig's
+`power`, which numpy may take from a vector math library, and the LAPACK solve, called
+through its gufunc without `numpy.linalg.solve`'s Python wrapper). Each Pinocchio quantity
+is computed once per sample. tests/test_controller_golden.py holds the result to the bits
+of the numpy form this replaced.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 import pinocchio as pin
+from numpy.linalg import _umath_linalg
 
 from hil.model import ArmModel
 from hil.scenario import ControllerConfig
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# numpy.linalg.solve(a, b) for one right-hand side is this gufunc plus ~30k instructions of
+# argument checks; the gufunc is the same LAPACK dgesv call. A singular matrix gives NaN
+# here (not LinAlgError): `_solve` then asks numpy.linalg.solve, which raises.
+_SOLVE1 = _umath_linalg.solve1
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    x = _SOLVE1(a, b, signature="dd->d")
+    s = sum(x.tolist())
+    if s - s != 0.0:  # inf or NaN somewhere
+        x = np.linalg.solve(a, b)  # raises LinAlgError if singular; NaN in, NaN out otherwise
+    return x
+
+
+def _floats(v: Sequence[float] | np.ndarray) -> list[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
 
 
 class TaskKinematics:
@@ -49,15 +78,15 @@ class TaskKinematics:
         self.jdqd = np.zeros(6)
 
     def compute(self, q: np.ndarray, dq: np.ndarray) -> None:
-        model, data = self.model, self.data
+        model, data, fid = self.model, self.data, self.fid
         # One kinematic pass with qdd = 0: placements, velocities and the bias acceleration.
         pin.forwardKinematics(model, data, q, dq, self.zero)
         pin.computeJointJacobians(model, data)  # reuses data.oMi of the pass above
-        oMf = pin.updateFramePlacement(model, data, self.fid)
+        oMf = pin.updateFramePlacement(model, data, fid)
         self.p = oMf.translation
         self.R = oMf.rotation
-        self.J = pin.getFrameJacobian(model, data, self.fid, _LWA)
-        self.jdqd = pin.getFrameClassicalAcceleration(model, data, self.fid, _LWA).vector
+        self.J = pin.getFrameJacobian(model, data, fid, _LWA)
+        self.jdqd = pin.getFrameClassicalAcceleration(model, data, fid, _LWA).vector
 
 
 class FiniteTimeTdeInnerLoop:
@@ -67,9 +96,9 @@ class FiniteTimeTdeInnerLoop:
         self.arm = arm
         self.period_s = float(period_s)
         self.task6 = cfg.task == "6d"
-        self.m = 6 if self.task6 else 3
-        self.k_p = np.array(cfg.k_p[: self.m], dtype=np.float64)
-        self.k_b = np.array(cfg.k_b[: self.m], dtype=np.float64)
+        self.m = m = 6 if self.task6 else 3
+        self.k_p = np.array(cfg.k_p[:m], dtype=np.float64)
+        self.k_b = np.array(cfg.k_b[:m], dtype=np.float64)
         self.alpha1 = float(alpha1)
         self.alpha2 = 2.0 * self.alpha1 / (self.alpha1 + 1.0)
         self.use_sat = cfg.use_sat
@@ -78,35 +107,64 @@ class FiniteTimeTdeInnerLoop:
         self.k_null = 0.0 if self.task6 else float(cfg.nullspace_damping_1_s)
         self.mbar_cfg = cfg.mbar_diag_kgm2
         self.mbar_scale = cfg.mbar_scale
-        self.mbar = np.ones(6)
+        self._mbar = [1.0] * 6
         self.kin = TaskKinematics(arm)
         self.R_d = np.eye(3)
-        # Explicit state: histories for the TDE and for the acceleration estimate.
-        self.q_hist = [np.zeros(6), np.zeros(6), np.zeros(6)]  # q_{k-1}, q_{k-2}, q_{k-3} (rotated)
-        self.dq_prev = np.zeros(6)
-        self.n_samples = 0
-        self.jtf_prev = np.zeros(6)
-        self.qdd_est = np.zeros(6)
-        self.h_hat = np.zeros(6)
-        self.xd = np.zeros(6)
-        self.z = np.zeros(2 * self.m)  # [e, e_dot]
-        self.fb = np.zeros(2 * self.m)
-        self.alphas = np.array([self.alpha1] * self.m + [self.alpha2] * self.m)
-        self.gains = np.concatenate([self.k_p, self.k_b])
+        self.alphas = np.array([self.alpha1] * m + [self.alpha2] * m)
+        self._gains = [float(v) for v in cfg.k_p[:m]] + [float(v) for v in cfg.k_b[:m]]
         self.inv_l2 = 1.0 / (self.period_s * self.period_s)
-        self.u = np.zeros(self.m)
-        self.qdd_ref = np.zeros(6)
-        self.jtf = np.zeros(6)
-        self.tau = np.zeros(6)
+        self.fb = np.zeros(2 * m)  # |[e, e_dot]| ** alphas, numpy's power in place
+        # Explicit state, as lists of floats: histories for the TDE and the acceleration estimate.
+        z6 = [0.0] * 6
+        self._q_hist = [z6, z6, z6]  # q_{k-1}, q_{k-2}, q_{k-3}
+        self._dq_prev = z6
+        self._jtf_prev = z6
+        self.n_samples = 0
+        # This sample's quantities (lists; array copies through the properties below).
+        self._z = [0.0] * (2 * m)  # [e, e_dot]
+        self._u = [0.0] * m
+        self._qdd_ref = z6
+        self._qdd_est = z6
+        self._h_hat = z6
+        self._jtf = z6
+        self._tau = z6
+        self.xd = np.zeros(6)
         self.f_w = np.zeros(6)
 
-    @property
-    def e(self) -> np.ndarray:
-        return self.z[: self.m]
+    # Array copies of the state (recording, tests); the cycle works on the lists.
+    mbar = property(lambda self: np.array(self._mbar))
+    e = property(lambda self: np.array(self._z[: self.m]))
+    ed = property(lambda self: np.array(self._z[self.m:]))
+    u = property(lambda self: np.array(self._u))
+    qdd_ref = property(lambda self: np.array(self._qdd_ref))
+    qdd_est = property(lambda self: np.array(self._qdd_est))
+    h_hat = property(lambda self: np.array(self._h_hat))
+    jtf = property(lambda self: np.array(self._jtf))
+    tau = property(lambda self: np.array(self._tau))
 
     @property
-    def ed(self) -> np.ndarray:
-        return self.z[self.m:]
+    def q_hist(self) -> list[np.ndarray]:
+        return [np.array(h) for h in self._q_hist]
+
+    @q_hist.setter
+    def q_hist(self, hist: Sequence[np.ndarray]) -> None:
+        self._q_hist = [_floats(h) for h in hist]
+
+    @property
+    def dq_prev(self) -> np.ndarray:
+        return np.array(self._dq_prev)
+
+    @dq_prev.setter
+    def dq_prev(self, v: np.ndarray) -> None:
+        self._dq_prev = _floats(v)
+
+    @property
+    def jtf_prev(self) -> np.ndarray:
+        return np.array(self._jtf_prev)
+
+    @jtf_prev.setter
+    def jtf_prev(self, v: np.ndarray) -> None:
+        self._jtf_prev = _floats(v)
 
     def x_task(self) -> np.ndarray:
         """X in outer-loop coordinates: tool point and log3(R R_d^T) (for recording)."""
@@ -116,31 +174,25 @@ class FiniteTimeTdeInnerLoop:
         """First sample: fix Mbar and R_d, return X(0) in outer-loop coordinates (6,)."""
         model, data = self.arm.model, self.arm.model.createData()
         if self.mbar_cfg:
-            self.mbar = np.array(self.mbar_cfg, dtype=np.float64)
+            self._mbar = [float(v) for v in self.mbar_cfg]
         else:
-            self.mbar = self.mbar_scale * np.diag(pin.crba(model, data, q)).copy()
+            self._mbar = (self.mbar_scale * np.diag(pin.crba(model, data, q))).tolist()
         self.kin.compute(q, dq)
         self.R_d = self.kin.R.copy()
         self.p0 = self.kin.p.copy()
         return np.concatenate([self.kin.p, np.zeros(3)])
 
-    def _accel_estimate(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        h, out = self.q_hist, self.qdd_est
+    def _accel_estimate(self, q: list[float], dq: list[float]) -> list[float]:
+        h = self._q_hist
         n = self.n_samples
         if self.accel_estimate == "pos2" and n >= 2:
-            np.subtract(q, h[0], out=out)
-            out -= h[0]
-            out += h[1]
-            out *= self.inv_l2
-        elif self.accel_estimate == "eq24" and n >= 3:
-            np.subtract(h[0], h[1], out=out)
-            out -= h[1]
-            out += h[2]
-            out *= self.inv_l2
-        else:
-            np.subtract(dq, self.dq_prev, out=out)
-            out *= 1.0 / self.period_s
-        return out
+            s = self.inv_l2
+            return [(a - b - b + c) * s for a, b, c in zip(q, h[0], h[1], strict=True)]
+        if self.accel_estimate == "eq24" and n >= 3:
+            s = self.inv_l2
+            return [(a - b - b + c) * s for a, b, c in zip(h[0], h[1], h[2], strict=True)]
+        s = 1.0 / self.period_s
+        return [(a - b) * s for a, b in zip(dq, self._dq_prev, strict=True)]
 
     def sense(self, q: np.ndarray, dq: np.ndarray, wrench_S: np.ndarray) -> np.ndarray:
         """Kinematics of the sample; returns the measured F_e in world (the outer loop's input)."""
@@ -152,66 +204,76 @@ class FiniteTimeTdeInnerLoop:
         return self.f_w
 
     def command(self, q: np.ndarray, dq: np.ndarray, tau_prev: np.ndarray,
-                x_c: np.ndarray, xd_c: np.ndarray, xdd_c: np.ndarray) -> np.ndarray:
+                x_c: Sequence[float] | np.ndarray, xd_c: Sequence[float] | np.ndarray,
+                xdd_c: Sequence[float] | np.ndarray) -> np.ndarray:
         """Torque for the sample `sense` saw, tracking X_c (eqs. 19-22)."""
         kin = self.kin
         J = kin.J
         m = self.m
-        self.jtf = J.T @ self.f_w
+        jtf_a = J.T @ self.f_w
         xdot = J @ dq
         self.xd = xdot
         # z = [e, e_dot]; one pass of Sig / Sat over both with per-entry exponent and gain.
-        z = self.z
-        np.subtract(kin.p, x_c[:3], out=z[:3])
+        x_c, xd_c, xdd_c = _floats(x_c), _floats(xd_c), _floats(xdd_c)
+        p0, p1, p2 = kin.p.tolist()
+        z = [p0 - x_c[0], p1 - x_c[1], p2 - x_c[2]]
         if self.task6:
-            R_c = pin.exp3(x_c[3:]) @ self.R_d
-            z[3:6] = pin.log3(kin.R @ R_c.T)
-        np.subtract(xdot[:m], xd_c[:m], out=z[m:])
+            R_c = pin.exp3(np.array(x_c[3:])) @ self.R_d
+            z += pin.log3(kin.R @ R_c.T).tolist()
+        z += [a - b for a, b in zip(xdot.tolist()[:m], xd_c, strict=False)]
+        self._z = z
         fb = self.fb
         np.abs(z, out=fb)
         np.power(fb, self.alphas, out=fb)
-        np.copysign(fb, z, out=fb)
+        copysign = math.copysign
         if self.use_sat:
-            np.minimum(fb, 1.0, out=fb)
-            np.maximum(fb, -1.0, out=fb)
-        fb *= self.gains
-        u = self.u
-        np.subtract(xdd_c[:m], fb[:m], out=u)
-        u -= fb[m:]
+            g = [(1.0 if f > 1.0 else (-1.0 if f < -1.0 else f)) * k
+                 for f, k in zip([copysign(a, b) for a, b in zip(fb.tolist(), z, strict=True)], self._gains,
+                                 strict=True)]
+        else:
+            g = [copysign(a, b) * k for a, b, k in zip(fb.tolist(), z, self._gains, strict=True)]
+        jd = kin.jdqd.tolist()
+        u = [a - b - c for a, b, c in zip(xdd_c, g[:m], g[m:], strict=False)]
+        self._u = u
         Jt = J[:m]
-        rhs = u - kin.jdqd[:m]
         if self.k_null:
             # qdd = J* (rhs - J v) + v = J* rhs + (I - J* J) v, v = -k dq.
             v = dq * -self.k_null
-            rhs -= Jt @ v
-            qdd_ref = Jt.T @ np.linalg.solve(Jt @ Jt.T, rhs)
-            qdd_ref += v
+            rhs = [a - b - c for a, b, c in zip(u, jd, (Jt @ v).tolist(), strict=False)]
+            qdd_ref = [a + b for a, b in zip((Jt.T @ _solve(Jt @ Jt.T, np.array(rhs))).tolist(), v.tolist(),
+                                             strict=True)]
         else:
-            qdd_ref = Jt.T @ np.linalg.solve(Jt @ Jt.T, rhs)
-        self.qdd_ref = qdd_ref
+            rhs = [a - b for a, b in zip(u, jd, strict=False)]
+            qdd_ref = (Jt.T @ _solve(Jt @ Jt.T, np.array(rhs))).tolist()
+        self._qdd_ref = qdd_ref
         # Time-delay estimate of H (eqs. 21-22).
-        h_hat = self.h_hat
+        jtf = jtf_a.tolist()
+        ql, dql = q.tolist(), dq.tolist()
+        mbar = self._mbar
         if self.n_samples == 0:
-            self.qdd_est[:] = 0.0
-            h_hat[:] = pin.computeGeneralizedGravity(self.arm.model, kin.data, q)
+            self._qdd_est = [0.0] * 6
+            h_hat = pin.computeGeneralizedGravity(self.arm.model, kin.data, q).tolist()
             if not self.contact_terms:
-                h_hat += self.jtf
+                h_hat = [a + b for a, b in zip(h_hat, jtf, strict=True)]
         else:
-            qdd_est = self._accel_estimate(q, dq)
-            np.multiply(self.mbar, qdd_est, out=h_hat)
-            np.subtract(tau_prev, h_hat, out=h_hat)
+            qdd_est = self._accel_estimate(ql, dql)
+            self._qdd_est = qdd_est
             if self.contact_terms:
-                h_hat -= self.jtf_prev
-        tau = self.mbar * qdd_ref
-        tau += h_hat
+                h_hat = [t - mb * a - c for t, mb, a, c in zip(tau_prev.tolist(), mbar, qdd_est, self._jtf_prev,
+                                                                strict=True)]
+            else:
+                h_hat = [t - mb * a for t, mb, a in zip(tau_prev.tolist(), mbar, qdd_est, strict=True)]
+        self._h_hat = h_hat
         if self.contact_terms:
-            tau += self.jtf
-        self.tau = tau
+            tau = [mb * a + h + c for mb, a, h, c in zip(mbar, qdd_ref, h_hat, jtf, strict=True)]
+        else:
+            tau = [mb * a + h for mb, a, h in zip(mbar, qdd_ref, h_hat, strict=True)]
+        self._tau = tau
         # Shift histories (q_{k-3} <- q_{k-2} <- q_{k-1} <- q_k).
-        hist = self.q_hist
-        hist[2], hist[1], hist[0] = hist[1], hist[0], hist[2]
-        hist[0][:] = q
-        self.dq_prev[:] = dq
-        self.jtf_prev = self.jtf
+        hist = self._q_hist
+        self._q_hist = [ql, hist[0], hist[1]]
+        self._dq_prev = dql
+        self._jtf = jtf
+        self._jtf_prev = jtf
         self.n_samples += 1
-        return tau
+        return np.array(tau)
