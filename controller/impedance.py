@@ -41,7 +41,7 @@ class ImpedanceController:
             outer.reset(inner.start(m.q_rad, m.dq_rad_s))
         f_w = inner.sense(m.q_rad, m.dq_rad_s, m.wrench_S)
         xdd_c = outer.step(f_w.tolist(), t_s)
-        tau = inner.command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer._x_c, outer._xd_c, xdd_c)
+        tau = inner._command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer._x_c, outer._xd_c, xdd_c)
         outer.advance()
         return tau
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from operator import add, mul, sub
 
 import numpy as np
 import pinocchio as pin
@@ -50,6 +51,9 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 # argument checks; the gufunc is the same LAPACK dgesv call. A singular matrix gives NaN
 # here (not LinAlgError): `_solve` then asks numpy.linalg.solve, which raises.
 _SOLVE1 = _umath_linalg.solve1
+# numpy.dot makes the same BLAS call as `@` (bit-identical results) without the matmul
+# gufunc's iterator set-up, ~6k instructions less per product of these sizes.
+_dot = np.dot
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -60,8 +64,8 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def _floats(v: Sequence[float] | np.ndarray) -> list[float]:
-    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+def _floats(v: Sequence[float] | np.ndarray) -> Sequence[float]:
+    return v.tolist() if isinstance(v, np.ndarray) else v
 
 
 class TaskKinematics:
@@ -187,12 +191,12 @@ class FiniteTimeTdeInnerLoop:
         n = self.n_samples
         if self.accel_estimate == "pos2" and n >= 2:
             s = self.inv_l2
-            return [(a - b - b + c) * s for a, b, c in zip(q, h[0], h[1], strict=True)]
+            return [(a - b - b + c) * s for a, b, c in zip(q, h[0], h[1])]
         if self.accel_estimate == "eq24" and n >= 3:
             s = self.inv_l2
-            return [(a - b - b + c) * s for a, b, c in zip(h[0], h[1], h[2], strict=True)]
+            return [(a - b - b + c) * s for a, b, c in zip(h[0], h[1], h[2])]
         s = 1.0 / self.period_s
-        return [(a - b) * s for a, b in zip(dq, self._dq_prev, strict=True)]
+        return [(a - b) * s for a, b in zip(dq, self._dq_prev)]
 
     def sense(self, q: np.ndarray, dq: np.ndarray, wrench_S: np.ndarray) -> np.ndarray:
         """Kinematics of the sample; returns the measured F_e in world (the outer loop's input)."""
@@ -200,74 +204,76 @@ class FiniteTimeTdeInnerLoop:
         kin.compute(q, dq)
         # Measured F_e: sensor frame (= tool frame) -> world, about the tool point; one matmul
         # rotates force and moment together.
-        self.f_w = (kin.R @ wrench_S.reshape(2, 3).T).T.ravel()
+        self.f_w = _dot(kin.R, wrench_S.reshape(2, 3).T).T.ravel()
         return self.f_w
 
     def command(self, q: np.ndarray, dq: np.ndarray, tau_prev: np.ndarray,
                 x_c: Sequence[float] | np.ndarray, xd_c: Sequence[float] | np.ndarray,
                 xdd_c: Sequence[float] | np.ndarray) -> np.ndarray:
         """Torque for the sample `sense` saw, tracking X_c (eqs. 19-22)."""
+        return self._command(q, dq, tau_prev, _floats(x_c), _floats(xd_c), _floats(xdd_c))
+
+    def _command(self, q: np.ndarray, dq: np.ndarray, tau_prev: np.ndarray,
+                 x_c: Sequence[float], xd_c: Sequence[float], xdd_c: Sequence[float]) -> np.ndarray:
+        """`command` with X_c, X_c', X_c'' as lists (the outer loop's own state).
+
+        `map(sub, a, b)` is a - b element-wise without a Python frame per entry; maps and
+        zips stop at the shorter argument, which cuts 6-vectors to the task's m entries."""
         kin = self.kin
         J = kin.J
         m = self.m
-        jtf_a = J.T @ self.f_w
-        xdot = J @ dq
+        jtf = _dot(J.T, self.f_w).tolist()
+        xdot = _dot(J, dq)
         self.xd = xdot
         # z = [e, e_dot]; one pass of Sig / Sat over both with per-entry exponent and gain.
-        x_c, xd_c, xdd_c = _floats(x_c), _floats(xd_c), _floats(xdd_c)
         p0, p1, p2 = kin.p.tolist()
         z = [p0 - x_c[0], p1 - x_c[1], p2 - x_c[2]]
         if self.task6:
-            R_c = pin.exp3(np.array(x_c[3:])) @ self.R_d
-            z += pin.log3(kin.R @ R_c.T).tolist()
-        z += [a - b for a, b in zip(xdot.tolist()[:m], xd_c, strict=False)]
+            R_c = _dot(pin.exp3(np.array(x_c[3:])), self.R_d)
+            z += pin.log3(_dot(kin.R, R_c.T)).tolist()
+        z += map(sub, xdot.tolist()[:m], xd_c)
         self._z = z
         fb = self.fb
         np.abs(z, out=fb)
         np.power(fb, self.alphas, out=fb)
-        copysign = math.copysign
+        sig = map(math.copysign, fb.tolist(), z)
         if self.use_sat:
-            g = [(1.0 if f > 1.0 else (-1.0 if f < -1.0 else f)) * k
-                 for f, k in zip([copysign(a, b) for a, b in zip(fb.tolist(), z, strict=True)], self._gains,
-                                 strict=True)]
+            g = [(1.0 if f > 1.0 else (-1.0 if f < -1.0 else f)) * k for f, k in zip(sig, self._gains)]
         else:
-            g = [copysign(a, b) * k for a, b, k in zip(fb.tolist(), z, self._gains, strict=True)]
+            g = list(map(mul, sig, self._gains))
         jd = kin.jdqd.tolist()
-        u = [a - b - c for a, b, c in zip(xdd_c, g[:m], g[m:], strict=False)]
+        u = list(map(sub, map(sub, xdd_c, g[:m]), g[m:]))  # Xc'' - K_p Sat(Sig(e)) - K_b Sat(Sig(e'))
         self._u = u
         Jt = J[:m]
+        A = _dot(Jt, Jt.T)
         if self.k_null:
             # qdd = J* (rhs - J v) + v = J* rhs + (I - J* J) v, v = -k dq.
             v = dq * -self.k_null
-            rhs = [a - b - c for a, b, c in zip(u, jd, (Jt @ v).tolist(), strict=False)]
-            qdd_ref = [a + b for a, b in zip((Jt.T @ _solve(Jt @ Jt.T, np.array(rhs))).tolist(), v.tolist(),
-                                             strict=True)]
+            rhs = np.array(list(map(sub, map(sub, u, jd), _dot(Jt, v).tolist())))
+            qdd_ref = list(map(add, _dot(Jt.T, _solve(A, rhs)).tolist(), v.tolist()))
         else:
-            rhs = [a - b for a, b in zip(u, jd, strict=False)]
-            qdd_ref = (Jt.T @ _solve(Jt @ Jt.T, np.array(rhs))).tolist()
+            rhs = np.array(list(map(sub, u, jd)))
+            qdd_ref = _dot(Jt.T, _solve(A, rhs)).tolist()
         self._qdd_ref = qdd_ref
         # Time-delay estimate of H (eqs. 21-22).
-        jtf = jtf_a.tolist()
         ql, dql = q.tolist(), dq.tolist()
         mbar = self._mbar
         if self.n_samples == 0:
             self._qdd_est = [0.0] * 6
             h_hat = pin.computeGeneralizedGravity(self.arm.model, kin.data, q).tolist()
             if not self.contact_terms:
-                h_hat = [a + b for a, b in zip(h_hat, jtf, strict=True)]
+                h_hat = list(map(add, h_hat, jtf))
         else:
             qdd_est = self._accel_estimate(ql, dql)
             self._qdd_est = qdd_est
+            # tau_{t-L} - Mbar qdd_{t-L} [- (J^T F_e)_{t-L}]
+            h_hat = list(map(sub, tau_prev.tolist(), map(mul, mbar, qdd_est)))
             if self.contact_terms:
-                h_hat = [t - mb * a - c for t, mb, a, c in zip(tau_prev.tolist(), mbar, qdd_est, self._jtf_prev,
-                                                                strict=True)]
-            else:
-                h_hat = [t - mb * a for t, mb, a in zip(tau_prev.tolist(), mbar, qdd_est, strict=True)]
+                h_hat = list(map(sub, h_hat, self._jtf_prev))
         self._h_hat = h_hat
+        tau = list(map(add, map(mul, mbar, qdd_ref), h_hat))  # Mbar qdd_ref + H_hat [+ J^T F_e]
         if self.contact_terms:
-            tau = [mb * a + h + c for mb, a, h, c in zip(mbar, qdd_ref, h_hat, jtf, strict=True)]
-        else:
-            tau = [mb * a + h for mb, a, h in zip(mbar, qdd_ref, h_hat, strict=True)]
+            tau = list(map(add, tau, jtf))
         self._tau = tau
         # Shift histories (q_{k-3} <- q_{k-2} <- q_{k-1} <- q_k).
         hist = self._q_hist

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import repeat
+from operator import add, mul, sub
 from typing import Literal
 
 import numpy as np
@@ -106,11 +108,12 @@ class ImpedanceOuterLoop:
         self.reference(t_s)
         # Xc'' = ((B_d (Phi - Xc' + Xd') - (F_e - F_d)) - K_d (Xc - Xd)) / M_d + Xd''
         # (F_d = 0 off force axes), each product and sum in the order of the numpy form.
-        fe = [fd - f for fd, f in zip(self._f_d, f_e_w, strict=True)]
+        # (map(sub, a, b) is a - b element-wise without a Python frame per entry.)
+        fe = list(map(sub, self._f_d, f_e_w))
         acc = [((p - v + vd) * b + e - (x - xd) * k) / md + ad
                for p, v, vd, b, e, x, xd, k, md, ad in zip(
                    self._phi, self._xd_c, self._xd_d, self._b_d, fe, self._x_c, self._x_d, self._k_d,
-                   self._m_d, self._xdd_d, strict=True)]
+                   self._m_d, self._xdd_d)]
         self._fe = fe
         self._xdd_c = acc
         if self.sigma:
@@ -121,7 +124,7 @@ class ImpedanceOuterLoop:
 
     def advance(self) -> None:
         """Integrate X_c over one period with the X_c'' of the last `step` (semi-implicit Euler)."""
-        L = self.period_s
-        xd_c = [v + L * a for v, a in zip(self._xd_c, self._xdd_c, strict=True)]
+        L = repeat(self.period_s)
+        xd_c = list(map(add, self._xd_c, map(mul, L, self._xdd_c)))  # Xc' + L Xc''
         self._xd_c = xd_c
-        self._x_c = [x + L * v for x, v in zip(self._x_c, xd_c, strict=True)]
+        self._x_c = list(map(add, self._x_c, map(mul, L, xd_c)))  # Xc + L Xc'(new)
