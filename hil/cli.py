@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate-fmu": ("plant_fmu.simulate_cli", "simulate the FMU alone (free fall, resting, energy)"),
     "sim": ("hil.apps.sim", "run scenarios x controllers in the in-process closed loop"),
     "plant": ("hil.apps.plant", "plant process: emulated CiA 402 drives + F/T sensor around the FMU"),
+    "scan": ("hil.apps.scan", "list the CANopen nodes on the buses and what hil control would "
+             "accept, change or refuse (read-only, run first on a real bus)"),
     "control": ("hil.apps.control", "controller process: fixed-period read -> update -> write"),
     "run": ("hil.apps.run", "start plant + controller for a scenario and supervise them"),
     "demo": ("hil.apps.demo", "the README's main job: scenario 4.1, IFTC, over Zenoh on loopback"),

@@ -132,7 +132,8 @@ FLAGS: dict[str, _Flag] = {
                           "ms (0: none)", int),
     "consumer_heartbeat_ms": _Flag("--consumer-heartbeat-ms", _C, "written to every drive's 0x1016: "
                                    "it faults (EMCY 0x8130) when the master's heartbeat is missing "
-                                   "this long, ms (0: not written; needs --heartbeat-ms > 0)", int),
+                                   "this long, ms; a drive without 0x1016 is refused (0: not "
+                                   "written, such drives accepted; needs --heartbeat-ms > 0)", int),
     "fifo_priority": _Flag("--fifo", _C, "real time: SCHED_FIFO priority of the controller's loop "
                            "(needs root / CAP_SYS_NICE)", int, metavar="PRIO"),
     "mlockall": _Flag("--mlockall", _C, "real time: lock the controller's memory (no page faults mid-run)"),

@@ -3,6 +3,7 @@ talk to emulated drives on a python-can `virtual` bus (unique channel per test).
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -11,12 +12,13 @@ from typing import Any
 import can
 import canopen
 import pytest
-from canopen.objectdictionary import ODRecord
+from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError
 from drive_server import DriveServer
 
-from hil.errors import ConfigError, ProtocolError
+from hil.errors import ConfigError, HilTimeoutError, ProtocolError
 from hil.fieldbus import pdo
+from hil.fieldbus.checks import JointScaling, drive_findings
 from hil.fieldbus.cia402 import State
 from hil.fieldbus.drive import EDS_PATH, DriveConfig, DriveHost, EmulatedDrive, JointSample
 from hil.fieldbus.master import (
@@ -411,3 +413,112 @@ def test_the_shipped_eds_defaults_are_the_classical_pdo_configuration() -> None:
         obj = od[e.index]
         assert isinstance(obj, ODRecord)
         assert obj[e.subindex].default == e.value, e.name
+
+
+# --- issue 18: start-up that cannot hang, and says what failed where ------------------------
+
+
+def _in_thread(fn: Any, limit_s: float) -> tuple[bool, BaseException | None, float]:
+    """Run `fn` in a daemon thread: (finished within limit_s, what it raised, seconds)."""
+    box: list[BaseException | None] = [None]
+
+    def body() -> None:
+        try:
+            fn()
+        except BaseException as exc:  # handed to the test
+            box[0] = exc
+
+    t0 = time.monotonic()
+    t = threading.Thread(target=body, daemon=True)
+    t.start()
+    t.join(limit_s)
+    return not t.is_alive(), box[0], time.monotonic() - t0
+
+
+def test_a_node_that_boots_but_never_answers_sdo_times_out_naming_node_and_object(channel: str) -> None:
+    """canopen counts MAX_RETRIES down before testing it: with 0 the client retried for ever
+    and --sdo-timeout never fired. A node that sent its boot-up and then stays silent."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    try:
+        peer.send(pdo.encode_heartbeat(5, pdo.HB_BOOTUP))
+        done, exc, took = _in_thread(lambda: configure_drives(bus, [5], sdo_timeout_s=0.2), 5.0)
+        assert done, "configure_drives hung on a node that does not answer SDO"
+        assert isinstance(exc, HilTimeoutError)
+        assert took < 1.5
+        msg = str(exc)
+        assert "node 5: read device type: no SDO answer for 0x1000:0 (Device type) within 0.2 s" in msg
+        assert "--sdo-timeout" in msg
+    finally:
+        peer.shutdown()
+        bus.shutdown()
+
+
+def _served(channel: str, *drives: EmulatedDrive) -> DriveServer:
+    srv = DriveServer(channel, list(drives))
+    srv.start()
+    return srv
+
+
+def test_a_drive_without_0x1016_is_refused_naming_the_object_and_the_flag(channel: str) -> None:
+    d = EmulatedDrive(DriveConfig(node_id=4))
+    del d._node.object_dictionary[0x1016]  # a drive with no heartbeat consumer
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ConfigError, match=r"node 4: it has no consumer heartbeat object 0x1016.*"
+                           r"--consumer-heartbeat-ms 0.*abort 0x06020000: Object does not exist"):
+            configure_drives(bus, [4], consumer_heartbeat=(0x7F, 500))
+        # With the flag (no consumer heartbeat) it is configured, and the check warns what is lost.
+        info = configure_drives(bus, [4])[4]
+        assert info.consumer_heartbeat is None
+        s = JointScaling(0, info.rated_torque_mnm, info.max_torque_permille, None)
+        (f,) = [f for f in drive_findings(info, s, consumer_ms=0, before_setup=False)
+                if f.kind == "consumer_heartbeat"]
+        assert f.level == "warn" and "will not switch its torque off" in f.message
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_an_sdo_abort_names_step_object_eds_name_and_abort_text(channel: str) -> None:
+    d = EmulatedDrive(DriveConfig(node_id=2))
+    mode = d._node.object_dictionary[0x6060]
+    assert isinstance(mode, ODVariable)
+    mode.access_type = "ro"  # a drive that refuses the mode write
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [2])
+        assert str(info.value) == (
+            "node 2: write modes of operation 0x6060 = 10 (CST): SDO transfer of 0x6060:0 "
+            "(Modes of operation) aborted by the drive with code 0x06010002 (Attempt to write a "
+            "read only object)")
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_every_object_of_the_shipped_eds_uploads_from_the_drive(channel: str) -> None:
+    """[DummyUsage] made python canopen create an object 0x0006 without a value: its upload
+    aborted. Every object the EDS lists, 0x1016 included, now answers."""
+    srv = _served(channel, EmulatedDrive(DriveConfig(node_id=3)))
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel)
+    try:
+        node = network.add_node(3, str(EDS_PATH))
+        assert 0x1016 in node.object_dictionary
+        failed = []
+        for obj in node.object_dictionary.values():
+            subs = [obj] if not isinstance(obj, ODRecord | ODArray) else list(obj.values())
+            for var in subs:
+                try:
+                    node.sdo.upload(var.index, var.subindex)
+                except SdoAbortedError as exc:
+                    failed.append(f"0x{var.index:04X}:{var.subindex} {exc}")
+        assert failed == []
+        assert int.from_bytes(node.sdo.upload(0x0006, 0), "little") == 16  # UNSIGNED16: 16 bits
+    finally:
+        network.disconnect()
+        srv.close()

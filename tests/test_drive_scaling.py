@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 import can
 import pytest
+from canopen.objectdictionary import ODVariable
 from drive_server import DriveServer
 
 from controller import make_controller
@@ -78,11 +79,41 @@ def test_drives_scaled_like_the_scenario_are_accepted() -> None:
     _configure([], [])
 
 
+def test_max_torque_is_written_from_the_scenario() -> None:
+    """0x6072 is the scenario's sensors.torque.max_permille after set-up, on every drive."""
+    node = _configure([], [("sensors.torque.max_permille", "[800, 1000, 1000, 1000, 1000, 700]")])
+    assert [node.drive_infos[n].max_torque_permille for n in range(1, 7)] == [800, 1000, 1000,
+                                                                              1000, 1000, 700]
+
+
+def test_a_drive_that_refuses_the_max_torque_write_is_refused_with_both_values() -> None:
+    arm = load_arm()
+    layout = load_layout("canfd_1bus")
+    sc = load_scenario(SCENARIO, [("sensors.torque.max_permille", "[800, 1000, 1000, 1000, 1000, 1000]")])
+    cfgs = drive_configs(layout, SensorSuite.from_config(load_scenario(SCENARIO, []).sensors, arm))
+    drives = [EmulatedDrive(c) for c in cfgs.values()]
+    limit = drives[0]._node.object_dictionary[0x6072]
+    assert isinstance(limit, ODVariable)
+    limit.access_type = "ro"  # a drive with a fixed limit
+    channel = f"hil-scaling-{uuid.uuid4().hex}"
+    srv = DriveServer(channel, drives)
+    buses = BusSet({"can0": can.Bus(interface="virtual", channel=channel)})
+    try:
+        srv.start()
+        ctrl = make_controller("iftc", sc.controller, arm, sc.scenario.period_s)
+        node = ControllerNode(sc, layout, buses, ctrl, SensorSuite.from_config(sc.sensors, arm))
+        with pytest.raises(ConfigError, match=r"drive 1 \(joint 1\): 0x6072 max torque reads 1000 "
+                           r"per-mille, the scenario's sensors.torque.max_permille is 800 \(the "
+                           r"drive refused the write\)"):
+            node.configure()
+    finally:
+        buses.close()
+        srv.close()
+
+
 @pytest.mark.parametrize("key, value, match", [
-    ("sensors.torque.max_permille", "[800, 1000, 1000, 1000, 1000, 1000]",
-     r"drive 1 \(joint 1\) reports 0x6076 rated torque .* 0x6072 max 1000 per-mille.*/ 800"),
     ("sensors.torque.rated_nm", "[97.6, 186.4, 89.4, 24.2, 20.1, 21.3]",
-     r"drive 1 \(joint 1\) reports 0x6076 rated torque \d+ mN.m .* scales torques with 97600 mN.m"),
+     r"drive 1 \(joint 1\) reports 0x6076 rated torque \d+ mN.m, the scenario scales torques with 97600 mN.m"),
 ])
 def test_drives_scaled_otherwise_are_refused_with_the_object_and_both_values(
         key: str, value: str, match: str) -> None:

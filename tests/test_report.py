@@ -94,7 +94,7 @@ def _frames_of_layout(layout_name: str, n_cycles: int) -> tuple[list[list[FrameR
             for spec in b.cycle_frames():
                 msg = can.Message(arbitration_id=spec.can_id, data=bytes(spec.length), is_fd=spec.fd,
                                   bitrate_switch=spec.brs, is_extended_id=spec.extended)
-                direction = "rx" if spec.name.startswith(("TPDO", "FD_TPDO", "FT")) else "tx"
+                direction = "rx" if spec.name.startswith(("TPDO", "FD_TPDO", "FT_A", "FT_B")) else "tx"
                 out.append(FrameRecord(msg, b.name, direction, "controller", t, t, None, t))
                 t += 1000
             t += PERIOD_NS
@@ -113,7 +113,7 @@ def test_bus_load_from_frames_equals_layout(layout_name: str) -> None:
         assert st.load_median == pytest.approx(b.cycle_time_ns() / PERIOD_NS)
     loads = {bl.bus: bl.time_ns for bl in layout.loads()}  # type: ignore[attr-defined]
     if layout_name == "canfd_1bus":
-        assert loads["can0"] == pytest.approx(747_200.0)  # the layout file's stated figure
+        assert loads["can0"] == pytest.approx(812_200.0)  # the layout file's stated figure
 
 
 def test_bus_load_counts_an_echo_once() -> None:
@@ -166,20 +166,20 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     (bl,) = rep.buses
     layout = load_layout("canfd_1bus")
     assert bl.bus == "can0"
-    assert bl.frames_per_cycle_median == len(layout.buses[0].cycle_frames()) == 9
+    assert bl.frames_per_cycle_median == len(layout.buses[0].cycle_frames()) == 10
     assert bl.time_per_cycle_median_ns == pytest.approx(layout.loads()[0].time_ns)
-    assert bl.load_median == pytest.approx(0.7472)
+    assert bl.load_median == pytest.approx(0.8122)
     assert bl.cycles == n - 1  # SYNCs of cycles 1..n-1 start inside the control window
     assert rep.metrics is not None and len(rep.metrics.segments) == 1
     assert rep.metrics.desired_force_n == 10.0
     assert np.isfinite(rep.metrics.force_rms_error_n)
     text = text_summary(rep)
-    assert "747.2" in text and "74.7 %" in text
+    assert "812.2" in text and "81.2 %" in text
     files = write_report(rep, tmp_path / "rep")
     names = {f.name for f in files}
     assert {"report.html", "report.json", "timing_hist.png", "bus_time.png", "control.png"} <= names
     html = (tmp_path / "rep" / "report.html").read_text()
-    assert "timing_hist.png" in html and "747.2" in html
+    assert "timing_hist.png" in html and "812.2" in html
 
 
 @pytest.mark.slow

@@ -38,6 +38,9 @@ class BusLoadStats:
     time_per_cycle_median_ns: float | None  # None without a layout entry for this bus
     time_per_cycle_max_ns: float | None
     load_median: float | None  # time per cycle / period
+    # The largest share of its time any cycle's frames took: bus time / the cycle's length,
+    # at least the period. A cycle that lasted longer (lock-step waiting on a slow step, a
+    # stall) had that much bus time: the heartbeats sent meanwhile are not one period's load.
     load_max: float | None
     utilization: float | None  # bus time in the window / window length (real-time meaning)
     layout_cycle_time_ns: float | None  # what hil.fieldbus.layout computes for this bus
@@ -74,6 +77,14 @@ def _timer(bus: BusConfig | None) -> Callable[[FrameRecord], float] | None:
         return v
 
     return t
+
+
+def _load_max(starts: np.ndarray, times: np.ndarray, period_ns: int) -> float:
+    """max over cycles of bus time / max(period, cycle length); the last cycle: the period."""
+    length = np.full(times.shape, float(period_ns))
+    if starts.size > 1:
+        length[:-1] = np.maximum(np.diff(starts).astype(np.float64), float(period_ns))
+    return float((times / length).max())
 
 
 # long function: one pass over the frames, per-cycle sums in locals.
@@ -137,7 +148,7 @@ def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, pe
         time_per_cycle_median_ns=float(np.median(ct)) if has_t else None,
         time_per_cycle_max_ns=float(ct.max()) if has_t else None,
         load_median=float(np.median(ct)) / period_ns if has_t else None,
-        load_max=float(ct.max()) / period_ns if has_t else None,
+        load_max=_load_max(st, ct, period_ns) if has_t else None,
         utilization=util,
         layout_cycle_time_ns=bus.cycle_time_ns() if bus is not None else None,
         layout_frames_per_cycle=len(bus.cycle_frames()) if bus is not None else None,

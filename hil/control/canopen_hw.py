@@ -6,11 +6,13 @@ is the layout (which node IDs on which bus), the EDS and the F/T layout.
 
 `start()`, per bus: NMT reset communication until every node's boot-up heartbeat is seen
 (this also finds a plant that started before us), SDO configuration through python
-canopen (identity, PDO mapping, 0x6060 = 10 CST, 0x6072/0x6076 checked against the
-scenario's torque scaling, position and velocity units, polarity), NMT start, then the
+canopen (identity, 0x6072 written from the scenario, 0x1016, PDO mapping, 0x6060 = 10
+CST, then the checks `hil scan` prints too, `hil.fieldbus.checks`: 0x6072/0x6076 against
+the scenario's torque scaling, position and velocity units, polarity), NMT start, then the
 CiA 402 enable sequence over the cyclic frames; the first feedback in which every drive
 reports OPERATION ENABLED is control cycle 0's. `write(cmd)`: each drive's RPDO
-(controlword + target torque) and SYNC on every bus, plus the master's heartbeat when due.
+(controlword + target torque) and SYNC on every bus, the polled F/T sensor's request after
+SYNC, plus the master's heartbeat when due.
 `read(deadline)`: frames until every TPDO and the F/T frames of the cycle are in (None
 at the deadline); a bus error or malformed frame, an EMCY, a drive leaving OPERATION
 ENABLED or a node's heartbeat leaving OPERATIONAL raises `SafetyStop`; strays and repeats
@@ -32,6 +34,7 @@ from hil.control.step import velocity_from_position
 from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
+from hil.fieldbus.checks import drive_findings, joint_scaling
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
@@ -116,7 +119,8 @@ class CanopenMaster:
         self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
         self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
-        self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID} | {
+        self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID,
+                         ft_bus.ft_sensor.base_id} | {
             base + n for n in self.all_nodes for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE, pdo.SDO_TX_BASE)}
 
     # --- the Hardware protocol ----------------------------------------------------------
@@ -207,82 +211,22 @@ class CanopenMaster:
             # The PDO configuration the hand-packed cyclic frames assume, checked on every drive.
             pdos = {n: pdo_objects(n, **bus_cfg[c.name].drive_profile(n))  # type: ignore[arg-type]
                     for n in c.node_ids}
+            scaling = {nid: joint_scaling(self.sensors, j) for j, nid in zip(c.joints, c.node_ids, strict=True)}
             infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
                                      consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s,
-                                     pdo_config=pdos)
+                                     pdo_config=pdos, max_torque_permille={
+                                         n: s.max_torque_permille for n, s in scaling.items()})
             self.drive_infos.update(infos)
-            for j, nid in zip(c.joints, c.node_ids, strict=True):
-                info = infos[nid]
-                rated_mnm = round(self.sensors.torque.rated_nm[j] * 1000.0)
-                if info.rated_torque_mnm != rated_mnm or \
-                        info.max_torque_permille != self.sensors.torque.max_permille[j]:
-                    raise ConfigError(
-                        f"drive {nid} (joint {j + 1}) reports 0x6076 rated torque "
-                        f"{info.rated_torque_mnm} mN.m and 0x6072 max {info.max_torque_permille} "
-                        f"per-mille, the scenario scales torques with {rated_mnm} mN.m / "
-                        f"{self.sensors.torque.max_permille[j]}; set sensors.torque.rated_nm / "
-                        "max_permille to the drive's values (and sensors.torque.side = \"motor\" "
-                        "for a drive behind a gearbox, the default: 0x6076 is the motor's torque)")
-                self._check_position_scale(j, info)
+            # The checks `hil scan` prints too (hil.fieldbus.checks): refuse stops, warn goes on.
+            for nid in c.node_ids:
+                for f in drive_findings(infos[nid], scaling[nid], before_setup=False,
+                                        consumer_ms=self.consumer_heartbeat_ms):
+                    if f.level == "refuse":
+                        raise ConfigError(f.message)
+                    if f.level == "warn":
+                        self._setup_warning(f.kind, f.message)
         for name in self.buses.names:
             self.buses.send(name, pdo.encode_nmt(pdo.NMT_START, 0))
-
-    def _check_position_scale(self, j: int, info: DriveInfo) -> None:
-        """The drive's position units per joint revolution (CiA 402 factor group) must be the
-        scenario's encoder counts, or every position and velocity would be decoded wrong."""
-        if info.polarity:
-            # CiA 402 0x607E inverts position (bit 7) and velocity (bit 6), on some drives the
-            # torque too; the scenario's directions come from the URDF's gear signs instead,
-            # and a sign read wrong closes the position loop with positive feedback.
-            raise ConfigError(
-                f"drive {info.node_id} (joint {j + 1}) has polarity 0x607E = 0x{info.polarity:02X} "
-                "(bit 7: position inverted, bit 6: velocity inverted); set it to 0 on the drive "
-                "and state the direction by the sign of the joint's gear ratio in the URDF")
-        enc = self.sensors.encoder
-        if enc.ideal:
-            return  # lossless float bits on the wire: no counts to scale (an emulated drive)
-        want = enc.counts_per_joint_rev(j)
-        got = info.position_units_per_rev()
-        if got is None:
-            self._setup_warning(
-                "position_scale_unchecked",
-                f"drive {info.node_id} (joint {j + 1}) states no position scaling (no 0x6092 "
-                "feed constant, no 0x608F encoder resolution): the scenario's "
-                f"{want:.9g} counts per joint revolution are trusted unchecked")
-            return
-        have, source = got
-        # Half a count per joint revolution: a drive that rounds 8206562.0992 (a 17-bit
-        # encoder behind a 62.6111 gear) to an integer feed constant still passes.
-        if abs(have - want) > 0.5:
-            raise ConfigError(
-                f"drive {info.node_id} (joint {j + 1}) has {have:.9g} position units per joint "
-                f"revolution ({source}), the scenario decodes positions with {want:.9g} counts "
-                "per joint revolution; set sensors.encoder.counts_per_rev / side to the "
-                "drive's encoder, or its factor group (0x608F, 0x6091, 0x6092 or 0x6093) to the "
-                "scenario's")
-        self._check_velocity_units(j, info, have)
-
-    def _check_velocity_units(self, j: int, info: DriveInfo, units_per_rev: float) -> None:
-        """0x606C is decoded in position units per second: the velocity factor 0x6096 must
-        then be the position factor (both turn user units into increments), or velocities
-        (the inner loop's damping and the TDE) would be off by the ratio of the two."""
-        vf = info.velocity_factor
-        inc = info.increments_per_rev()
-        where = f"drive {info.node_id} (joint {j + 1})"
-        if vf is None or inc is None or not vf[1]:
-            self._setup_warning(
-                "velocity_units_unchecked",
-                f"{where}: velocity units not stated (no 0x6096 velocity factor, or no 0x608F "
-                "to compare it with): 0x606C is read as position units per second, unchecked")
-            return
-        want = inc[0] / units_per_rev  # increments per position unit
-        have = vf[0] / vf[1]
-        if abs(have - want) > 1e-6 * want:
-            raise ConfigError(
-                f"{where} has velocity factor 0x6096 = {vf[0]} / {vf[1]} = {have:.9g} increments "
-                f"per velocity unit, but {want:.9g} increments per position unit, so 0x606C is "
-                "not in position units per second as the controller decodes it; set 0x6096 "
-                "to the position factor (encoder resolution x gear ratio / feed constant)")
 
     def _setup_warning(self, kind: str, message: str) -> None:
         """A set-up finding that does not stop the run: logged, and an MCAP event."""
@@ -306,7 +250,10 @@ class CanopenMaster:
         self._heartbeat()
         for c in self.cycles:
             tq = [int(torque_wire[j]) for j in c.joints]
-            self.buses.send_all(c.name, c.codec.cycle_frames(self._cws[c.name], tq))
+            frames = c.codec.cycle_frames(self._cws[c.name], tq)
+            if c.name == self.ft_bus:
+                frames = frames + self.ft.cycle_frames()  # a polled sensor's request, after SYNC
+            self.buses.send_all(c.name, frames)
         self.ft.reset()
         self._seen_this_cycle.clear()
         if self._ft_expected is not None:

@@ -83,6 +83,8 @@ def layout_messages(layout: Layout) -> list[Message]:
                     sigs.append(
                         _sig(f"target_torque_{nid}", 32 * slot + 16, 16, True, unit="permille")
                     )
+            elif spec.name == "FT_REQUEST":
+                sigs = [_sig("FT_opcode", 0, 8, False)]
             elif spec.name == "FT_A":
                 sigs = [
                     _sig(nm, 8 * i * 2, 16, True, big=True, unit="counts")

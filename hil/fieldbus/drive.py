@@ -62,7 +62,14 @@ from hil.errors import ConfigError, FrameError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import Cia402StateMachine, State
 from hil.fieldbus.pdo_map import PdoEntry, pdo_objects
-from hil.fieldbus.profile import DEVICE_TYPE, EDS_PATH, MODE_CST, SUPPORTED_MODES  # noqa: F401 - re-exported
+from hil.fieldbus.profile import (  # noqa: F401 - DEVICE_TYPE, EDS_PATH, MODE_CST re-exported
+    DEVICE_TYPE,
+    EDS_PATH,
+    MODE_CST,
+    SUPPORTED_MODES,
+    consumer_heartbeat_entry,
+    define_dummy_objects,
+)
 
 log = logging.getLogger(__name__)
 
@@ -92,9 +99,10 @@ VENDOR_SYNC_TIMEOUT = b"\x01"
 ERR_REG_GENERIC = 0x01
 
 
-def consumer_heartbeat_entry(master_node_id: int, time_ms: int) -> int:
-    """0x1016:n value: node id in bits 16..23, time in ms in bits 0..15 (CiA 301)."""
-    return ((master_node_id & 0xFF) << 16) | (time_ms & 0xFFFF)
+def heartbeat_phase_ms(i: int, n: int, heartbeat_ms: int) -> int:
+    """Drive `i` of `n`'s heartbeat phase: spread evenly over the period (separately powered
+    drives do not share a heartbeat grid; six on one grid put six frames in one cycle)."""
+    return (heartbeat_ms * i) // n if heartbeat_ms > 0 and n > 0 else 0
 
 
 @dataclass(frozen=True)
@@ -114,6 +122,9 @@ class DriveConfig:
     # them. 0x6093 (DSP402 v2 position factor) and 0x6096 (velocity factor) are derived.
     factor_objects: tuple[int, ...] = (0x608F, 0x6091, 0x6092, 0x6096)
     heartbeat_ms: int = 100  # 0x1017; 0 = no heartbeat
+    # First heartbeat this long after the drive's (re)start: separately powered drives do
+    # not share one heartbeat grid, and N heartbeats in one cycle would overload it.
+    heartbeat_phase_ms: int = 0
     quick_stop_option: int = 2  # 0x605A, see hil.fieldbus.cia402
     vendor_id: int = 0x00000000  # 0x1018 (an emulator has no CiA-assigned vendor id)
     product_code: int = 0x00000402
@@ -149,6 +160,10 @@ class DriveConfig:
             raise ConfigError(
                 f"drive {self.node_id}: position factor group {', '.join(bad)} outside "
                 f"1..{U32_MAX} (0x608F / 0x6091 / 0x6092 hold UNSIGNED32 ratios)")
+        if not 0 <= self.heartbeat_phase_ms < max(self.heartbeat_ms, 1):
+            raise ConfigError(
+                f"drive {self.node_id}: heartbeat_phase_ms {self.heartbeat_phase_ms} outside "
+                f"0..{max(self.heartbeat_ms, 1) - 1} (below the heartbeat period 0x1017)")
         if self.rpdo_timeout_syncs < 0 or self.sync_timeout_ms < 0:
             raise ConfigError(
                 f"drive {self.node_id}: rpdo_timeout_syncs and sync_timeout_ms must be >= 0 "
@@ -220,6 +235,7 @@ class EmulatedDrive:
         # LocalNode registers NmtSlave.on_write (0x1017 -> a wall-clock send_periodic
         # thread); the heartbeat here is produced by tick() instead.
         self._node._write_callbacks.clear()
+        define_dummy_objects(self._node.object_dictionary)
         _add_consumer_heartbeat_object(self._node.object_dictionary)
         od = self._node.object_dictionary
         for index, (name, subs) in _FACTOR_GROUP.items():
@@ -266,7 +282,8 @@ class EmulatedDrive:
         for index in c.factor_objects:
             for sub, value in enumerate(factors[index], start=1):
                 self._store(index, sub, value)
-        self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
+        if 0x1016 in self._node.object_dictionary:  # a test may take it away, as drives lack it
+            self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
         for e in self.pdo_config:
             self._store(e.index, e.subindex, e.value)
         self.mode = 0
@@ -374,7 +391,7 @@ class EmulatedDrive:
         if self.heartbeat_ms <= 0 or self.nmt_state == pdo.HB_BOOTUP:
             return out
         if self._next_heartbeat_ns is None:
-            self._next_heartbeat_ns = now_ns
+            self._next_heartbeat_ns = now_ns + self.config.heartbeat_phase_ms * 1_000_000
         if now_ns >= self._next_heartbeat_ns:
             out.append(pdo.encode_heartbeat(self.node_id, self.nmt_state))
             period_ns = self.heartbeat_ms * 1_000_000
@@ -686,8 +703,7 @@ class DriveHost:
 def _add_consumer_heartbeat_object(od: Any) -> None:
     """0x1016 consumer heartbeat time (one entry), added to the drive's own dictionary.
 
-    The shipped EDS predates the heartbeat consumer; adding the object here keeps the
-    master's EDS unchanged while SDO reads and writes of 0x1016:1 work on the drive.
+    The shipped EDS lists it; a user's EDS for the emulator may not.
     """
     if 0x1016 in od:
         return

@@ -1,18 +1,24 @@
-"""6-axis force/torque sensor frames: the ATI Net F/T CAN layout, emulator and decoder.
+"""6-axis force/torque sensor frames: the ATI Net F/T CAN layout, two sensor models, decoder.
 
-Layout (ATI Net F/T, CAN interface, as summarised in docs/design.md, Fieldbus): the master sends a
-request frame at the sensor's base ID (1 byte, opcode 0x01 "read long data"); the sensor
-answers with two 8-byte frames,
+Frames (ATI Net F/T, CAN interface): the master sends a request frame at the sensor's base
+ID (1 byte, opcode 0x01 "read long data"); the sensor answers with two 8-byte frames,
 
     base+5: Fx, Tx, Fy, Ty      int16 each
     base+6: Fz, Tz, status u16, sample counter u16
 
 big-endian (ATI's byte order for its binary outputs), in counts: force = counts /
 counts_per_force [N], torque = counts / counts_per_torque [N.m] (ATI's "CpF"/"CpT", read
-from the sensor's calibration). Deviation from the real sensor, documented: here the
-emulator also answers every SYNC with the two frames, without a request, so the wrench is
-sampled at the same instant as the drives' TPDOs (a real Net F/T needs the request frame;
-`respond_on_request` keeps that path). Status bit 0 = a channel saturated at int16 range.
+from the sensor's calibration). Status bit 0 = a channel saturated at int16 range.
+
+The layout's `ft_sensor.model` says what makes the sensor answer (`FT_MODELS`):
+- "ati_netft" (default): a polled sensor, as the ATI Net F/T is. The controller sends the
+  request frame every cycle right after SYNC (`FtDecoder.cycle_frames`); the sensor answers
+  each request with its latest sample. The emulator samples the wrench at SYNC, like the
+  drives' TPDOs, and a request that arrives before that SYNC's sample is taken (a layout
+  with several buses, whose SYNCs the plant gathers first) is answered with that sample.
+- "sync_stream": a sensor that transmits both frames on every SYNC without a request, as a
+  CANopen device with synchronous TPDOs (transmission type 1) does. The controller sends
+  no request; the emulator ignores requests.
 Only integers cross this module; SI conversion lives in `hil.sensors`.
 """
 
@@ -35,15 +41,20 @@ _B = struct.Struct(">hhHH")
 _I16_MIN, _I16_MAX = -32768, 32767
 
 
+FT_MODELS = ("ati_netft", "sync_stream")  # see the module docstring
+
+
 @dataclass(frozen=True)
 class FtSensorConfig:
     base_id: int = DEFAULT_BASE_ID
     counts_per_force: int = 50  # counts/N: +-655 N range, 0.02 N resolution
     counts_per_torque: int = 1000  # counts/N.m: +-32.7 N.m range, 1 mN.m resolution
-    respond_on_sync: bool = True
-    respond_on_request: bool = True
+    model: str = "ati_netft"
 
     def __post_init__(self) -> None:
+        if self.model not in FT_MODELS:
+            raise ConfigError(f"F/T model {self.model!r} unknown; choose one of {FT_MODELS} "
+                              "(docs/fieldbus.md, 'F/T sensor')")
         if not 0 <= self.base_id <= 0x7F8:
             raise ConfigError(
                 f"F/T base_id 0x{self.base_id:X} leaves no room for base+6 in 11 bits"
@@ -54,6 +65,11 @@ class FtSensorConfig:
     @property
     def frame_ids(self) -> tuple[int, int]:
         return self.base_id + 5, self.base_id + 6
+
+    @property
+    def polled(self) -> bool:
+        """The sensor answers a request frame (else it streams on SYNC)."""
+        return self.model == "ati_netft"
 
 
 def _sat(v: int) -> tuple[int, bool]:
@@ -106,15 +122,28 @@ def encode_request(base_id: int = DEFAULT_BASE_ID) -> can.Message:
 
 
 class FtSensorEmulator:
-    """The sensor side: holds the last sampled wrench, answers SYNC and request frames."""
+    """The sensor side: samples at SYNC; answers requests ("ati_netft") or streams on SYNC."""
 
     def __init__(self, config: FtSensorConfig) -> None:
         self.config = config
         self.counter = 0
         self._last: tuple[can.Message, can.Message] | None = None
+        self._sync_pending = False  # SYNC seen on the sensor's bus, its sample not taken yet
+        self._requested = False  # a request came in meanwhile: answer with that sample
+        self._ahead = False  # answered ahead of its request (bus-timing model)
 
-    def sample(self, wrench_counts: Sequence[int]) -> list[can.Message]:
-        """SYNC: latch (fx, fy, fz, tx, ty, tz) counts (saturated to int16); returns the frames."""
+    def on_sync(self) -> None:
+        """A SYNC reached the sensor's bus; `sample` follows once the plant has stepped."""
+        self._sync_pending = True
+
+    def sample(self, wrench_counts: Sequence[int], *, anticipate_request: bool = False) -> list[can.Message]:
+        """SYNC: latch (fx, fy, fz, tx, ty, tz) counts (saturated to int16); returns the frames
+        to send now: both frames when streaming, or the answer to a request that waited.
+
+        `anticipate_request` (the plant's bus-timing model): a polled sensor's answer to the
+        request the controller sends right after this SYNC is returned now, so the model
+        can queue it by arbitration with the drives' TPDOs; that request, when it comes, is
+        then not answered a second time."""
         if len(wrench_counts) != 6:
             raise ConfigError(f"F/T sample needs 6 values, got {len(wrench_counts)}")
         status = 0
@@ -126,18 +155,39 @@ class FtSensorEmulator:
                 status |= STATUS_SATURATED
         self.counter = (self.counter + 1) & 0xFFFF
         self._last = encode_ft(self.config.base_id, vals, status, self.counter)
-        return list(self._last) if self.config.respond_on_sync else []
+        self._sync_pending = False
+        if not self.config.polled:
+            return list(self._last)
+        if self._requested or anticipate_request:
+            self._ahead = not self._requested
+            self._requested = False
+            return list(self._last)
+        return []
+
+    def is_request(self, msg: can.Message) -> bool:
+        return (self.config.polled and msg.arbitration_id == self.config.base_id
+                and not msg.is_extended_id)
 
     def on_frame(self, msg: can.Message) -> list[can.Message]:
-        """A request at the base ID gets the last sample (no frame before the first sample)."""
+        """A request at the base ID gets the latest sample (zeros with counter 0 before the
+        first; after a SYNC whose sample is not taken yet, that sample, from `sample`)."""
         if (
-            self.config.respond_on_request
+            self.config.polled
             and msg.arbitration_id == self.config.base_id
             and not msg.is_extended_id
             and len(msg.data) >= 1
             and msg.data[0] == OPCODE_READ_LONG
-            and self._last is not None
         ):
+            if self._sync_pending:
+                self._requested = True
+                return []
+            if self._ahead:
+                self._ahead = False
+                return []
+            if self._last is None:
+                # Powered, nothing sampled through a SYNC yet: a real sensor answers with its
+                # current reading; the emulator's arm has not moved, so zeros, counter 0.
+                return list(encode_ft(self.config.base_id, [0] * 6, 0, 0))
             return list(self._last)
         return []
 
@@ -148,6 +198,7 @@ class FtDecoder:
     def __init__(self, config: FtSensorConfig) -> None:
         self.base_id = config.base_id
         self._id_a, self._id_b = config.frame_ids
+        self._request = [encode_request(config.base_id)] if config.polled else []
         self.wrench_counts = [0] * 6  # fx, fy, fz, tx, ty, tz
         self.status = 0
         self.counter = 0
@@ -155,6 +206,11 @@ class FtDecoder:
 
     def reset(self) -> None:
         self._have = 0
+
+    def cycle_frames(self) -> list[can.Message]:
+        """What the controller sends the sensor each cycle, after SYNC: the request frame of a
+        polled sensor, nothing for one that streams."""
+        return self._request
 
     @property
     def complete(self) -> bool:

@@ -22,6 +22,7 @@ Frame length in bits, worst-case stuffing (Linux include/linux/can/length.h):
 from __future__ import annotations
 
 import logging
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,7 @@ log = logging.getLogger(__name__)
 
 LAYOUT_DIR = Path(__file__).resolve().parent.parent / "data" / "layouts"
 PROFILES = ("cia402", "fd_packed")
+MASTER_NODE_ID = 0x7F  # the controller's node id for its heartbeat (0x77F)
 
 
 def _stuffed(bits: int) -> int:
@@ -142,9 +144,35 @@ class BusConfig:
         if self.ft_sensor is not None:
             a, b = self.ft_sensor.frame_ids
             # ATI Net F/T speaks classical CAN; an FD controller carries those frames as is.
+            if self.ft_sensor.polled:
+                frames.append(FrameSpec("FT_REQUEST", self.ft_sensor.base_id, 1))
             frames.append(FrameSpec("FT_A", a, 8))
             frames.append(FrameSpec("FT_B", b, 8))
         return frames
+
+    def acyclic_frames(self, master_node_id: int = MASTER_NODE_ID) -> list[FrameSpec]:
+        """The worst case of acyclic traffic on this bus: every node's heartbeat (the drives'
+        and the master's, 1 byte), one EMCY (8 bytes), one NMT command (2 bytes) and one SDO
+        exchange (request and response, 8 bytes each); classical frames at the nominal rate."""
+        first = min(self.node_ids)
+        frames = [FrameSpec(f"HEARTBEAT_{n}", pdo.HEARTBEAT_BASE + n, 1) for n in self.node_ids]
+        frames.append(FrameSpec("HEARTBEAT_MASTER", pdo.HEARTBEAT_BASE + master_node_id, 1))
+        frames += [FrameSpec(f"EMCY_{first}", pdo.EMCY_BASE + first, 8),
+                   FrameSpec("NMT", pdo.NMT_ID, 2),
+                   FrameSpec(f"SDO_RX_{first}", pdo.SDO_RX_BASE + first, 8),
+                   FrameSpec(f"SDO_TX_{first}", pdo.SDO_TX_BASE + first, 8)]
+        return frames
+
+    def acyclic_time_ns(self) -> float:
+        return sum(self.spec_time_ns(s) for s in self.acyclic_frames())
+
+    def blocking_time_ns(self) -> float:
+        """The longest acyclic frame of lower priority (higher ID) than the cycle's first frame:
+        CAN does not pre-empt a frame on the wire, so one such frame (a heartbeat, an SDO
+        frame) that started just before the cycle delays all of the cycle's frames."""
+        first_id = min(s.can_id for s in self.cycle_frames())
+        return max((self.spec_time_ns(s) for s in self.acyclic_frames() if s.can_id > first_id),
+                   default=0.0)
 
     def spec_time_ns(self, spec: FrameSpec) -> float:
         return frame_time_ns(
@@ -188,8 +216,26 @@ class BusConfig:
 class BusLoad:
     bus: str
     frames: int
-    time_ns: float
+    time_ns: float  # the cycle's own frames
     load: float  # fraction of the period
+    blocking_ns: float = 0.0  # one lower-priority acyclic frame already on the wire
+    acyclic_ns: float = 0.0  # the worst-case acyclic burst (BusConfig.acyclic_frames)
+    period_ns: int = 0
+
+    @property
+    def worst_ns(self) -> float:
+        """Until the cycle's last frame is delivered, at worst: its frames plus the blocking."""
+        return self.time_ns + self.blocking_ns
+
+    @property
+    def worst_load(self) -> float:
+        return self.worst_ns / self.period_ns if self.period_ns else float("nan")
+
+    @property
+    def drain_cycles(self) -> int | None:
+        """Cycles whose idle time carries the whole acyclic burst (None: no idle time)."""
+        idle = self.period_ns - self.worst_ns
+        return None if idle <= 0 else max(1, math.ceil(self.acyclic_ns / idle))
 
 
 @dataclass(frozen=True)
@@ -240,12 +286,21 @@ class Layout:
     def loads(self, period_ns: int | None = None) -> list[BusLoad]:
         p = self.period_ns if period_ns is None else period_ns
         return [
-            BusLoad(b.name, len(b.cycle_frames()), b.cycle_time_ns(), b.cycle_time_ns() / p)
+            BusLoad(b.name, len(b.cycle_frames()), b.cycle_time_ns(), b.cycle_time_ns() / p,
+                    b.blocking_time_ns(), b.acyclic_time_ns(), p)
             for b in self.buses
         ]
 
     def check(self, period_ns: int | None = None) -> list[BusLoad]:
-        """Refuse a bus over 100 % at the period; log a warning above warn_load."""
+        """Refuse a bus whose cycle does not fit the period at worst; warn above warn_load.
+
+        At worst = the cycle's frames plus one acyclic frame of lower priority (a heartbeat or
+        SDO frame, `BusConfig.blocking_time_ns`) that holds the bus as the cycle starts. The
+        rest of the acyclic worst case (`BusConfig.acyclic_frames`: every heartbeat, an EMCY,
+        an NMT command, an SDO exchange) waits for idle bus time by arbitration; the check
+        requires idle time for it and reports in how many cycles it drains. EMCY and NMT
+        (IDs below the PDOs') pre-empt the cycle's frames, but they come with a fault or at
+        start / stop, when the cycle's feedback is not used."""
         loads = self.loads(period_ns)
         p = self.period_ns if period_ns is None else period_ns
         for bl in loads:
@@ -255,16 +310,19 @@ class Layout:
                     f"{p / 1e3:.0f} us cycle ({100 * bl.load:.1f} % load, worst-case stuffing); "
                     "split the nodes over more buses, use CAN FD or a longer period"
                 )
-            if bl.load > self.warn_load:
+            if bl.worst_load >= 1.0:
+                raise ConfigError(
+                    f"layout {self.name}: bus {bl.bus} needs {bl.time_ns / 1e3:.1f} us of cyclic "
+                    f"frames + {bl.blocking_ns / 1e3:.1f} us for a heartbeat or SDO frame already "
+                    f"on the wire = {bl.worst_ns / 1e3:.1f} us per {p / 1e3:.0f} us cycle "
+                    f"({100 * bl.worst_load:.1f} %), leaving no time for heartbeats, EMCY, NMT "
+                    "and SDO; split the nodes over more buses, use CAN FD or a longer period")
+            if bl.worst_load > self.warn_load:
                 log.warning(
-                    "layout %s: bus %s at %.1f %% load (%d frames, %.1f us per %.0f us)",
-                    self.name,
-                    bl.bus,
-                    100 * bl.load,
-                    bl.frames,
-                    bl.time_ns / 1e3,
-                    p / 1e3,
-                )
+                    "layout %s: bus %s at %.1f %% load at worst (%d frames, %.1f us + %.1f us "
+                    "blocking per %.0f us; acyclic worst case %.1f us drains in %s cycles)",
+                    self.name, bl.bus, 100 * bl.worst_load, bl.frames, bl.time_ns / 1e3,
+                    bl.blocking_ns / 1e3, p / 1e3, bl.acyclic_ns / 1e3, bl.drain_cycles)
         return loads
 
 

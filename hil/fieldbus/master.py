@@ -8,7 +8,8 @@ returning, so the cyclic loop can `bus.recv()` directly afterwards.
 
 Sequence of the controller process, per bus:
 
-    infos = configure_drives(bus, node_ids)          # identity, 0x6060 = 10, limits, factor group
+    infos = configure_drives(bus, node_ids)          # 0x1000, 0x6072, 0x1016, PDOs, 0x6060 = 10,
+                                                     # then read_drive_info (hil scan reads it too)
     nmt_start(bus)                                   # all nodes OPERATIONAL
     codec = CyclicCodec(node_ids, fd_packed=..., velocity_tpdo=...)
     enable_operation(bus, codec, period_s=...)       # 0x06 -> 0x0F via the cyclic frames
@@ -18,6 +19,7 @@ Sequence of the controller process, per bus:
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -25,6 +27,7 @@ from pathlib import Path
 
 import can
 import canopen
+from canopen.objectdictionary import ODVariable
 
 from hil.errors import ConfigError, HilTimeoutError, ProtocolError
 from hil.fieldbus import pdo
@@ -37,8 +40,15 @@ from hil.fieldbus.cia402 import (
     state_from_statusword,
 )
 from hil.fieldbus.pdo_map import COB_ID_INVALID, PdoEntry
-from hil.fieldbus.profile import DEVICE_TYPE, EDS_PATH, MODE_CST
+from hil.fieldbus.profile import (
+    DEVICE_TYPE,
+    EDS_PATH,
+    MODE_CST,
+    consumer_heartbeat_entry,
+    define_dummy_objects,
+)
 
+log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DriveInfo:
@@ -63,6 +73,8 @@ class DriveInfo:
     polarity: int | None = None  # 0x607E: bit 7 position, bit 6 velocity inverted
     position_factor: tuple[int, int] | None = None  # 0x6093 (DSP402 v2): increments per unit
     velocity_factor: tuple[int, int] | None = None  # 0x6096: numerator, divisor
+    consumer_heartbeat: int | None = None  # 0x1016:1 as read; None: the drive has no 0x1016
+    max_torque_written: bool = True  # False: the drive refused the scenario's 0x6072
 
     def increments_per_rev(self) -> tuple[float, str] | None:
         """Encoder increments per shaft (joint) revolution: 0x608F x 0x6091 (1:1 if absent)."""
@@ -98,6 +110,155 @@ class DriveInfo:
         return inc[0], inc[1] + " (no 0x6092 or 0x6093: positions in increments)"
 
 
+class SdoObjectAborted(canopen.SdoAbortedError):
+    """An SDO abort that knows its object: `index`, `subindex` beside canopen's `code`."""
+
+    def __init__(self, code: int, index: int, subindex: int) -> None:
+        super().__init__(code)
+        self.index, self.subindex = index, subindex
+
+
+class SdoObjectTimeout(canopen.SdoCommunicationError):
+    """No (complete) SDO answer for one object within the timeout."""
+
+    def __init__(self, text: str, index: int, subindex: int) -> None:
+        super().__init__(text)
+        self.index, self.subindex = index, subindex
+
+
+def sdo_upload(node: canopen.RemoteNode, index: int, subindex: int) -> bytes:
+    """One SDO upload (raw: the EDS need not list the object); failures name the object."""
+    try:
+        return bytes(node.sdo.upload(index, subindex))
+    except SdoObjectAborted:
+        raise
+    except canopen.SdoAbortedError as exc:
+        raise SdoObjectAborted(exc.code, index, subindex) from None
+    except canopen.SdoCommunicationError as exc:
+        raise SdoObjectTimeout(str(exc), index, subindex) from None
+
+
+def sdo_download(node: canopen.RemoteNode, index: int, subindex: int, data: bytes) -> None:
+    """One SDO download of raw bytes; failures name the object."""
+    try:
+        node.sdo.download(index, subindex, data)
+    except SdoObjectAborted:
+        raise
+    except canopen.SdoAbortedError as exc:
+        raise SdoObjectAborted(exc.code, index, subindex) from None
+    except canopen.SdoCommunicationError as exc:
+        raise SdoObjectTimeout(str(exc), index, subindex) from None
+
+
+def _u(data: bytes, size: int = 4) -> int:
+    return int.from_bytes(data[:size], "little")
+
+
+def _i(data: bytes) -> int:
+    return int.from_bytes(data, "little", signed=True)
+
+
+def object_name(node: canopen.RemoteNode, index: int, subindex: int) -> str:
+    """`0x6072:0 (Max torque)`: the object as the user's EDS names it."""
+    where = f"0x{index:04X}:{subindex}"
+    od = node.object_dictionary
+    if index not in od:
+        return f"{where} (not in the EDS)"
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return f"{where} ({obj.name})"
+    if subindex in obj:
+        return f"{where} ({obj.name}: {obj[subindex].name})"
+    return f"{where} ({obj.name}, sub-index not in the EDS)"
+
+
+def describe_sdo_error(node: canopen.RemoteNode, step: str, exc: Exception, timeout_s: float) -> str:
+    """The message of a failed set-up transfer: node, step, object (index:sub and EDS name),
+    abort code and its CiA 301 text, or the timeout."""
+    obj = (object_name(node, exc.index, exc.subindex)
+           if isinstance(exc, SdoObjectAborted | SdoObjectTimeout) else "an object")
+    if isinstance(exc, canopen.SdoAbortedError):
+        return (f"node {node.id}: {step}: SDO transfer of {obj} aborted by the drive with code "
+                f"0x{exc.code:08X} ({_abort_text(exc.code)})")
+    return (f"node {node.id}: {step}: no SDO answer for {obj} within {timeout_s:g} s "
+            "(--sdo-timeout); is the drive powered, on this bus, and is its node id the layout's?")
+
+
+def _abort_text(code: int) -> str:
+    return canopen.SdoAbortedError.CODES.get(code, "abort code not listed in CiA 301")
+
+
+# The consumer heartbeat object: what a drive without it cannot do, and the flag that
+# accepts that (hil control --consumer-heartbeat-ms 0).
+NO_CONSUMER_HEARTBEAT = (
+    "it has no consumer heartbeat object 0x1016, so it would not switch its torque off when "
+    "the controller's heartbeat stops (controller crashed or cable pulled); run hil control "
+    "with --consumer-heartbeat-ms 0 to accept that (then only the drive's own RPDO / SYNC "
+    "timeout, if it has one, stops it)")
+
+
+def open_setup(bus: can.BusABC) -> canopen.Network:
+    """A canopen Network on `bus` with a Notifier for the set-up's duration (`close_setup`)."""
+    network = canopen.Network(bus)
+    network.notifier = can.Notifier(bus, network.listeners, 0.05)
+    return network
+
+
+def close_setup(network: canopen.Network) -> None:
+    if network.notifier is not None:
+        network.notifier.stop(0.5)
+    network.notifier = None
+
+
+def add_remote_node(network: canopen.Network, node_id: int, eds_path: Path,
+                    sdo_timeout_s: float) -> canopen.RemoteNode:
+    """A RemoteNode whose every SDO transfer gives up after `sdo_timeout_s`.
+
+    canopen's client counts MAX_RETRIES down before it tests it: 1 is one attempt, 0 would
+    retry for ever (it becomes -1)."""
+    node = canopen.RemoteNode(node_id, str(eds_path))
+    define_dummy_objects(node.object_dictionary)
+    network.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+    node.sdo.MAX_RETRIES = 1
+    return node
+
+
+def read_drive_info(node: canopen.RemoteNode, *, mode: int = MODE_CST) -> DriveInfo:
+    """What the controller needs to know of a drive, read only (`configure_drives` and
+    `hil scan` share it). Raises Sdo* errors naming the object."""
+    # CiA 301 makes only the vendor-ID (0x1018:1) mandatory; product, revision, serial read 0
+    # on a drive without them.
+    ident = [_u(sdo_upload(node, 0x1018, 1))] + [_read_optional(node, 0x1018, s) or 0
+                                                  for s in (2, 3, 4)]
+    assert node.id is not None  # a RemoteNode always has one
+    return DriveInfo(
+        node_id=node.id,
+        device_type=_u(sdo_upload(node, 0x1000, 0)),
+        vendor_id=ident[0], product_code=ident[1], revision=ident[2], serial=ident[3],
+        rated_torque_mnm=_u(sdo_upload(node, 0x6076, 0)),
+        max_torque_permille=_u(sdo_upload(node, 0x6072, 0), 2),
+        mode_display=mode,
+        encoder_increments=_read_optional(node, 0x608F, 1),
+        encoder_revolutions=_read_optional(node, 0x608F, 2),
+        gear_motor_revs=_read_optional(node, 0x6091, 1),
+        gear_shaft_revs=_read_optional(node, 0x6091, 2),
+        feed=_read_optional(node, 0x6092, 1),
+        feed_shaft_revs=_read_optional(node, 0x6092, 2),
+        polarity=_read_optional(node, 0x607E, 0, 1),
+        position_factor=_read_ratio(node, 0x6093),
+        velocity_factor=_read_ratio(node, 0x6096),
+        consumer_heartbeat=_read_optional(node, 0x1016, 1),
+    )
+
+
+def check_device_type(node_id: int, device_type: int) -> None:
+    if device_type & 0xFFFF != DEVICE_TYPE & 0xFFFF:
+        raise ProtocolError(
+            f"node {node_id}: device type 0x1000 = 0x{device_type:08X} is not CiA 402 "
+            f"(expected 0x{DEVICE_TYPE:08X}); check the node id / bus config")
+
+
 # long function: the SDO set-up sequence of a drive, in the order CiA 301/402 prescribe.
 def configure_drives(
     bus: can.BusABC,
@@ -109,81 +270,76 @@ def configure_drives(
     consumer_heartbeat: tuple[int, int] | None = None,
     pdo_config: Mapping[int, Sequence[PdoEntry]] | None = None,
 ) -> dict[int, DriveInfo]:
-    """SDO setup of each drive: check 0x1000, read 0x1018, write 0x6060 = 10 and check 0x6061.
+    """SDO setup of each drive: check 0x1000, write 0x6072 / 0x1016 / the PDOs / 0x6060 = 10,
+    check 0x6061, then read what the controller needs (`read_drive_info`).
 
     `pdo_config` (node id -> `hil.fieldbus.pdo_map.pdo_objects`): the PDO configuration the
     cyclic frames need. Each object is read back; where a drive differs it is remapped by
     the CiA 301 sequence (`remap_pdos`), and a drive that refuses (static mapping) stops
     the set-up with a ConfigError that lists every difference.
 
-    `max_torque_permille` (node id -> value) writes 0x6072 before reading it back.
-    `consumer_heartbeat` = (master node id, time ms) writes 0x1016:1 so each drive faults
-    (EMCY 0x8130) when the master's heartbeat stops for that long; written as raw bytes,
-    since not every EDS lists 0x1016.
-    Raises ProtocolError when a node is not a CiA 402 drive or refuses CST, HilTimeoutError
-    when it does not answer.
+    `max_torque_permille` (node id -> value) writes 0x6072 (the scenario's limit); a drive
+    that refuses the write keeps its own value, which the caller's check then compares
+    (`DriveInfo.max_torque_written` says which). `consumer_heartbeat` = (master node id,
+    time ms) writes 0x1016:1 so each drive faults (EMCY 0x8130) when the master's heartbeat
+    stops for that long; a drive without 0x1016 is refused (ConfigError naming the object
+    and --consumer-heartbeat-ms 0), since it would keep its torque on when the master dies.
+
+    Every SDO transfer gives up after `sdo_timeout_s` (HilTimeoutError naming node, step
+    and object); an abort raises ProtocolError naming node, step, object (index:sub and
+    EDS name) and the abort code's text.
     """
-    network = canopen.Network(bus)
-    network.notifier = can.Notifier(bus, network.listeners, 0.05)
+    network = open_setup(bus)
     try:
         out: dict[int, DriveInfo] = {}
         for node_id in node_ids:
-            node = canopen.RemoteNode(node_id, str(eds_path))
-            network.add_node(node)
-            node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
-            node.sdo.MAX_RETRIES = 0
+            node = add_remote_node(network, node_id, eds_path, sdo_timeout_s)
+            step = "read device type"
             try:
-                device_type = node.sdo[0x1000].raw
-                if device_type & 0xFFFF != DEVICE_TYPE & 0xFFFF:
-                    raise ProtocolError(
-                        f"node {node_id}: device type 0x{device_type:08X} is not CiA 402 "
-                        f"(expected 0x{DEVICE_TYPE:08X}); check the node id / bus config"
-                    )
+                check_device_type(node_id, _u(sdo_upload(node, 0x1000, 0)))
+                written = True
                 if max_torque_permille and node_id in max_torque_permille:
-                    node.sdo[0x6072].raw = max_torque_permille[node_id]
+                    step = "write max torque 0x6072 from the scenario"
+                    try:
+                        sdo_download(node, 0x6072, 0,
+                                     max_torque_permille[node_id].to_bytes(2, "little"))
+                    except canopen.SdoAbortedError as exc:
+                        log.warning("%s", describe_sdo_error(node, step, exc, sdo_timeout_s)
+                                    + "; its own value is checked against the scenario instead")
+                        written = False
                 if consumer_heartbeat is not None:
+                    step = "write consumer heartbeat 0x1016:1"
                     master, ms = consumer_heartbeat
-                    node.sdo.download(0x1016, 1, ((master & 0xFF) << 16 | (ms & 0xFFFF)).to_bytes(4, "little"))
+                    try:
+                        sdo_download(node, 0x1016, 1, consumer_heartbeat_entry(master, ms)
+                                     .to_bytes(4, "little"))
+                    except canopen.SdoAbortedError as exc:
+                        if exc.code in _ABSENT:
+                            raise ConfigError(f"node {node_id}: {NO_CONSUMER_HEARTBEAT} (SDO "
+                                              f"abort 0x{exc.code:08X}: {_abort_text(exc.code)})"
+                                              ) from None
+                        raise
                 if pdo_config is not None and node_id in pdo_config:
+                    step = "check / remap the PDO configuration"
                     ensure_pdo_config(node, pdo_config[node_id])
-                node.sdo[0x6060].raw = MODE_CST
-                mode = node.sdo[0x6061].raw
+                step = "write modes of operation 0x6060 = 10 (CST)"
+                sdo_download(node, 0x6060, 0, bytes([MODE_CST]))
+                step = "read modes of operation display 0x6061"
+                mode = _i(sdo_upload(node, 0x6061, 0)[:1])
                 if mode != MODE_CST:
                     raise ProtocolError(
                         f"node {node_id}: 0x6061 reads {mode} after writing 0x6060 = 10 (CST)"
                     )
-                ident = node.sdo[0x1018]
-                out[node_id] = DriveInfo(
-                    node_id=node_id,
-                    device_type=device_type,
-                    vendor_id=ident[1].raw,
-                    product_code=ident[2].raw,
-                    revision=ident[3].raw,
-                    serial=ident[4].raw,
-                    rated_torque_mnm=node.sdo[0x6076].raw,
-                    max_torque_permille=node.sdo[0x6072].raw,
-                    mode_display=mode,
-                    encoder_increments=_read_optional(node, 0x608F, 1),
-                    encoder_revolutions=_read_optional(node, 0x608F, 2),
-                    gear_motor_revs=_read_optional(node, 0x6091, 1),
-                    gear_shaft_revs=_read_optional(node, 0x6091, 2),
-                    feed=_read_optional(node, 0x6092, 1),
-                    feed_shaft_revs=_read_optional(node, 0x6092, 2),
-                    polarity=_read_optional(node, 0x607E, 0),
-                    position_factor=_read_ratio(node, 0x6093),
-                    velocity_factor=_read_ratio(node, 0x6096),
-                )
+                step = "read identity, torque scaling, factor group"
+                info = read_drive_info(node, mode=mode)
+                out[node_id] = dataclasses.replace(info, max_torque_written=written)
             except canopen.SdoCommunicationError as exc:
-                raise HilTimeoutError(
-                    f"node {node_id}: no SDO answer within {sdo_timeout_s} s ({exc}); "
-                    "is the drive powered and on this bus?"
-                ) from None
+                raise HilTimeoutError(describe_sdo_error(node, step, exc, sdo_timeout_s)) from None
             except canopen.SdoAbortedError as exc:
-                raise ProtocolError(f"node {node_id}: SDO aborted: {exc}") from None
+                raise ProtocolError(describe_sdo_error(node, step, exc, sdo_timeout_s)) from None
         return out
     finally:
-        network.notifier.stop(0.5)
-        network.notifier = None
+        close_setup(network)
 
 
 # SDO abort codes of an object or sub-index that does not exist (CiA 301 table 22).
@@ -194,7 +350,7 @@ def _read_optional(node: canopen.RemoteNode, index: int, subindex: int, size: in
     """An object's unsigned value over SDO (raw, so the EDS need not list it), or None when
     the drive has no such object; other aborts raise."""
     try:
-        value = node.sdo.upload(index, subindex)
+        value = sdo_upload(node, index, subindex)
     except canopen.SdoAbortedError as exc:
         if exc.code in _ABSENT:
             return None
@@ -235,7 +391,8 @@ def _differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list
         try:
             got = _read(node, e)
         except canopen.SdoAbortedError as exc:
-            out.append((e, f"{e.name} {e.what}: cannot be read ({exc}); the layout needs "
+            out.append((e, f"{e.name} {e.what}: cannot be read (abort 0x{exc.code:08X}: "
+                           f"{_abort_text(exc.code)}); the layout needs "
                            f"0x{e.value:0{2 * e.size}X}"))
             continue
         if not _matches(e, got):
@@ -266,22 +423,22 @@ def remap_pdos(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> None:
                 if cob.value & COB_ID_INVALID:
                     continue  # no such PDO: it is off
             elif not current & COB_ID_INVALID:
-                node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
+                sdo_download(node, index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
             if cob.value & COB_ID_INVALID:
                 continue
         mapping = index + 0x200
         count = next((e for e in entries if (e.index, e.subindex) == (mapping, 0)), None)
         if count is not None:
-            node.sdo.download(mapping, 0, bytes([0]))
+            sdo_download(node, mapping, 0, bytes([0]))
             for e in entries:
                 if e.index == mapping and e.subindex > 0:
-                    node.sdo.download(mapping, e.subindex, e.value.to_bytes(4, "little"))
-            node.sdo.download(mapping, 0, bytes([count.value]))
+                    sdo_download(node, mapping, e.subindex, e.value.to_bytes(4, "little"))
+            sdo_download(node, mapping, 0, bytes([count.value]))
         for e in entries:
             if (e.index, e.subindex) == (index, 2):
-                node.sdo.download(index, 2, bytes([e.value]))
+                sdo_download(node, index, 2, bytes([e.value]))
         if cob is not None:
-            node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
+            sdo_download(node, index, 1, cob.value.to_bytes(4, "little"))
 
 
 def _snapshot(node: canopen.RemoteNode, entries: Sequence[PdoEntry]) -> list[PdoEntry] | None:
@@ -328,24 +485,24 @@ def _restore_pdos(node: canopen.RemoteNode, before: Sequence[PdoEntry]) -> list[
             if others and cob is not None:
                 current = _read(node, cob)
                 if current is not None and not current & COB_ID_INVALID:
-                    node.sdo.download(index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
+                    sdo_download(node, index, 1, (current | COB_ID_INVALID).to_bytes(4, "little"))
             entries = [e for e in others if e.index == mapping and e.subindex > 0]
             count = next((e for e in before if (e.index, e.subindex) == (mapping, 0)), None)
             if count is not None and (entries or count in others):
-                node.sdo.download(mapping, 0, bytes([0]))
+                sdo_download(node, mapping, 0, bytes([0]))
                 for e in entries:
-                    node.sdo.download(mapping, e.subindex, e.value.to_bytes(4, "little"))
-                node.sdo.download(mapping, 0, bytes([count.value]))
+                    sdo_download(node, mapping, e.subindex, e.value.to_bytes(4, "little"))
+                sdo_download(node, mapping, 0, bytes([count.value]))
             for e in others:
                 if (e.index, e.subindex) == (index, 2):
-                    node.sdo.download(index, 2, bytes([e.value]))
+                    sdo_download(node, index, 2, bytes([e.value]))
         except canopen.SdoAbortedError as exc:
             failures.append(f"0x{index:04X}: {exc}")
         finally:
             if cob is not None:
                 try:
                     if _read(node, cob) != cob.value:
-                        node.sdo.download(index, 1, cob.value.to_bytes(4, "little"))
+                        sdo_download(node, index, 1, cob.value.to_bytes(4, "little"))
                 except canopen.SdoAbortedError as exc:
                     failures.append(f"0x{index:04X}:1 COB-ID: {exc}")
     return failures
@@ -375,7 +532,7 @@ def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) ->
                 "NMT reset node restores the drive's stored values")
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
-            f"to be remapped ({exc}); {restored}. Differences: "
+            f"to be remapped ({describe_sdo_error(node, 'remap', exc, 0)}); {restored}. Differences: "
             + "; ".join(t for _, t in diffs) + ". Configure the "
             "drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') or pick the "
             "layout that matches the drive") from None

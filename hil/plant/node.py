@@ -8,7 +8,7 @@ the CAN FD command frame that doubles as SYNC, seen on every bus of the layout):
     if running: y = plant.step(torques in N.m, period)   # physics over [t_k-1, t_k]
     plant.set_environment(env(t_k))
     wire = sensors.encode_feedback(y, torques, rng)      # counts, counts/s, per-mille, F/T counts
-    send each drive's TPDOs and the sensor's frames
+    send each drive's TPDOs (and the sensor's frames: on SYNC, or to its request)
 
 which is the canonical cycle of `hil/sim/closed_loop.py` split at the bus, so a lock-step run
 reproduces the in-process closed loop bit for bit. "running" starts at the first SYNC at
@@ -40,8 +40,15 @@ from hil.control.rt import GC_MODES, GcMode, GcPause, make_sleep_until
 from hil.errors import ConfigError, HilTimeoutError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
-from hil.fieldbus.drive import DriveConfig, DriveHost, EmulatedDrive, JointSample, u32_ratio
-from hil.fieldbus.ftsensor import FtSensorEmulator
+from hil.fieldbus.drive import (
+    DriveConfig,
+    DriveHost,
+    EmulatedDrive,
+    JointSample,
+    heartbeat_phase_ms,
+    u32_ratio,
+)
+from hil.fieldbus.ftsensor import FtSensorEmulator, encode_request
 from hil.fieldbus.layout import BusTimeModel, Layout
 from hil.plant.environment import environment_at
 from hil.recording.recorder import Recorder
@@ -92,6 +99,7 @@ def drive_configs(layout: Layout, sensors: SensorSuite, *, rpdo_timeout_syncs: i
             feed=feed,
             feed_shaft_revs=feed_revs,
             heartbeat_ms=heartbeat_ms,
+            heartbeat_phase_ms=heartbeat_phase_ms(j, layout.n_joints, heartbeat_ms),
             rpdo_timeout_syncs=rpdo_timeout_syncs,
             sync_timeout_ms=sync_timeout_ms,
             **bus.drive_profile(node_id),  # type: ignore[arg-type]
@@ -165,6 +173,9 @@ class PlantNode:
         self._sync_rx_ns: dict[str, int] = {b.name: 0 for b in layout.buses}
         self._sync_cmd_ns: dict[str, float] = {b.name: 0.0 for b in layout.buses}
         self._sleep_until = make_sleep_until() if bus_timing else None
+        # Bus time of the polled F/T sensor's request (counted in the SYNC's cycle; 0: none).
+        self._ft_request_ns = (self._time_models[self.ft_bus].bus.message_time_ns(
+            encode_request(ft_bus.ft_sensor.base_id)) if ft_bus.ft_sensor.polled else 0.0)
         self.k = -1  # control cycle index; -1 until every drive is enabled
         self.syncs = 0
         self._y: Any = None
@@ -205,7 +216,11 @@ class PlantNode:
         for j, d in enumerate(self.drives):
             out[self.joint_bus[j]] += d.sample(JointSample(int(wire.position_counts[j]),
                                                            int(wire.velocity_counts_s[j]), None))
-        out[self.ft_bus] += self.ft.sample([int(c) for c in wire.ft_counts])
+        out[self.ft_bus] += self.ft.sample([int(c) for c in wire.ft_counts],
+                                           anticipate_request=self.bus_timing)
+        if self.bus_timing and self._ft_request_ns:
+            # The polled sensor's request follows SYNC on the wire: the replies queue behind it.
+            self._sync_cmd_ns[self.ft_bus] += self._ft_request_ns
         if self.bus_timing:
             self._send_timed(out)
         else:
@@ -309,7 +324,7 @@ class PlantNode:
             if bus_host is None:
                 continue
             host = bus_host
-            if self.bus_timing:
+            if self.bus_timing and not (bus_name == self.ft_bus and self.ft.is_request(msg)):
                 self._cmd_bus_ns[bus_name] += self._time_models[bus_name].bus.message_time_ns(msg)
             if host.is_sync(msg):
                 if self.bus_timing:
@@ -324,6 +339,8 @@ class PlantNode:
                 if msg.arbitration_id != pdo.SYNC_ID:
                     # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
                     self.buses.send_all(bus_name, host.on_frame(msg))
+                if bus_name == self.ft_bus:
+                    self.ft.on_sync()  # a polled sensor's request now waits for this sample
                 self._sync_seen.add(bus_name)
                 last_sync = now
                 if len(self._sync_seen) == len(self.hosts):
