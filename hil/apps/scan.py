@@ -23,7 +23,7 @@ from hil.apps._common import (
 )
 from hil.errors import ConfigError
 from hil.fieldbus.checks import joint_scaling
-from hil.fieldbus.drive import EDS_PATH
+from hil.fieldbus.profile import EDS_PATH
 from hil.fieldbus.scan import ScanReport, format_report, scan_bus
 from hil.transport.buses import TRANSPORTS, ZENOH_TRANSPORTS, open_layout_buses
 

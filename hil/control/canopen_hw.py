@@ -33,8 +33,8 @@ import numpy as np
 from hil.control.step import velocity_from_position
 from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, SafetyStop
 from hil.fieldbus import pdo
-from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
 from hil.fieldbus.checks import drive_findings, joint_scaling
+from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword

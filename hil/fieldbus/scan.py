@@ -23,7 +23,7 @@ import canopen
 
 from hil.fieldbus import pdo
 from hil.fieldbus.checks import Finding, JointScaling, drive_findings
-from hil.fieldbus.drive import EDS_PATH, MODE_CST
+from hil.fieldbus.profile import EDS_PATH, MODE_CST
 from hil.fieldbus.ftsensor import FtDecoder, encode_request
 from hil.fieldbus.layout import BusConfig
 from hil.fieldbus.master import (
