@@ -23,7 +23,6 @@ import canopen
 
 from hil.fieldbus import pdo
 from hil.fieldbus.checks import Finding, JointScaling, drive_findings
-from hil.fieldbus.profile import EDS_PATH, MODE_CST
 from hil.fieldbus.ftsensor import FtDecoder, encode_request
 from hil.fieldbus.layout import BusConfig
 from hil.fieldbus.master import (
@@ -37,6 +36,7 @@ from hil.fieldbus.master import (
     sdo_upload,
 )
 from hil.fieldbus.pdo_map import pdo_objects
+from hil.fieldbus.profile import EDS_PATH, MODE_CST
 
 _NMT_STATES = {pdo.HB_BOOTUP: "boot-up", pdo.HB_STOPPED: "STOPPED",
                pdo.HB_OPERATIONAL: "OPERATIONAL", pdo.HB_PRE_OPERATIONAL: "PRE-OPERATIONAL"}
