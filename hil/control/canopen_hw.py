@@ -36,7 +36,7 @@ from hil.fieldbus import pdo
 from hil.fieldbus.checks import drive_findings, joint_scaling
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
 from hil.fieldbus.ftsensor import FtDecoder
-from hil.fieldbus.layout import Layout
+from hil.fieldbus.layout import MASTER_NODE_ID, Layout  # the master's heartbeat node (0x77F)
 from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
 from hil.fieldbus.pdo_map import pdo_objects
 from hil.fieldbus.profile import EDS_PATH
@@ -46,7 +46,6 @@ from hil.transport.busset import BusSet
 
 log = logging.getLogger(__name__)
 
-MASTER_NODE_ID = 0x7F  # the controller's node id for its heartbeat (0x77F)
 
 
 class _BusCycle:
