@@ -70,8 +70,9 @@ def test_every_record_validates_against_its_schema_and_mcap_reader_opens_it(tmp_
             assert channel.message_encoding == "json"
             jsonschema.validate(json.loads(message.data), json.loads(schema.data))
             n += 1
-        # 7 frames + ctrl + plant + joints + wrench + task + event + foxglove log + final stats
-        assert n == 15 == summary.statistics.message_count
+        # 7 frames + ctrl + plant + joints (+ their foxglove.JointStates copy) + wrench + task
+        # + event + foxglove log + final stats
+        assert n == 16 == summary.statistics.message_count
         md = {m.name: m.metadata for m in reader.iter_metadata()}
         assert md["scenario"] == {"name": "4.1"} and "revision" in md["git"]
         assert md["versions"]["mcap"]
@@ -86,7 +87,7 @@ def test_typed_iteration_gives_back_what_was_recorded(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     frames = write_full(path)
     rec = open_recording(path, strict=True)
-    assert rec.report.complete and rec.report.messages_recovered == 15
+    assert rec.report.complete and rec.report.messages_recovered == 16
     got = list(rec.iter_frames())
     assert len(got) == len(frames)
     for i, (fr, m) in enumerate(zip(got, frames, strict=True)):
@@ -289,12 +290,11 @@ def test_corrupted_chunk_is_skipped_and_named(tmp_path: Path) -> None:
     _many(full, 3000)
     rec = open_recording(full, verify=True)
     assert rec.report.complete
-    # Corrupt one byte in the middle of the data section (inside some chunk's payload).
-    data = bytearray(full.read_bytes())
-    pos = len(data) // 3
-    data[pos] ^= 0xFF
+    # Corrupt one byte in the middle of one chunk's compressed data (aimed through the chunk
+    # index: a byte at a fixed file offset may land in a MessageIndex nobody reads).
+    data, pos = damage_a_chunk(full, 1 / 3)
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    bad.write_bytes(data)
     with pytest.raises(TruncatedRecordingError, match="damaged record at byte"):
         open_recording(bad, strict=True, verify=True)
     r = open_recording(bad, verify=True)

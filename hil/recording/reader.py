@@ -143,7 +143,7 @@ def frame_from_json(d: dict[str, Any], log_time_ns: int) -> FrameRecord:
         bitrate_switch=d["brs"], error_state_indicator=d["esi"], dlc=d["dlc"],
         data=bytes(d["data"]), channel=d["bus"], is_rx=d["direction"] == "rx", check=False)
     return FrameRecord(msg, d["bus"], d["direction"], d["process"], d["mono_ns"], d["wall_ns"],
-                       d["hw_ns"], log_time_ns)
+                       d.get("hw_ns"), log_time_ns)
 
 
 @dataclass

@@ -484,6 +484,16 @@ class Recorder:
         tid = self._topic_id(_WRENCH, topic, w.frame_id)
         return self._vec(_WRENCH, tid, w.mono_ns, w.wall_ns, 0, w.wrench)
 
+    def frame_transform(self, topic: str, mono_ns: int, wall_ns: int, parent: str, child: str,
+                        translation: Sequence[float], rotation_xyzw: Sequence[float]) -> bool:
+        """A pose of `child` in `parent` (m, unit quaternion x y z w), written as Foxglove's
+        well-known foxglove.FrameTransform."""
+        if len(translation) != 3 or len(rotation_xyzw) != 4:
+            raise ConfigError(f"frame transform on {topic}: translation needs 3 values, "
+                              f"rotation 4 (x, y, z, w)")
+        tid = self._topic_id(W.POSE, topic, (parent, child))
+        return self._vec(W.POSE, tid, mono_ns, wall_ns, 0, (*translation, *rotation_xyzw))
+
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
         return self._opaque((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,
                                          dict(t.internals))))

@@ -6,6 +6,17 @@ Every channel of a recording carries one record type with a JSON Schema (schema 
 readable by every standard MCAP tool without a code generator; msgpack/CBOR would save
 ~30 % of bytes but Foxglove needs a schema language for them.
 
+Foxglove's JSON-schema parser (mcap-support's `parseJsonSchema`) accepts only a subset of
+JSON Schema: every property needs one `type` (no `["integer", "null"]`, no bare `enum`),
+every object needs `properties`, and enumerations are `oneOf` of numeric `const`s. So an
+optional value is left out of the message instead of being `null` (`hw_ns`,
+`feedback_complete_ns`), and the task state's internals get a schema per topic that names
+them. tests/test_foxglove_schemas.py runs that parser (the shipped one, in node) on every
+schema and on every channel of real recordings. Where Foxglove has a well-known schema it
+is used verbatim (hil/data/foxglove/, copied from @foxglove/schemas): `foxglove.Log`
+(events), `foxglove.JointStates`, `foxglove.FrameTransform` (world -> tool),
+`foxglove.SceneUpdate` (the contact surface).
+
 A CAN frame is encoded 10k+ times per second, so its encoder is a bytes %-template
 (`encode_frame`, ~1 us) instead of `json.dumps` on a dict (~5 us). Frame payload bytes
 are a JSON *integer array* (`"data":[1,2,255]`): Foxglove can plot `data[0]`, a reader
@@ -22,6 +33,8 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from functools import cache
+from pathlib import Path
 from typing import Any
 
 # ----------------------------------------------------------------------------- schemas
@@ -50,6 +63,13 @@ def _object(title: str, description: str, props: Mapping[str, Any],
     }
 
 
+def _foxglove(name: str) -> dict[str, Any]:
+    """An official Foxglove schema, verbatim (hil/data/foxglove/, from @foxglove/schemas)."""
+    path = Path(__file__).resolve().parent.parent / "data" / "foxglove" / f"{name}.json"
+    schema: dict[str, Any] = json.loads(path.read_text())
+    return schema
+
+
 CAN_FRAME = "hil.CanFrame"
 CONTROLLER_CYCLE = "hil.ControllerCycle"
 PLANT_CYCLE = "hil.PlantCycle"
@@ -59,11 +79,14 @@ TASK_STATE = "hil.TaskState"
 EVENT = "hil.Event"
 RECORDER_STATS = "hil.RecorderStats"
 FOXGLOVE_LOG = "foxglove.Log"
+FOXGLOVE_JOINT_STATES = "foxglove.JointStates"
+FOXGLOVE_FRAME_TRANSFORM = "foxglove.FrameTransform"
+FOXGLOVE_SCENE_UPDATE = "foxglove.SceneUpdate"
 
 SCHEMAS: dict[str, dict[str, Any]] = {
     CAN_FRAME: _object(CAN_FRAME, "One CAN / CAN FD frame as seen by one process on one bus", {
         "bus": _STR,
-        "direction": {"enum": ["rx", "tx"]},
+        "direction": {**_STR, "enum": ["rx", "tx"]},
         "process": _STR,
         "can_id": {**_INT, "minimum": 0, "maximum": 0x1FFFFFFF},
         "is_extended": _BOOL,
@@ -76,23 +99,26 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                 "description": "python-can dlc: data length in bytes (for FD the length, not the code)"},
         "data": {"type": "array", "items": {**_INT, "minimum": 0, "maximum": 255}, "maxItems": 64},
         **_STAMPS,
-        "hw_ns": {"type": ["integer", "null"],
-                  "description": "kernel or hardware receive timestamp, ns; null if the transport has none"},
-    }),
+        "hw_ns": {**_INT, "description": "kernel or hardware receive timestamp, ns; "
+                  "absent if the transport has none"},
+    }, required=["bus", "direction", "process", "can_id", "is_extended", "is_fd", "brs", "esi",
+                 "is_error", "is_remote", "dlc", "data", "mono_ns", "wall_ns"]),
     CONTROLLER_CYCLE: _object(CONTROLLER_CYCLE, "One controller cycle's timing", {
         "cycle": {**_INT, "minimum": 0},
         "scheduled_wake_ns": _INT,
         "actual_wake_ns": _INT,
         "compute_ns": _INT,
-        "feedback_complete_ns": {"type": ["integer", "null"],
-                                 "description": "time all feedback of this cycle had arrived; null if it never did"},
+        "feedback_complete_ns": {**_INT, "description": "time all feedback of this cycle had "
+                                 "arrived; absent if it never did"},
         "overrun": _BOOL,
         "overrun_count": {**_INT, "minimum": 0},
         "missing_frames": {**_INT, "minimum": 0},
         "late_frames": {**_INT, "minimum": 0},
-    }),
+    }, required=["cycle", "scheduled_wake_ns", "actual_wake_ns", "compute_ns", "overrun",
+                 "overrun_count", "missing_frames", "late_frames"]),
     PLANT_CYCLE: _object(PLANT_CYCLE, "One plant (FMU) cycle's timing", {
-        "cycle": {**_INT, "minimum": 0},
+        "cycle": {**_INT, "minimum": -1, "description": "-1: a SYNC answered before the drives "
+                  "were enabled (the FMU not stepped)"},
         "sync_arrival_ns": _INT,
         "fmu_step_ns": _INT,
     }),
@@ -118,12 +144,13 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                             "X_c": _NUM_ARRAY,
                             "X_d": _NUM_ARRAY,
                             "F_d": _NUM_ARRAY,
-                            "internals": {"type": "object", "additionalProperties": _NUM_ARRAY},
+                            "internals": _object("internals", "named controller internals "
+                                                 "(this topic's names: see the schema of the topic)", {}),
                         }),
     EVENT: _object(EVENT, "Something that happened: fault, safe stop, queue overflow, ...", {
         **_STAMPS,
         "kind": _STR,
-        "level": {"enum": ["debug", "info", "warning", "error", "fatal"]},
+        "level": {**_STR, "enum": ["debug", "info", "warning", "error", "fatal"]},
         "process": _STR,
         "message": _STR,
         "count": {**_INT, "minimum": 0},
@@ -138,30 +165,40 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "bytes_written": {**_INT, "minimum": 0},
         "flushes": {**_INT, "minimum": 0},
     }),
-    # Foxglove's well-known Log schema (foxglove/schemas, JSON flavour): events are mirrored
-    # on /log in this shape so Foxglove's Log panel shows them.
-    FOXGLOVE_LOG: {
-        "title": "foxglove.Log",
-        "description": "A log message",
-        "type": "object",
-        "properties": {
-            "timestamp": {"type": "object", "title": "time",
-                          "properties": {"sec": {"type": "integer", "minimum": 0},
-                                         "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-            "level": {"title": "foxglove.LogLevel", "enum": [0, 1, 2, 3, 4, 5]},
-            "message": {"type": "string"},
-            "name": {"type": "string"},
-            "file": {"type": "string"},
-            "line": {"type": "integer", "minimum": 0},
-        },
-    },
+    # Foxglove's well-known schemas, verbatim: events are mirrored on /log so Foxglove's Log
+    # panel shows them; joint states on <topic>s; the plant's tool pose and contact surface.
+    FOXGLOVE_LOG: _foxglove(FOXGLOVE_LOG),
+    FOXGLOVE_JOINT_STATES: _foxglove(FOXGLOVE_JOINT_STATES),
+    FOXGLOVE_FRAME_TRANSFORM: _foxglove(FOXGLOVE_FRAME_TRANSFORM),
+    FOXGLOVE_SCENE_UPDATE: _foxglove(FOXGLOVE_SCENE_UPDATE),
 }
 
 FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
-def schema_bytes(name: str) -> bytes:
-    return json.dumps(SCHEMAS[name], separators=(",", ":"), sort_keys=True).encode()
+def task_state_schema(internals: Sequence[tuple[str, int]]) -> dict[str, Any]:
+    """hil.TaskState with its internals named (Foxglove needs an object's properties)."""
+    base = dict(SCHEMAS[TASK_STATE])
+    props = dict(base["properties"])
+    props["internals"] = _object("internals", "named controller internals, float vectors",
+                                 {name: {**_NUM_ARRAY, "minItems": n, "maxItems": n}
+                                  for name, n in internals})
+    base["properties"] = props
+    return base
+
+
+@cache
+def schema_bytes(name: str, internals: tuple[tuple[str, int], ...] | None = None) -> bytes:
+    """The schema's JSON; for hil.TaskState `internals` names the topic's internal vectors."""
+    schema = task_state_schema(internals) if internals is not None else SCHEMAS[name]
+    return json.dumps(schema, separators=(",", ":"), sort_keys=True).encode()
+
+
+def joint_states_topic(joint_state_topic: str) -> str:
+    """Where the foxglove.JointStates copy of a hil.JointState topic goes (/x/joint_state ->
+    /x/joint_states): one entry per joint, so Foxglove filters by name
+    (`/plant/joint_states.joints[:]{name=="j2"}.position`)."""
+    return joint_state_topic + "s"
 
 
 # ------------------------------------------------------------------- topics and records
@@ -280,9 +317,14 @@ FRAME_FLAGS = tuple(
 # One template per payload length 0..64: a single %-format call fills the whole record.
 FRAME_TEMPLATES = tuple(
     b'%s"can_id":%d,%s"dlc":%d,"data":[' + b",".join([b"%d"] * n)
-    + b'],"mono_ns":%d,"wall_ns":%d,"hw_ns":%s}'
+    + b'],"mono_ns":%d,"wall_ns":%d%s}'
     for n in range(65)
 )
+
+
+def hw_field(hw_ns: int | None) -> bytes:
+    """The optional `"hw_ns"` member (absent when the transport gives no timestamp)."""
+    return b"" if hw_ns is None else b',"hw_ns":%d' % hw_ns
 
 
 def frame_flag_bits(is_extended: bool, is_fd: bool, brs: bool, esi: bool, is_error: bool,
@@ -296,11 +338,70 @@ def encode_frame(prefix: bytes, can_id: int, is_extended: bool, is_fd: bool, brs
     """One hil.CanFrame record (the recorder inlines the same expression)."""
     flags = FRAME_FLAGS[frame_flag_bits(is_extended, is_fd, brs, esi, is_error, is_remote)]
     return FRAME_TEMPLATES[len(data)] % (prefix, can_id, flags, dlc, *data, mono_ns, wall_ns,
-                                         b"null" if hw_ns is None else b"%d" % hw_ns)
+                                         hw_field(hw_ns))
 
 
 def encode_dataclass(obj: Any) -> bytes:
-    return encode_json(asdict(obj))
+    """The dataclass as JSON; a None member is left out (the schemas make those optional)."""
+    return encode_json({k: v for k, v in asdict(obj).items() if v is not None})
+
+
+def _stamp(wall_ns: int) -> dict[str, int]:
+    sec, nsec = divmod(wall_ns, 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def encode_foxglove_joint_states(js: JointState) -> bytes:
+    return encode_json({"timestamp": _stamp(js.wall_ns), "joints": [
+        {"name": n, "position": p, "velocity": v, "effort": e}
+        for n, p, v, e in zip(js.name, js.position, js.velocity, js.effort, strict=True)]})
+
+
+def encode_frame_transform(wall_ns: int, parent: str, child: str, translation: Sequence[float],
+                           rotation_xyzw: Sequence[float]) -> bytes:
+    x, y, z = translation
+    qx, qy, qz, qw = rotation_xyzw
+    return encode_json({"timestamp": _stamp(wall_ns), "parent_frame_id": parent,
+                        "child_frame_id": child, "translation": {"x": x, "y": y, "z": z},
+                        "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
+
+
+def _quat_z_to(n: Sequence[float]) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) turning +z onto the unit vector n."""
+    nx, ny, nz = n
+    if nz < -1.0 + 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    # half-way vector between z and n: q = (z x n, 1 + z.n), normalised
+    x, y, z, w = -ny, nx, 0.0, 1.0 + nz
+    s = (x * x + y * y + z * z + w * w) ** 0.5
+    return (x / s, y / s, z / s, w / s)
+
+
+def surface_scene_update(wall_ns: int, normal: Sequence[float], side: float, surface_pos_m: float,
+                         near_m: Sequence[float], stiffness_n_m: float, damping_n_s_m: float,
+                         *, size_m: float = 0.4, thickness_m: float = 0.01) -> dict[str, Any]:
+    """foxglove.SceneUpdate with the contact surface as a thin cube in "world": its face on
+    the plane n.p = surface_pos_m, the cube on the material side, centred under `near_m`
+    (the tool position) so it is in view whatever the scenario."""
+    n = [float(v) for v in normal]
+    along = sum(a * b for a, b in zip(n, near_m, strict=True))
+    centre = [p - a * along + a * (surface_pos_m + side * thickness_m / 2) for p, a in zip(near_m, n, strict=True)]
+    qx, qy, qz, qw = _quat_z_to(n)
+    zero = {"sec": 0, "nsec": 0}
+    entity = {
+        "timestamp": _stamp(wall_ns), "frame_id": "world", "id": "contact_surface",
+        "lifetime": zero, "frame_locked": False,
+        "metadata": [{"key": "stiffness_n_m", "value": f"{stiffness_n_m:g}"},
+                     {"key": "damping_n_s_m", "value": f"{damping_n_s_m:g}"},
+                     {"key": "surface_pos_m", "value": f"{surface_pos_m:.6g}"}],
+        "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [], "texts": [],
+        "models": [],
+        "cubes": [{"pose": {"position": dict(zip("xyz", centre, strict=True)),
+                            "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}},
+                   "size": {"x": size_m, "y": size_m, "z": thickness_m},
+                   "color": {"r": 0.45, "g": 0.55, "b": 0.7, "a": 0.6}}],
+    }
+    return {"deletions": [], "entities": [entity]}
 
 
 def encode_joint_state(js: JointState) -> bytes:
@@ -323,8 +424,7 @@ def encode_task_state(t: TaskState) -> bytes:
 
 
 def encode_foxglove_log(ev: Event) -> bytes:
-    sec, nsec = divmod(ev.wall_ns, 1_000_000_000)
-    return encode_json({"timestamp": {"sec": sec, "nsec": nsec}, "level": FOXGLOVE_LEVEL[ev.level],
+    return encode_json({"timestamp": _stamp(ev.wall_ns), "level": FOXGLOVE_LEVEL[ev.level],
                         "message": f"{ev.kind}: {ev.message}" + (f" (x{ev.count})" if ev.count != 1 else ""),
                         "name": ev.process, "file": "", "line": 0})
 
@@ -338,7 +438,7 @@ def _from_dict(cls: Any, d: Mapping[str, Any]) -> Any:
 def decode_record(schema_name: str, d: Mapping[str, Any]) -> Any:
     """A JSON object of schema `schema_name` as its dataclass (frames are handled by the reader)."""
     if schema_name == CONTROLLER_CYCLE:
-        return _from_dict(ControllerCycle, d)
+        return _from_dict(ControllerCycle, {"feedback_complete_ns": None, **d})
     if schema_name == PLANT_CYCLE:
         return _from_dict(PlantCycle, d)
     if schema_name == JOINT_STATE:

@@ -59,7 +59,7 @@ PROFILE = ""  # no ROS profile: plain JSON channels
 LIBRARY = "hil-iftc recorder"
 
 # Record kinds (first tuple element); small ints compare fastest.
-FRAME, CTRL, PLANT, JOINT, WRENCH, TASK, EVENT, GENERIC, CHANNEL, TASK_PACKED = range(10)
+FRAME, CTRL, PLANT, JOINT, WRENCH, TASK, EVENT, GENERIC, CHANNEL, TASK_PACKED, POSE = range(11)
 COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 MSG_HEADER = struct.Struct("<IB")  # payload length, codec
@@ -76,7 +76,8 @@ R_FRAME = struct.Struct("<BHIBBBqqq")
 R_CTRL = struct.Struct("<Bqqqqq?qqqq")
 R_PLANT = struct.Struct("<Bqqqq")  # kind, the PlantCycle fields, wall ns
 # kind, topic id, mono, wall, cycle (task state; 0 otherwise), value count; float64 values.
-# JointState: position, velocity, effort; Wrench: force, torque; TaskState: the packed buffer.
+# JointState: position, velocity, effort; Wrench: force, torque; TaskState: the packed buffer;
+# Pose (foxglove.FrameTransform, extra = (parent, child)): translation xyz, rotation xyzw.
 R_VEC = struct.Struct("<BHqqqI")
 R_OPAQUE = struct.Struct("<BIB")  # kind OPAQUE, blob length, codec; blob
 OPAQUE = 255
@@ -172,7 +173,7 @@ class RecordWriter:
         for name, media_type, data in attachments:
             self._writer.add_attachment(create_time=now, log_time=now, name=name,
                                         media_type=media_type, data=bytes(data))
-        self._schema_ids: dict[str, int] = {}
+        self._schema_ids: dict[tuple[str, Any], int] = {}
         self._topic_ids: dict[str, int] = {}
         self._frame_ids: dict[int, int] = {}  # FrameChannel.index -> mcap channel id
         self._frame_prefix: dict[int, bytes] = {}
@@ -189,17 +190,28 @@ class RecordWriter:
     def bytes_written(self) -> int:
         return self._file.tell()
 
-    def _schema(self, name: str) -> int:
-        sid = self._schema_ids.get(name)
+    def _schema(self, name: str, internals: tuple[tuple[str, int], ...] | None = None) -> int:
+        key = (name, internals)
+        sid = self._schema_ids.get(key)
         if sid is None:
-            sid = self._writer.register_schema(name, "jsonschema", S.schema_bytes(name))
-            self._schema_ids[name] = sid
+            sid = self._writer.register_schema(name, "jsonschema", S.schema_bytes(name, internals))
+            self._schema_ids[key] = sid
         return sid
 
     def _topic(self, topic: str, schema_name: str) -> int:
         cid = self._topic_ids.get(topic)
         if cid is None:
             cid = self._writer.register_channel(topic, "json", self._schema(schema_name))
+            self._topic_ids[topic] = cid
+        return cid
+
+    def _task_topic(self, topic: str, ts: S.TaskState) -> int:
+        """A task state topic's channel, its schema naming the internals of its first record
+        (the controller's internals are the same every cycle)."""
+        cid = self._topic_ids.get(topic)
+        if cid is None:
+            names = tuple((k, len(v)) for k, v in ts.internals.items())
+            cid = self._writer.register_channel(topic, "json", self._schema(S.TASK_STATE, names))
             self._topic_ids[topic] = cid
         return cid
 
@@ -215,7 +227,7 @@ class RecordWriter:
                 _, idx, can_id, bits, dlc, data, mono, wall, hw = item
                 add(ids[idx], wall, _TEMPLATES[len(data)] % (
                     prefix[idx], can_id, _FLAGS[bits], dlc, *data, mono, wall,
-                    b"null" if hw is None else b"%d" % hw), wall)
+                    b"" if hw is None else b',"hw_ns":%d' % hw), wall)
             elif kind == CTRL:
                 c = S.ControllerCycle(*item[1])
                 add(self._topic(S.TOPIC_CONTROLLER_CYCLE, S.CONTROLLER_CYCLE), item[2],
@@ -226,15 +238,22 @@ class RecordWriter:
             elif kind == JOINT:
                 js = S.JointState(*item[2])
                 add(self._topic(item[1], S.JOINT_STATE), js.wall_ns, S.encode_joint_state(js), js.wall_ns)
+                # The same state as Foxglove's well-known JointStates (filterable by name).
+                add(self._topic(S.joint_states_topic(item[1]), S.FOXGLOVE_JOINT_STATES), js.wall_ns,
+                    S.encode_foxglove_joint_states(js), js.wall_ns)
             elif kind == WRENCH:
                 wr = S.Wrench(*item[2])
                 add(self._topic(item[1], S.WRENCH), wr.wall_ns, S.encode_wrench(wr), wr.wall_ns)
             elif kind == TASK:
                 ts = S.TaskState(*item[2])
-                add(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
+                add(self._task_topic(item[1], ts), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
             elif kind == TASK_PACKED:
                 ts = unpack_task_state(*item[2])
-                add(self._topic(item[1], S.TASK_STATE), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
+                add(self._task_topic(item[1], ts), ts.wall_ns, S.encode_task_state(ts), ts.wall_ns)
+            elif kind == POSE:
+                _, topic, (mono, wall, (parent, child), v) = item
+                add(self._topic(topic, S.FOXGLOVE_FRAME_TRANSFORM), wall,
+                    S.encode_frame_transform(wall, parent, child, v[:3], v[3:7]), wall)
             elif kind == EVENT:
                 self._event(S.Event(*item[1]))
             elif kind == GENERIC:
@@ -322,7 +341,7 @@ class RawDecoder:
                 add((FRAME, idx, can_id, bits, dlc, bytes(body[off:off + n]), mono, wall,
                      None if hw == NO_NS else hw))
                 off += n
-            elif kind in (JOINT, WRENCH, TASK_PACKED):
+            elif kind in (JOINT, WRENCH, TASK_PACKED, POSE):
                 _, tid, mono, wall, cycle, n = R_VEC.unpack_from(body, off)
                 off += R_VEC.size
                 values = bytes(body[off:off + 8 * n])
@@ -337,6 +356,8 @@ class RawDecoder:
                 if kind == JOINT:
                     k = n // 3
                     add((JOINT, topic, (mono, wall, extra, v[:k], v[k:2 * k], v[2 * k:])))
+                elif kind == POSE:
+                    add((POSE, topic, (mono, wall, extra, v)))
                 else:
                     add((WRENCH, topic, (mono, wall, extra, v)))
             elif kind == CTRL:
