@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hil.apps.run", "start plant + controller for a scenario and supervise them"),
     "demo": ("hil.apps.demo", "the README's main job: scenario 4.1, IFTC, over Zenoh on loopback"),
     "report": ("hil.apps.report", "jitter, bus-load and control report of an MCAP recording"),
-    "replay": ("hil.apps.replay", "replay a recording: --check against the controller, or --to a bus"),
+    "replay": ("hil.apps.replay", "replay a recording: --check against the controller, or --onto a bus"),
     "export": ("hil.apps.export", "export an MCAP recording to candump / ASC / BLF, or import a candump log"),
     "bench": ("hil.bench", "run every benchmark and write docs/performance.md"),
 }

@@ -11,7 +11,7 @@ import pytest
 from recording_samples import T0_WALL, sample_frames
 
 from hil.apps import export as ex
-from hil.errors import FrameError
+from hil.errors import ConfigError, FrameError
 from hil.recording import Recorder, open_recording
 
 
@@ -71,6 +71,50 @@ def test_export_round_trip_every_frame_equal(tmp_path: Path, suffix: str) -> Non
     assert out.frames == len(rows)
     _check(rows, _read(out.path), fmt=out.fmt, numbers=out.channel_numbers)
     assert out.channel_numbers == ({} if suffix == ".log" else {"can0": 0, "can1": 1})
+
+
+@pytest.mark.parametrize("suffix", [*ex.frame_formats(), ".log.gz", ".asc.gz"])
+def test_export_every_python_can_format(tmp_path: Path, suffix: str) -> None:
+    """Every suffix can.Logger writes: read back by can.LogReader with every field the
+    format keeps equal (ex.LIMITS says what it does not); a writer that is not installed
+    (.mf4 without asammdf) is a ConfigError, not a traceback."""
+    src = tmp_path / "run.mcap"
+    rows = _record(src)
+    dst = tmp_path / f"out{suffix}"
+    if suffix == ".mf4":
+        try:
+            import asammdf  # noqa: F401
+        except ImportError:
+            with pytest.raises(ConfigError, match=r"cannot write \.mf4 here"):
+                ex.export_frames(src, dst)
+            return
+    out = ex.export_frames(src, dst)
+    base = suffix.removesuffix(".gz")
+    want = [r for r in rows if ex._writable(base, r[2])]
+    assert out.frames == len(want) and out.skipped == len(rows) - len(want)
+    assert (out.skipped > 0) == (base == ".trc") and bool(out.limits) == (base in ex.LIMITS)
+    if base == ".txt":
+        assert len(dst.read_text().splitlines()) == len(rows)
+        return
+    got = _read(dst)
+    assert len(got) == len(want)
+    for (bus, direction, m, wall), g in zip(want, got, strict=True):
+        assert g.is_error_frame == m.is_error_frame
+        if m.is_error_frame:
+            continue
+        assert (g.arbitration_id, g.is_extended_id, g.is_remote_frame) == (
+            m.arbitration_id, m.is_extended_id, m.is_remote_frame)
+        if not m.is_remote_frame:
+            assert (g.dlc, bytes(g.data)) == (m.dlc, bytes(m.data))
+        if base not in (".csv", ".db"):
+            assert (g.is_fd, g.bitrate_switch, g.error_state_indicator) == (
+                m.is_fd, m.bitrate_switch, m.error_state_indicator)
+        if base != ".asc":
+            assert abs(g.timestamp - wall / 1e9) < 2e-6
+        if base not in (".csv", ".db"):
+            assert g.is_rx == (direction == "rx")
+            # python-can's TRC writer stores channel n as n + 1 (TRC counts from 1)
+            assert g.channel == (bus if base == ".log" else out.channel_numbers[bus] + (base == ".trc"))
 
 
 def test_export_filters_bus_direction_and_process(tmp_path: Path) -> None:

@@ -220,7 +220,7 @@ def test_play_to_virtual_bus(zenoh_run: Path) -> None:
     channel = f"replay_test_{id(expected)}"
     rx = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
-        assert _replay([str(src), "--to", channel, "--interface", "virtual", "--ids", "0x181,0x182,0x20-0x2f",
+        assert _replay([str(src), "--onto", channel, "--interface", "virtual", "--ids", "0x181,0x182,0x20-0x2f",
                         "--stepped", "-q"]) == 0
         got = []
         while (m := rx.recv(0.2)) is not None:

@@ -12,7 +12,7 @@ effort) that is compared too, bit for bit. A controller of this version on a loc
 recording of this version reproduces both exactly; anything else gives a `CommandDiff`
 naming the first divergent cycle, the joints, the magnitudes and how many cycles differ.
 
-Playback (`hil replay --to`): the recorded frames of chosen IDs, buses and directions are
+Playback (`hil replay --onto`): the recorded frames of chosen IDs, buses and directions are
 sent onto any python-can bus at the recorded pace (monotonic application time, scaled by
 `speed`) or stepped (as fast as the bus takes them), like can-utils' canplayer. It always
 ends: at the last frame, after `max_frames`, or after `max_s` seconds.

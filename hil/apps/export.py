@@ -1,16 +1,23 @@
-"""`hil export`: recorded frames to candump log / ASC / BLF, or a candump log into MCAP.
+"""`hil export`: recorded frames to any log format python-can writes, a recording as a ROS 2
+bag, or a candump log into MCAP.
 
-Export goes through python-can's own writers (CanutilsLogWriter, ASCWriter, BLFWriter),
-so other CAN tools read the result. Frames are written in application wall-clock order
-(or `--clock mono|hw`). candump keeps the bus name as its channel; ASC and BLF only have
-channel numbers, so buses are numbered in sorted name order (printed, and 0-based as
-python-can reads them back). candump and ASC keep microseconds, BLF nanoseconds.
+Frame export goes through python-can's `can.Logger`, which picks the writer by the file
+suffix: every format it writes works (.log candump -L, .asc, .blf, .trc, .csv, .db SQLite,
+.txt, .mf4 when asammdf is installed, plugins, and `.<fmt>.gz` for the text ones), and
+other CAN tools read the result. Frames are written in application wall-clock order (or
+`--clock mono|hw`). Formats that store a channel name (candump, .txt, .db) keep the bus
+name; the others have channel numbers, so buses are numbered in sorted name order
+(printed, and 0-based as python-can reads them back). A `.mcap` destination is a ROS 2
+bag (hil/recording/ros2.py).
 
 Import parses each line of a candump -L log, checks it strictly (an odd number of hex
-digits, a cut-off last line or a malformed field is an error naming the line, where
-python-can's reader would quietly misread it), lets python-can's CanutilsLogReader turn
-it into a Message, and writes a finished MCAP with the recorder's schemas. On a bad line
-the readable part before it is still written, then the error is raised.
+digits, a cut-off last line or a malformed field is an error naming the line), lets
+python-can's CanutilsLogReader turn it into a Message, and writes a finished MCAP with the
+recorder's schemas. It keeps its own line check instead of `can.LogReader` because
+python-can's reader quietly misreads such lines (an odd hex digit dropped, a cut-off last
+frame read as a shorter one, a bad line skipped without a word): an import is evidence,
+so a damaged log must be named, not half-read. On a bad line the readable part before it
+is still written, then the error is raised.
 """
 
 from __future__ import annotations
@@ -26,9 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import can
-from can.io.asc import ASCWriter
-from can.io.blf import BLFWriter
-from can.io.canutils import CanutilsLogReader, CanutilsLogWriter
+from can.io.canutils import CanutilsLogReader
+from can.io.logger import MESSAGE_WRITERS
 from mcap.writer import CompressionType, IndexType, Writer
 
 from hil.errors import ConfigError, FrameError, RecordingError
@@ -38,7 +44,38 @@ from hil.recording.reader import FrameRecord, ReadReport, open_recording
 
 log = logging.getLogger(__name__)
 
-FORMATS = {".log": "candump", ".asc": "asc", ".blf": "blf"}
+# Formats whose channel is a name (the bus); the others get channel numbers.
+NAMED_CHANNEL = {".log", ".txt", ".db"}
+ROS2_SUFFIX = ".mcap"
+# What a format cannot carry (python-can's writers of 4.6), said at export so a user knows;
+# TRC's writer drops FD, remote and error frames with only a log line: they are counted.
+LIMITS = {
+    ".trc": "classical data frames only: CAN FD, remote and error frames are left out; "
+            "channel n is stored as n + 1 (TRC counts from 1)",
+    ".csv": "no CAN FD flags (is_fd, BRS, ESI) and no channel",
+    ".db": "no CAN FD flags (is_fd, BRS, ESI)",
+    ".txt": "python-can's Printer text (for reading, python-can reads no .txt back)",
+}
+
+
+def _writable(suffix: str, m: can.Message) -> bool:
+    return suffix != ".trc" or not (m.is_fd or m.is_remote_frame or m.is_error_frame)
+
+
+def frame_formats() -> list[str]:
+    """The suffixes python-can's can.Logger writes (its own, plugins included)."""
+    return sorted(MESSAGE_WRITERS)
+
+
+def _format_of(dst: Path) -> str:
+    """The python-can suffix of `dst` (.asc, ...; `x.log.gz` -> .log), or a ConfigError."""
+    suffixes = [s.lower() for s in dst.suffixes]
+    suffix = suffixes[-2] if len(suffixes) >= 2 and suffixes[-1] == ".gz" else dst.suffix.lower()
+    if suffix not in MESSAGE_WRITERS:
+        raise ConfigError(f"export: unknown output format {dst.suffix!r} of {dst}: python-can writes "
+                          f"{', '.join(frame_formats())} (and .<fmt>.gz of the text ones); "
+                          f"{ROS2_SUFFIX} writes a ROS 2 bag")
+    return suffix
 
 
 @dataclass(frozen=True)
@@ -46,8 +83,10 @@ class ExportResult:
     path: Path
     fmt: str
     frames: int
-    channel_numbers: dict[str, int]  # bus -> channel number (ASC/BLF), empty for candump
+    channel_numbers: dict[str, int]  # bus -> channel number (numbered formats), empty for named ones
     source: ReadReport
+    skipped: int = 0  # frames the format cannot carry (LIMITS)
+    limits: str = ""
 
 
 def _clock_s(fr: FrameRecord, clock: str) -> float:
@@ -64,11 +103,11 @@ def _clock_s(fr: FrameRecord, clock: str) -> float:
 def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | None = None,
                   direction: str | None = None, process: str | None = None,
                   clock: str = "wall", strict: bool = False) -> ExportResult:
-    """Write the chosen recorded frames of `src` (MCAP) to `dst` (.log, .asc or .blf)."""
+    """Write the chosen recorded frames of `src` (MCAP) to `dst`, in the format python-can's
+    can.Logger writes for its suffix."""
     dst = Path(dst)
-    fmt = FORMATS.get(dst.suffix.lower())
-    if fmt is None:
-        raise ConfigError(f"export: unknown output format {dst.suffix!r} of {dst}; use one of {list(FORMATS)}")
+    suffix = _format_of(dst)
+    fmt = "candump" if suffix == ".log" else suffix.lstrip(".")
     if clock not in ("wall", "mono", "hw"):
         raise ConfigError(f"export: --clock {clock!r}: choose wall, mono or hw")
     rec = open_recording(src, strict=strict)
@@ -78,14 +117,14 @@ def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | No
     frames = [fr for fr in rec.iter_frames(direction=direction, process=process)
               if bus_set is None or fr.bus in bus_set]
     frames.sort(key=lambda fr: _clock_s(fr, clock))  # stable: equal times keep file order
-    numbers = {} if fmt == "candump" else {b: i for i, b in enumerate(sorted({f.bus for f in frames}))}
-    writer: can.io.generic.MessageWriter
-    if fmt == "candump":
-        writer = CanutilsLogWriter(dst)
-    elif fmt == "asc":
-        writer = ASCWriter(dst)
-    else:
-        writer = BLFWriter(dst)
+    n_all = len(frames)
+    frames = [fr for fr in frames if _writable(suffix, fr.msg)]
+    named = suffix in NAMED_CHANNEL
+    numbers = {} if named else {b: i for i, b in enumerate(sorted({f.bus for f in frames}))}
+    try:
+        writer = can.Logger(dst)
+    except (ImportError, NotImplementedError, ValueError) as exc:  # e.g. .mf4 without asammdf
+        raise ConfigError(f"export: python-can cannot write {suffix} here: {exc}") from exc
     try:
         for fr in frames:
             m = fr.msg
@@ -94,11 +133,12 @@ def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | No
                               is_error_frame=m.is_error_frame, is_fd=m.is_fd,
                               bitrate_switch=m.bitrate_switch, error_state_indicator=m.error_state_indicator,
                               dlc=m.dlc, data=m.data, is_rx=m.is_rx,
-                              channel=fr.bus if fmt == "candump" else numbers[fr.bus], check=False)
+                              channel=fr.bus if named else numbers[fr.bus], check=False)
             writer.on_message_received(out)
     finally:
         writer.stop()
-    return ExportResult(dst, fmt, len(frames), numbers, rec.report)
+    return ExportResult(dst, fmt, len(frames), numbers, rec.report, n_all - len(frames),
+                        LIMITS.get(suffix, ""))
 
 
 # ------------------------------------------------------------------------------ import
@@ -211,15 +251,18 @@ def import_candump(src: str | Path, dst: str | Path, *, process: str = "candump"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", nargs="?", type=Path, help="MCAP recording to export")
-    parser.add_argument("--to", type=Path, required=True,
-                        help="output: .log (candump -L), .asc or .blf; with --from-candump an .mcap")
+    parser.add_argument("--to", type=Path, required=True, metavar="FILE",
+                        help="output file, format by suffix: " + ", ".join(frame_formats())
+                        + " (python-can's can.Logger; .log = candump -L), or .mcap for a ROS 2 bag "
+                        "(sensor_msgs/JointState, geometry_msgs/WrenchStamped, can_msgs/Frame, "
+                        "rcl_interfaces/Log); with --from-candump the .mcap to write")
     parser.add_argument("--from-candump", type=Path, metavar="LOG", help="import this candump -L log instead")
-    parser.add_argument("--bus", action="append", help="only this bus (repeatable; default all)")
+    parser.add_argument("--bus", action="append", help="only this bus (repeatable; default all; frame formats)")
     parser.add_argument("--direction", choices=["rx", "tx"], help="only frames received / sent")
     parser.add_argument("--process", help="only frames seen by this process (export); "
                         "process name to record under (import, default 'candump')")
     parser.add_argument("--clock", choices=["wall", "mono", "hw"], default="wall",
-                        help="timestamp to write (default wall)")
+                        help="timestamp to write (default wall; frame formats)")
     parser.add_argument("--strict", action="store_true",
                         help="refuse a truncated recording instead of exporting its readable part")
     parser.add_argument("--skip-bad-lines", action="store_true",
@@ -238,10 +281,30 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.recording is None:
         raise ConfigError("hil export: give a recording to export, or --from-candump LOG")
+    if args.to.suffix.lower() == ROS2_SUFFIX:
+        from hil.recording.ros2 import export_ros2
+
+        refused = [f for f, v in (("--bus", args.bus), ("--direction", args.direction),
+                                  ("--process", args.process), ("--skip-bad-lines", args.skip_bad_lines))
+                   if v] + (["--clock"] if args.clock != "wall" else [])
+        if refused:
+            raise ConfigError(f"hil export --to {args.to}: {', '.join(refused)} apply to frame "
+                              "formats only; a ROS 2 bag takes every channel with wall-clock stamps")
+        r2 = export_ros2(args.recording, args.to, strict=args.strict)
+        if r2.source is not None and not r2.source.complete:
+            print(f"warning: {r2.source.describe()}", file=sys.stderr)
+        total = sum(r2.messages.values())
+        print(f"wrote {total} messages on {len(r2.messages)} topics to {r2.path} (ROS 2, profile ros2)")
+        return 0
+    if args.skip_bad_lines:
+        raise ConfigError("hil export: --skip-bad-lines applies to --from-candump only")
     out = export_frames(args.recording, args.to, buses=args.bus, direction=args.direction,
                         process=args.process, clock=args.clock, strict=args.strict)
     if not out.source.complete:
         print(f"warning: {out.source.describe()}", file=sys.stderr)
     numbers = "".join(f", {b} = channel {n}" for b, n in out.channel_numbers.items())
     print(f"wrote {out.frames} frames to {out.path} ({out.fmt}{numbers})")
+    if out.limits:
+        skipped = f"; {out.skipped} frames left out" if out.skipped else ""
+        print(f"note: {out.fmt} keeps {out.limits}{skipped}", file=sys.stderr)
     return 0

@@ -1,4 +1,4 @@
-"""`hil replay run.mcap`: closed-loop regression check (`--check`) or frame playback (`--to`).
+"""`hil replay run.mcap`: closed-loop regression check (`--check`) or frame playback (`--onto`).
 
 --check: rebuild the run's scenario from the recording's metadata (plus `--set`
 overrides), build the controller (the recording's "run" metadata names it; older
@@ -7,7 +7,7 @@ and compare its torque commands with the recorded ones. Identical: exit 0. Diffe
 a readable diff (first divergent cycle, joints, magnitudes, how many cycles) and exit 1.
 A user tests a controller change against a recording from real hardware this way.
 
---to CHANNEL: send the recorded frames of the chosen IDs / buses / direction onto a
+--onto CHANNEL: send the recorded frames of the chosen IDs / buses / direction onto a
 python-can bus (`--interface virtual|socketcan|zenoh|...`, or python-can's configuration)
 at the recorded pace (`--speed`) or `--stepped`, like canplayer; bounded by the
 recording's end, `--max-frames` and `--max-seconds`.
@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--check", action="store_true",
                       help="replay the recorded feedback through the controller and compare commands")
-    mode.add_argument("--to", metavar="CHANNEL", help="play recorded frames onto this bus channel")
+    mode.add_argument("--onto", metavar="CHANNEL",
+                      help="play recorded frames onto this bus channel (e.g. vcan0)")
     g = parser.add_argument_group("--check")
     g.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                    help="control law (default: the one the recording names; required if it names none)")
@@ -57,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="change the recorded scenario, e.g. --set controller.k_p=600 (repeatable)")
     g.add_argument("--layout", default=None, help="bus layout (default: the recording's)")
     g.add_argument("--json", type=Path, default=None, help="write the comparison as JSON here")
-    p = parser.add_argument_group("--to")
+    p = parser.add_argument_group("--onto")
     p.add_argument("--interface", default=None,
                    help="python-can interface: virtual, socketcan, zenoh, pcan, ... "
                         "(default: python-can's configuration, CAN_INTERFACE)")
@@ -156,11 +157,11 @@ def run_play(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.recording}: no recorded frames match --ids {args.ids or 'all'}, "
                           f"--bus {args.bus or 'all'}, --direction {args.direction}")
     fd = args.fd if args.fd is not None else any(f.msg.is_fd for f in frames)
-    spec = BusSpec(interface=args.interface, channel=args.to, bitrate=args.bitrate, fd=fd or None,
+    spec = BusSpec(interface=args.interface, channel=args.onto, bitrate=args.bitrate, fd=fd or None,
                    data_bitrate=args.data_bitrate,
                    zenoh_listen=tuple(args.zenoh_listen) if args.zenoh_listen else None,
                    zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None)
-    bus = open_bus(spec, where="--to")
+    bus = open_bus(spec, where="--onto")
     try:
         if args.wait_peer > 0:
             wait_for_peer(bus, args.wait_peer)
@@ -169,7 +170,7 @@ def run_play(args: argparse.Namespace) -> int:
                           progress=None if args.quiet else _progress(args, "frame"))
     finally:
         bus.shutdown()
-    print(f"played {res.sent} frames onto {args.interface or 'configured'}:{args.to} in {res.wall_s:.3f} s "
+    print(f"played {res.sent} frames onto {args.interface or 'configured'}:{args.onto} in {res.wall_s:.3f} s "
           f"(recorded span {res.recorded_span_s:.3f} s, "
           + ("stepped" if args.stepped else f"speed {args.speed:g}, max lag {res.max_lag_us:.0f} us")
           + f"); stopped by {res.stopped_by}"
