@@ -64,3 +64,30 @@ def test_never_settles_when_far_from_fd() -> None:
     assert m.segments[0].settle_force_s is None
     assert m.steady_force_error_n == pytest.approx(0.099 - 10.0)
     assert "never" in markdown_table([m])
+
+
+def test_measured_settling_is_robust_to_the_sensor_noise() -> None:
+    """An exponential settling at T ln(10.5 / 0.2) = 0.396 s, plus sensor noise (sigma
+    0.05 N) and one 5-sigma spike near the end: the raw definition (last exit from 0.2 N)
+    lands on the spike; the measured definition (20 ms moving average, band max(2 % F_d,
+    4 sigma / sqrt(20))) stays within the filter's delay of the truth."""
+    L, T = 1e-3, 0.1
+    t = np.arange(2000) * L
+    truth = 10 + 10.5 * np.exp(-t / T)
+    rng = np.random.default_rng(7)
+    meas = truth + rng.standard_normal(t.size) * 0.05
+    meas[1900] = 10.0 + 0.3  # one spike out of the 0.2 N band, 0.1 s before the end
+    z = np.zeros((t.size, 6))
+    zb = np.zeros((t.size, 6), dtype=bool)
+    kw = dict(scenario="x", controller="iftc", events_s=(0.0,), desired_force_n=10.0,
+              normal=(0, 1, 0), side=-1)
+    exact = T * math.log(10.5 / 0.2)
+    true_m = compute_metrics(_trace(t, truth, np.zeros(t.size), z, zb), **kw)  # type: ignore[arg-type]
+    raw = compute_metrics(_trace(t, meas, np.zeros(t.size), z, zb), **kw)  # type: ignore[arg-type]
+    robust = compute_metrics(_trace(t, meas, np.zeros(t.size), z, zb), force_noise_n=0.05, **kw)  # type: ignore[arg-type]
+    assert true_m.segments[0].settle_force_s == pytest.approx(exact, abs=1.5 * L)
+    assert raw.segments[0].settle_force_s == pytest.approx(1.901, abs=1.5 * L)  # the spike
+    # The moving average lags by (N - 1) / 2 samples: settled within 15 ms of the truth.
+    assert abs(robust.segments[0].settle_force_s - exact) < 0.015  # type: ignore[operator]
+    assert robust.band_n == pytest.approx(0.2) and "moving average" in robust.settling_definition
+    assert robust.force_signal == "measured force" and true_m.force_signal.startswith("true")

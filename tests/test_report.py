@@ -175,6 +175,9 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     assert np.isfinite(rep.metrics.force_rms_error_n)
     text = text_summary(rep)
     assert "747.2" in text and "74.7 %" in text
+    # From hardware there is no truth: one column, labelled measured, definition stated.
+    assert rep.metrics_true is None and "measured (controller)" in text and "true (plant)" not in text
+    assert "moving average" in rep.metrics.settling_definition and "F/T sensor" in rep.metrics.force_signal
     files = write_report(rep, tmp_path / "rep")
     names = {f.name for f in files}
     assert {"report.html", "report.json", "timing_hist.png", "bus_time.png", "control.png"} <= names
@@ -196,7 +199,14 @@ def test_report_finds_plant_beside_controller(zenoh_run: Path) -> None:
     assert rep.plant.fmu_step.median < rep.plant.turnaround.median
     assert rep.controller is not None
     assert rep.plant.turnaround.median < rep.controller.latency.median
-    assert "round trip split (medians)" in text_summary(rep)
+    text = text_summary(rep)
+    assert "round trip split (medians)" in text
+    # The plant file holds the truth: both columns, each labelled with its signal.
+    assert rep.metrics is not None and rep.metrics_true is not None
+    assert "measured (controller)" in text and "true (plant)" in text and "/plant/tf" in rep.metrics_note
+    assert rep.metrics_true.force_signal.startswith("true")
+    assert rep.metrics_true.force_rms_error_n == pytest.approx(rep.metrics.force_rms_error_n, rel=0.05)
+    assert rep.metrics_true.force_rms_error_n != rep.metrics.force_rms_error_n
 
 
 @pytest.mark.slow

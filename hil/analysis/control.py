@@ -135,15 +135,54 @@ def trace_from_signals(sig: ControlSignals, sc: Scenario, sensors: SensorSuite) 
         period_s=period_s, diverged_at_s=diverged)
 
 
-def control_metrics(trace: Trace, sc: Scenario, controller: str) -> RunMetrics:
-    """`hil.analysis.metrics.compute_metrics` with the scenario's events, F_d, normal and side."""
+def measured_force_sigma_n(sc: Scenario) -> float:
+    """The F/T sensor's force noise std as the scenario configures it, with its quantisation
+    (resolution / sqrt(12)) added in quadrature; 0 for an ideal sensor."""
+    ft = sc.sensors.ft
+    if ft.ideal:
+        return 0.0
+    return float(np.hypot(ft.noise_force_n, (1.0 / ft.counts_per_n) / np.sqrt(12.0)))
+
+
+def control_metrics(trace: Trace, sc: Scenario, controller: str, *, measured: bool = True) -> RunMetrics:
+    """`hil.analysis.metrics.compute_metrics` with the scenario's events, F_d, normal and side.
+    `measured`: the trace's force is the F/T sensor's (a controller recording): settling on
+    the filtered force with a noise-aware band (hil.analysis.metrics)."""
     if trace.t_s.size < 2:
         raise RecordingError(f"only {trace.t_s.size} control cycle(s) recorded: too few for metrics")
     # A truncated run keeps the segments that started before it broke off.
     events = [e for e in sc.events_s() if e < float(trace.t_s[-1])]
+    sigma = measured_force_sigma_n(sc) if measured else 0.0
+    label = ("measured: F/T sensor force in world axes (F_e_W), tool point X (encoders)" if measured
+             else "true: the plant's contact force and tool point (plant.mcap)")
     return compute_metrics(trace, scenario=sc.scenario.name, controller=controller, events_s=events,
                            desired_force_n=sc.task.desired_force_n, normal=sc.environment.normal,
-                           side=sc.environment.material_side)
+                           side=sc.environment.material_side, force_noise_n=sigma,
+                           force_signal=label)
+
+
+def true_trace(trace: Trace, plant: Recording, sc: Scenario) -> tuple[Trace, str] | None:
+    """`trace` (the controller's view) with the plant's true contact wrench and, if the plant
+    recorded it (/plant/tf), its true tool point, row k = the plant's k-th enabled cycle
+    (the state it fed back at controller cycle k), and the topics used. None if the plant
+    file has no truth."""
+    import dataclasses
+
+    wrenches = [m.data for m in plant.iter_messages(["/plant/wrench_true"])]
+    if len(wrenches) < trace.t_s.size:
+        return None
+    n = trace.t_s.size
+    w = np.array([[d["force"]["x"], d["force"]["y"], d["force"]["z"], d["torque"]["x"],
+                   d["torque"]["y"], d["torque"]["z"]] for d in wrenches[:n]], dtype=np.float64)
+    p = trace.p_WE
+    used = "the contact force (/plant/wrench_true); tool point measured (no /plant/tf)"
+    tf = [m.data["translation"] for m in plant.iter_messages(["/plant/tf"])]
+    if len(tf) >= n:
+        p = np.array([[v["x"], v["y"], v["z"]] for v in tf[:n]], dtype=np.float64)
+        used = "the contact force (/plant/wrench_true) and tool point (/plant/tf)"
+    env = sc.environment
+    pen = env.material_side * (p @ np.asarray(env.normal, dtype=np.float64) - trace.surface_pos_m)
+    return dataclasses.replace(trace, wrench_W=w, p_WE=p, penetration_m=pen), used
 
 
 def events_summary(rec: Recording) -> list[S.Event]:

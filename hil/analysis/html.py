@@ -10,6 +10,7 @@ from hil.analysis.report_model import (
     TIMING_HEAD,
     Report,
     bus_rows,
+    metric_head,
     metric_rows,
     round_trip_split,
     timing_rows,
@@ -65,7 +66,7 @@ def render(r: Report, images: Sequence[tuple[str, str]]) -> str:
     parts.append("<h2>Control metrics</h2>")
     mr = metric_rows(r)
     if mr:
-        parts.append(_table(("metric", "value"), mr))
+        parts.append(_table(metric_head(r), mr))
     parts.append(f"<p class='note'>{_h.escape(r.metrics_note)}</p>")
     if r.events:
         parts.append("<h2>Events</h2>")

@@ -13,6 +13,16 @@ at its events (t = 0 and every stiffness switch); per segment:
 Whole run: force RMS and peak error (F - F_d), steady-state force error (mean over the last
 10 % of the run), peak and RMS of each joint's applied torque, and the time during which any
 drive clamped its command at 0x6072.
+
+On a measured force (`force_noise_n` > 0: the F/T sensor's, as in a controller recording)
+"last exit from a 0.2 N band" is decided by the sensor noise: with sigma = 0.05 N the band
+is 4 sigma, and one noise spike late in a segment moves its settling time by most of the
+segment (0.118 s -> 0.757 s in the demo's last segment). So for a measured force the
+settling uses the force filtered by a causal moving average of `filter_window_s` (20 ms,
+N samples) and the band max(2 % F_d, 0.1 N, k sigma / sqrt(N)) with k = 4 and sigma the
+sensor's noise std combined with its quantisation (resolution / sqrt(12)); RMS, peak and
+steady-state errors stay on the raw signal. `RunMetrics.force_signal` and
+`settling_definition` say which signal and which definition each row used.
 """
 
 from __future__ import annotations
@@ -53,6 +63,8 @@ class RunMetrics:
     rms_tau_nm: tuple[float, ...]
     saturation_time_s: float
     diverged_at_s: float | None
+    force_signal: str = "true contact force (plant)"
+    settling_definition: str = "last exit of |F - F_d| from the band max(2 % F_d, 0.1 N)"
 
 
 def contact_force_n(trace: Trace, normal: Sequence[float], side: int) -> np.ndarray:
@@ -69,20 +81,45 @@ def _settle_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
     return float(t[k] - t[0])
 
 
+def moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """Causal moving average over n samples (the first n-1 average what there is)."""
+    if n <= 1:
+        return x
+    c = np.cumsum(np.concatenate([[0.0], x]))
+    k = np.arange(1, x.size + 1)
+    lo = np.maximum(k - n, 0)
+    return (c[k] - c[lo]) / (k - lo)
+
+
 def compute_metrics(trace: Trace, *, scenario: str, controller: str, events_s: Sequence[float],
                     desired_force_n: float, normal: Sequence[float], side: int,
-                    band_rel: float = 0.02, band_abs_n: float = 0.1) -> RunMetrics:
+                    band_rel: float = 0.02, band_abs_n: float = 0.1, force_noise_n: float = 0.0,
+                    filter_window_s: float = 0.02, k_sigma: float = 4.0,
+                    force_signal: str | None = None) -> RunMetrics:
+    """Metrics of `trace`; `force_noise_n` > 0 marks its force as measured with that noise
+    std (N, quantisation included) and switches settling to the filtered definition."""
     t = trace.t_s
     f = contact_force_n(trace, normal, side)
     pen = trace.penetration_m
     band = max(band_rel * desired_force_n, band_abs_n)
+    f_settle = f
+    definition = (f"last exit of |F - F_d| from the band max({100 * band_rel:g} % F_d, "
+                  f"{band_abs_n:g} N) = {band:.3g} N")
+    if force_noise_n > 0.0:
+        n_win = max(1, round(filter_window_s / trace.period_s))
+        f_settle = moving_average(f, n_win)
+        band = max(band, k_sigma * force_noise_n / np.sqrt(n_win))
+        definition = (f"last exit of the {n_win}-sample ({1e3 * n_win * trace.period_s:g} ms) moving "
+                      f"average of F from the band max({100 * band_rel:g} % F_d, {band_abs_n:g} N, "
+                      f"{k_sigma:g} sigma/sqrt({n_win})) = {band:.3g} N, sensor sigma "
+                      f"{force_noise_n:.3g} N")
     t_end = float(t[-1]) + trace.period_s
     # Events at or after the end of a (shortened) run have no samples: no segment for them.
     bounds = [*(e for e in events_s if e < t_end - 1e-12), t_end]
     segs = []
     for a, b in itertools.pairwise(bounds):
         sel = (t >= a - 1e-12) & (t < b - 1e-12)
-        ts, fs, ps = t[sel], f[sel], pen[sel]
+        ts, fs, ps, fss = t[sel], f[sel], pen[sel], f_settle[sel]
         n_tail = max(1, len(ts) // 10)
         p_final = float(np.mean(ps[-n_tail:]))
         p_band = max(0.02 * abs(p_final), 5e-5)
@@ -90,7 +127,7 @@ def compute_metrics(trace: Trace, *, scenario: str, controller: str, events_s: S
         overshoot = float(max(0.0, np.nanmax(direction * (ps - p_final)))) if direction else 0.0
         segs.append(SegmentMetrics(
             start_s=float(a), end_s=float(b),
-            settle_force_s=_settle_time(ts, fs - desired_force_n, band),
+            settle_force_s=_settle_time(ts, fss - desired_force_n, band),
             settle_pen_s=_settle_time(ts, ps - p_final, p_band),
             steady_force_n=float(np.mean(fs[-n_tail:])),
             overshoot_mm=1e3 * overshoot,
@@ -110,6 +147,9 @@ def compute_metrics(trace: Trace, *, scenario: str, controller: str, events_s: S
         rms_tau_nm=tuple(float(v) for v in np.sqrt(np.mean(tau ** 2, axis=0))),
         saturation_time_s=float(trace.saturated[finite].any(axis=1).sum() * trace.period_s),
         diverged_at_s=trace.diverged_at_s,
+        force_signal=force_signal or ("measured force" if force_noise_n > 0.0
+                                      else "true contact force (plant)"),
+        settling_definition=definition,
     )
 
 

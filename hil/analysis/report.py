@@ -24,7 +24,12 @@ import numpy as np
 
 from hil.analysis.busload import bus_loads
 from hil.analysis.context import run_info
-from hil.analysis.control import control_metrics, read_control_signals, trace_from_signals
+from hil.analysis.control import (
+    control_metrics,
+    read_control_signals,
+    trace_from_signals,
+    true_trace,
+)
 from hil.analysis.metrics import RunMetrics
 from hil.analysis.report_model import (
     BUS_HEAD,
@@ -32,6 +37,7 @@ from hil.analysis.report_model import (
     Report,
     _table,
     bus_rows,
+    metric_head,
     metric_rows,
     round_trip_split,
     timing_rows,
@@ -106,6 +112,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
                      "frame counts only")
     say("control metrics")
     metrics: RunMetrics | None = None
+    metrics_true: RunMetrics | None = None
     trace: Trace | None = None
     kind = controller or info.controller or "?"
     if info.scenario is None:
@@ -118,8 +125,16 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
             sensors = SensorSuite.from_config(info.scenario.sensors, load_arm())
             trace = trace_from_signals(sig, info.scenario, sensors)
             metrics = control_metrics(trace, info.scenario, kind)
-            m_note = ("from the controller's own signals: measured force (F/T sensor, world axes "
-                      "F_e_W), tool point X against the scenario's surface")
+            m_note = (f"measured: from the controller's own signals, the F/T sensor's force (world "
+                      f"axes F_e_W) and the tool point X against the scenario's surface; force "
+                      f"settling = {metrics.settling_definition}")
+            if prec is not rec:
+                say("control metrics from the plant's truth")
+                got = true_trace(trace, prec, info.scenario)
+                if got is not None:
+                    metrics_true = control_metrics(got[0], info.scenario, kind, measured=False)
+                    m_note += (f". true: the plant's {got[1]} from {pp}, settling = "
+                               f"{metrics_true.settling_definition}")
         except HilError as exc:
             m_note = f"control metrics not computed: {exc}"
     events = tuple(rec.events())
@@ -141,7 +156,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     notes[:0] = head
     return Report(str(path), rec.report, info, ct, str(pp) if pp is not None and pt else None,
                   plant_read, pt, loads, metrics, m_note, events, dropped, tuple(notes),
-                  time.perf_counter() - t_start, trace)
+                  time.perf_counter() - t_start, trace, metrics_true)
 
 
 # ----------------------------------------------------------------------------- output
@@ -171,7 +186,8 @@ def text_summary(r: Report) -> str:
     mr = metric_rows(r)
     out.append("")
     if mr:
-        out += _table(("control metric", "value"), [(a, b) for a, b in mr])
+        out += _table(metric_head(r), mr)
+        out.append(f"({r.metrics_note})")
     else:
         out.append(r.metrics_note)
     errs = [e for e in r.events if e.level in ("error", "fatal")]
@@ -213,6 +229,7 @@ def report_json(r: Report) -> dict[str, Any]:
         "plant_timing": strip(r.plant) if r.plant else None,
         "buses": [strip(b) for b in r.buses],
         "metrics": _jsonable(asdict(r.metrics)) if r.metrics else None,
+        "metrics_true": _jsonable(asdict(r.metrics_true)) if r.metrics_true else None,
         "metrics_note": r.metrics_note,
         "events": [_jsonable(asdict(e)) for e in r.events],
         "dropped_records": r.dropped_records,

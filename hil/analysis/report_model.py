@@ -33,6 +33,7 @@ class Report:
     notes: tuple[str, ...]
     elapsed_s: float
     trace: Trace | None = field(default=None, repr=False)
+    metrics_true: RunMetrics | None = None  # the same from the plant's truth, if its file is here
 
     @property
     def truncated(self) -> bool:
@@ -86,21 +87,36 @@ def bus_rows(r: Report) -> list[tuple[str, ...]]:
              pct(b.load_max)) for b in r.buses]
 
 
-def metric_rows(r: Report) -> list[tuple[str, str]]:
-    m = r.metrics
-    if m is None:
-        return []
-
+def _metric_values(m: RunMetrics) -> list[str]:
     def t(v: float | None) -> str:
         return "never" if v is None else f"{v:.3f} s"
 
     return [
-        ("force settling per segment", " / ".join(t(s.settle_force_s) for s in m.segments)),
-        ("penetration settling", " / ".join(t(s.settle_pen_s) for s in m.segments)),
-        ("overshoot", f"{m.max_overshoot_mm:.3f} mm"),
-        ("force RMS error", f"{m.force_rms_error_n:.4f} N"),
-        ("force peak error", f"{m.force_peak_error_n:.3f} N"),
-        ("steady-state force error", f"{m.steady_force_error_n:+.4f} N (band +-{m.band_n:.2f} N)"),
-        ("peak |tau| j1..j6", " ".join(f"{v:.1f}" for v in m.peak_tau_nm) + " N.m"),
-        ("saturated", f"{m.saturation_time_s:.3f} s"),
+        " / ".join(t(s.settle_force_s) for s in m.segments),
+        " / ".join(t(s.settle_pen_s) for s in m.segments),
+        f"{m.max_overshoot_mm:.3f} mm",
+        f"{m.force_rms_error_n:.4f} N",
+        f"{m.force_peak_error_n:.3f} N",
+        f"{m.steady_force_error_n:+.4f} N (band +-{m.band_n:.2f} N)",
+        " ".join(f"{v:.1f}" for v in m.peak_tau_nm) + " N.m",
+        f"{m.saturation_time_s:.3f} s",
     ]
+
+
+METRIC_NAMES = ("force settling per segment", "penetration settling", "overshoot", "force RMS error",
+                "force peak error", "steady-state force error", "peak |tau| j1..j6", "saturated")
+
+
+def metric_head(r: Report) -> tuple[str, ...]:
+    """Column heads of `metric_rows`: the signal each column's numbers come from."""
+    return ("control metric", "measured (controller)") + (("true (plant)",) if r.metrics_true else ())
+
+
+def metric_rows(r: Report) -> list[tuple[str, ...]]:
+    """One row per metric: its value on the measured signals and, if the plant file was
+    there, on the truth. Torques and saturation are the commands in both columns."""
+    m = r.metrics
+    if m is None:
+        return []
+    cols = [_metric_values(m)] + ([_metric_values(r.metrics_true)] if r.metrics_true else [])
+    return [(name, *(c[i] for c in cols)) for i, name in enumerate(METRIC_NAMES)]

@@ -99,7 +99,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"  closed loop wall time     {ref_s:.2f} s")
 
     row = metrics_of(sc, args.controller, trace)
-    print("\n## Control metrics (" + sc.scenario.name + ", " + args.controller.upper() + ")\n")
+    print("\n## Control metrics of the in-process closed loop (" + sc.scenario.name + ", "
+          + args.controller.upper() + "): the TRUE contact force, the band max(2 % F_d, 0.1 N)\n"
+          "(the report below gives the HIL run's metrics twice: on the MEASURED F/T force, "
+          "filtered, with a noise-aware band, and on the plant's truth)\n")
     print(markdown_table([row]))
     pngs = plot_scenario(outcome.out_dir, sc.scenario.name, {args.controller: trace},
                          normal=sc.environment.normal, side=sc.environment.material_side,
