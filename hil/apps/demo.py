@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     print(markdown_table([row]))
     pngs = plot_scenario(outcome.out_dir, sc.scenario.name, {args.controller: trace},
                          normal=sc.environment.normal, side=sc.environment.material_side,
-                         desired_force_n=sc.task.desired_force_n)
+                         desired_force_n=sc.task.desired_force_n, events_s=sc.events_s())
     report_note = ""
     try:
         import importlib

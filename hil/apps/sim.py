@@ -112,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
             from hil.analysis.sim_plots import plot_scenario
 
             plot_paths += plot_scenario(args.out, sc.scenario.name, traces, normal=sc.environment.normal,
-                                        side=sc.environment.material_side, desired_force_n=sc.task.desired_force_n)
+                                        side=sc.environment.material_side, desired_force_n=sc.task.desired_force_n,
+                                        events_s=sc.events_s())
     args.out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(rows)
     task = {sc.scenario.name: sc.controller.task for sc in scenarios}
