@@ -62,7 +62,35 @@ def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -
     p.add_argument("--faults", type=Path, default=None,
                    help="fault plan TOML: its [plant] / [controller] table is injected on that "
                         "process's buses (docs/faults.md)")
+    add_live_argument(p)
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+LIVE_PORT = 8765  # Foxglove's default WebSocket port
+
+
+def add_live_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--live", type=int, nargs="?", const=LIVE_PORT, default=None, metavar="PORT",
+                   help=f"live view: serve the recording's channels over the Foxglove WebSocket "
+                        f"protocol on 127.0.0.1:PORT (default {LIVE_PORT}; open "
+                        f"ws://127.0.0.1:PORT in Foxglove); hil run / demo: the controller's on "
+                        f"PORT, the plant's on PORT+1. Served by the recorder's writer process, "
+                        f"off the control path; needs recording on")
+
+
+def check_live_port(port: int) -> None:
+    """Refuse a --live port that cannot be served (out of range, already taken)."""
+    import socket
+
+    if not 0 < port < 65536:
+        raise ConfigError(f"--live {port}: a TCP port is 1..65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ConfigError(f"--live {port}: cannot serve on 127.0.0.1:{port} ({exc}); "
+                              "choose another port") from exc
 
 
 def tune_interpreter() -> None:
@@ -125,9 +153,17 @@ def pin_cpu(cpu: int | None) -> None:
 
 
 def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argparse.Namespace,
-                  process: str, fmu_path: Path | None = None, cpu: int | None = None) -> Recorder | None:
+                  process: str, fmu_path: Path | None = None, cpu: int | None = None,
+                  live_port: int | None = None) -> Recorder | None:
+    """This process's recorder (None without a path); `live_port`: also serve its channels
+    live (Foxglove WebSocket on 127.0.0.1)."""
     if path is None:
+        if live_port is not None:
+            raise ConfigError(f"--live {live_port}: the live view serves the recording's channels; "
+                              "give --record FILE (hil run: drop --no-record)")
         return None
+    if live_port is not None:
+        check_live_port(live_port)
     path.parent.mkdir(parents=True, exist_ok=True)
     md = collect_provenance(fmu_path=fmu_path)
     md["scenario"] = {"name": sc.scenario.name, "json": json.dumps(dataclasses.asdict(sc))}
@@ -142,7 +178,7 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     # kind a writer sharing the loop's CPU halved the lock-step speed.
     n_cpu = os.cpu_count() or 1
     writer_cpu = (cpu + 1) % n_cpu if cpu is not None and n_cpu > 1 else None
-    return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu)
+    return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu, live_port=live_port)
 
 
 def wrap_faults(raw: dict[str, can.BusABC], path: Path | None, process: str,

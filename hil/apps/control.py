@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     rt = RtConfig(period_ns=round(sc.scenario.period_s * 1e9),
                   cpu_affinity=(opts.cpu,) if opts.cpu is not None else None,
                   sched_fifo_priority=opts.fifo_priority, mlockall=opts.mlockall)
-    rec = open_recorder(args.record, sc, layout, args, "controller", cpu=opts.cpu)
+    rec = open_recorder(args.record, sc, layout, args, "controller", cpu=opts.cpu,
+                        live_port=args.live)
     raw, release = open_layout_buses(layout, transport_of(args), "controller")
     if opts.mode == "realtime":
         # After the transport's threads exist: SCHED_FIFO and timer slack apply to this (the

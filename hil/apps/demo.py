@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.apps._common import add_live_argument
 from hil.errors import HilError
 from hil.options import RunOptions, add_option_flags
 
@@ -34,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     add_option_flags(parser, "run")
+    add_live_argument(parser)
 
 
 def _run_args(args: argparse.Namespace) -> argparse.Namespace:
@@ -48,6 +50,8 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
     argv += RunOptions.from_args(args).to_argv("run")
     if args.duration is not None:
         argv += ["--set", f"scenario.duration_s={args.duration}"]
+    if args.live is not None:
+        argv += ["--live", str(args.live)]
     return p.parse_args(argv)
 
 

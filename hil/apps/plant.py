@@ -63,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     sensors = sensors_of(sc, arm)
     plant = make_fmu_plant(sc, arm, opts.fmu)
     fmu_path = getattr(plant, "path", None)
-    rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path, cpu=opts.cpu)
+    rec = open_recorder(args.record, sc, layout, args, "plant", fmu_path, cpu=opts.cpu,
+                        live_port=args.live)
     raw, release = open_layout_buses(layout, transport_of(args), "plant")
     buses = BusSet(wrap_faults(raw, args.faults, "plant", rec), recorder=rec, process="plant")
     rc = 0

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from hil.apps._common import add_run_arguments, setup_logging
+from hil.apps._common import add_run_arguments, check_live_port, setup_logging
 from hil.errors import ConfigError, HilError
 from hil.options import RunOptions, add_option_flags
 
@@ -99,6 +99,16 @@ def placement(args: argparse.Namespace) -> tuple[int | None, int | None, int | N
 def describe_placement(cpu_p: int | None, cpu_c: int | None, pm: int | None) -> str:
     where = "unpinned" if cpu_p is None else f"plant CPU {cpu_p}, controller CPU {cpu_c}"
     return where + ("" if pm is None else f", PM QoS {pm} us")
+
+
+def live_ports(args: argparse.Namespace) -> tuple[int | None, int | None]:
+    """--live PORT of hil run: the controller's recording on PORT, the plant's on PORT+1."""
+    if args.live is None:
+        return None, None
+    if args.no_record:
+        raise ConfigError(f"--live {args.live}: the live view serves the recordings' channels; "
+                          "drop --no-record")
+    return args.live, args.live + 1
 
 
 def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
@@ -207,6 +217,12 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
+    live_c, live_p = live_ports(args)
+    if live_c is not None and live_p is not None:
+        check_live_port(live_c)
+        check_live_port(live_p)
+        ctrl_argv += ["--live", str(live_c)]
+        plant_argv += ["--live", str(live_p)]
     if cpu_p is not None:
         plant_argv += ["--cpu", str(cpu_p)]
     if cpu_c is not None:
@@ -313,8 +329,11 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         raise ConfigError(f"{', '.join(f for f, on in threads.items() if on)}: not for --transport "
                           "virtual, which runs both nodes as threads of this process (use zenoh)")
     plant = make_fmu_plant(sc, arm, opts.fmu)
-    rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
-    rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
+    live_c, live_p = live_ports(args)
+    rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant",
+                                                      live_port=live_p)
+    rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args,
+                                                      "controller", live_port=live_c)
     pbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "plant")[0], args.faults, "plant", rec_p),
                   recorder=rec_p, process="plant")
     cbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "controller")[0], args.faults, "controller",

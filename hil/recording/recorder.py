@@ -123,6 +123,9 @@ class RecorderConfig:
     # Bytes of the preallocated ring the record calls pack into (touched once at start, so
     # resident memory does not creep up as it fills); ~6 s of a 1 kHz controller's records.
     ring_bytes: int = 8 << 20
+    # Live view: the writer process also serves every channel it writes over the Foxglove
+    # WebSocket protocol on 127.0.0.1:live_port (foxglove-sdk); None: off.
+    live_port: int | None = None
 
     def __post_init__(self) -> None:
         if self.chunk_size < 1024:
@@ -137,6 +140,8 @@ class RecorderConfig:
             raise ConfigError(f"Recorder hot_ship_records={self.hot_ship_records}: must be >= 1")
         if self.ship_interval_ms < 1:
             raise ConfigError(f"Recorder ship_interval_ms={self.ship_interval_ms}: must be >= 1")
+        if self.live_port is not None and not 0 < self.live_port < 65536:
+            raise ConfigError(f"Recorder live_port={self.live_port}: must be 1..65535")
         if self.ring_bytes < 64 * 1024:
             raise ConfigError(f"Recorder ring_bytes={self.ring_bytes}: must be >= 65536 bytes")
 
@@ -244,7 +249,7 @@ class Recorder:
         self._last_ship_ns = time.monotonic_ns()
         header_cfg = {k: getattr(cfg, k) for k in ("chunk_size", "flush_every_n", "flush_interval_ms",
                                                     "queue_max", "compression", "stats_interval_ms", "cpu", "writer_nice",
-                                                    "writer_idle")}
+                                                    "writer_idle", "live_port")}
         md = {str(n): {str(k): str(v) for k, v in e.items()} for n, e in (metadata or {}).items()}
         att = [(str(n), str(t), bytes(d)) for n, t, d in attachments]
         self._out.append((W.encode_message(("H", header_cfg, md, att)), -1))

@@ -48,7 +48,7 @@ import select
 import struct
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from mcap.writer import CompressionType, IndexType, Writer
@@ -174,6 +174,22 @@ class RecordWriter:
             self._writer.add_attachment(create_time=now, log_time=now, name=name,
                                         media_type=media_type, data=bytes(data))
         self._schema_ids: dict[tuple[str, Any], int] = {}
+        self._schema_of: dict[int, tuple[str, bytes]] = {}  # schema id -> name, JSON (live view)
+        # Live view (--live): the same messages, as written, to a Foxglove WebSocket server on
+        # 127.0.0.1 in this process (off the control path). `_add` writes and serves.
+        self._live: dict[int, Any] | None = None
+        self._live_server: Any = None
+        self._add: Callable[..., None] = self._writer.add_message
+        port = config.get("live_port")
+        if port is not None:
+            import foxglove
+
+            self._live_ctx = foxglove.Context()
+            self._live_server = foxglove.start_server(
+                name=f"hil {os.path.basename(path)}", host="127.0.0.1", port=int(port),
+                context=self._live_ctx)
+            self._live = {}
+            self._add = self._add_live
         self._topic_ids: dict[str, int] = {}
         self._frame_ids: dict[int, int] = {}  # FrameChannel.index -> mcap channel id
         self._frame_prefix: dict[int, bytes] = {}
@@ -196,12 +212,29 @@ class RecordWriter:
         if sid is None:
             sid = self._writer.register_schema(name, "jsonschema", S.schema_bytes(name, internals))
             self._schema_ids[key] = sid
+            self._schema_of[sid] = (name, S.schema_bytes(name, internals))
         return sid
+
+    def _channel(self, topic: str, sid: int, metadata: Mapping[str, str] | None = None) -> int:
+        cid = self._writer.register_channel(topic, "json", sid, dict(metadata or {}))
+        if self._live is not None:
+            import foxglove
+
+            name, data = self._schema_of[sid]
+            self._live[cid] = foxglove.Channel(topic, schema=foxglove.Schema(
+                name=name, encoding="jsonschema", data=data), message_encoding="json",
+                context=self._live_ctx)
+        return cid
+
+    def _add_live(self, cid: int, log_time: int, data: bytes, publish_time: int) -> None:
+        self._writer.add_message(cid, log_time, data, publish_time)
+        assert self._live is not None
+        self._live[cid].log(data, log_time=log_time)
 
     def _topic(self, topic: str, schema_name: str) -> int:
         cid = self._topic_ids.get(topic)
         if cid is None:
-            cid = self._writer.register_channel(topic, "json", self._schema(schema_name))
+            cid = self._channel(topic, self._schema(schema_name))
             self._topic_ids[topic] = cid
         return cid
 
@@ -211,13 +244,12 @@ class RecordWriter:
         cid = self._topic_ids.get(topic)
         if cid is None:
             names = tuple((k, len(v)) for k, v in ts.internals.items())
-            cid = self._writer.register_channel(topic, "json", self._schema(S.TASK_STATE, names))
+            cid = self._channel(topic, self._schema(S.TASK_STATE, names))
             self._topic_ids[topic] = cid
         return cid
 
     def write_records(self, records: Sequence[tuple[Any, ...]]) -> None:
-        w = self._writer
-        add = w.add_message
+        add = self._add
         ids = self._frame_ids
         prefix = self._frame_prefix
         n = 0
@@ -261,8 +293,8 @@ class RecordWriter:
                 add(self._topic(topic, schema_name), t, data, t)
             elif kind == CHANNEL:
                 _, idx, bus, direction, process = item
-                ids[idx] = w.register_channel(
-                    S.frame_topic(bus, direction, process), "json", self._schema(S.CAN_FRAME),
+                ids[idx] = self._channel(
+                    S.frame_topic(bus, direction, process), self._schema(S.CAN_FRAME),
                     {"bus": bus, "direction": direction, "process": process})
                 prefix[idx] = S.frame_prefix(bus, direction, process)
                 continue  # a declaration, not a record
@@ -272,7 +304,7 @@ class RecordWriter:
         self.written += n
 
     def _event(self, ev: S.Event) -> None:
-        add = self._writer.add_message
+        add = self._add
         add(self._topic(S.TOPIC_EVENTS, S.EVENT), ev.wall_ns, S.encode_dataclass(ev), ev.wall_ns)
         add(self._topic(S.TOPIC_LOG, S.FOXGLOVE_LOG), ev.wall_ns, S.encode_foxglove_log(ev), ev.wall_ns)
 
@@ -297,8 +329,8 @@ class RecordWriter:
     def write_stats(self) -> None:
         st = S.RecorderStats(time.monotonic_ns(), time.time_ns(), self.enqueued, self.written,
                              self.dropped, self.high_water, self.queue_max, self._file.tell(), self.flushes)
-        self._writer.add_message(self._topic(S.TOPIC_STATS, S.RECORDER_STATS), st.wall_ns,
-                                 S.encode_dataclass(st), st.wall_ns)
+        self._add(self._topic(S.TOPIC_STATS, S.RECORDER_STATS), st.wall_ns,
+                  S.encode_dataclass(st), st.wall_ns)
 
     def flush(self) -> None:
         """Finish the current chunk: it is on disk (page cache) now."""
@@ -310,6 +342,12 @@ class RecordWriter:
         self.report_overflow()
         self.write_stats()
         self._writer.finish()
+        self.stop_live()
+
+    def stop_live(self) -> None:
+        if self._live_server is not None:
+            self._live_server.stop()
+            self._live_server = None
 
     def close_file(self) -> None:
         self._file.close()
@@ -488,6 +526,7 @@ def serve(in_fd: int, status: mmap.mmap, path: str) -> int:
         writer.finish()
     # else: the producer died; everything it shipped is in finished chunks (flushed above),
     # the file stays without summary/footer like any crashed recording.
+    writer.stop_live()
     writer.close_file()
     publish()
     return 0
