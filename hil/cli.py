@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("hil.apps.demo", "the README's main job: scenario 4.1, IFTC, over Zenoh on loopback"),
     "report": ("hil.apps.report", "jitter, bus-load and control report of an MCAP recording"),
     "replay": ("hil.apps.replay", "replay a recording: --check against the controller, or --onto a bus"),
-    "export": ("hil.apps.export", "export an MCAP recording to candump / ASC / BLF, or import a candump log"),
+    "export": ("hil.apps.export", "export a recording to any python-can log format or a ROS 2 bag, or import a candump log"),
     "bench": ("hil.bench", "run every benchmark and write docs/performance.md"),
 }
 

@@ -26,14 +26,19 @@ from hil.options import RunOptions, add_option_flags
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="plane_4_1", help="scenario (default plane_4_1)")
-    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"),
+                        help="control law (default iftc)")
     parser.add_argument("--duration", type=float, default=None,
                         help="simulated seconds (default: the scenario's, 8 s for plane_4_1)")
     parser.add_argument("--transport", default="zenoh", choices=("zenoh", "virtual", "socketcan"),
                         help="default zenoh on loopback")
-    parser.add_argument("--layout", default="canfd_1bus")
-    parser.add_argument("--out", type=Path, default=Path("out/demo"))
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--layout", default="canfd_1bus",
+                        help="bus layout name (hil/data/layouts) or TOML path (default canfd_1bus)")
+    parser.add_argument("--out", type=Path, default=Path("out/demo"),
+                        help="output directory: recordings, plots, report (default out/demo)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario field, e.g. --set controller.k_p=600 (repeatable)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     add_option_flags(parser, "run")
     add_live_argument(parser)
 
@@ -44,7 +49,7 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     run_app.add_arguments(p)
     argv = [args.scenario, "--controller", args.controller, "--transport", args.transport,
-            "--layout", args.layout, "--out", str(args.out), "--progress"]
+            "--layout", args.layout, "--out", str(args.out)] + ([] if args.quiet else ["--progress"])
     for o in args.overrides:
         argv += ["--set", o]
     argv += RunOptions.from_args(args).to_argv("run")
@@ -73,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"hil demo: {sc.scenario.name} ({sc.scenario.duration_s:g} s at {sc.scenario.period_s * 1e3:g} ms), "
           f"{args.controller.upper()}, plant and controller processes over {args.transport}, "
           f"layout {args.layout}, {rargs.mode}", file=sys.stderr)
-    outcome = run_app.execute(rargs, show_progress=True)
+    outcome = run_app.execute(rargs, show_progress=not args.quiet)
     if outcome.returncode != 0:
         print(f"hil demo: the HIL run failed: {outcome.message}", file=sys.stderr)
         return outcome.returncode
@@ -82,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
     print("\nreference: the same scenario in the in-process closed loop ...", file=sys.stderr)
     t0 = time.perf_counter()
-    trace = run_one(sc, args.controller, progress=True)
+    trace = run_one(sc, args.controller, progress=not args.quiet)
     ref_s = time.perf_counter() - t0
     layout = load_layout(args.layout, check=False)
     try:
@@ -120,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         rp = argparse.ArgumentParser()
         report_app.add_arguments(rp)
         rc = report_app.run(rp.parse_args([str(outcome.out_dir / "controller.mcap"), "--out",
-                                           str(outcome.out_dir / "report")]))
+                                           str(outcome.out_dir / "report")] + (["-q"] if args.quiet else [])))
         report_note = f"; report: {outcome.out_dir / 'report'}" if rc == 0 else "; report failed"
     except ImportError:
         report_note = ""

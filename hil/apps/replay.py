@@ -38,6 +38,7 @@ from hil.analysis.replay import (
 )
 from hil.errors import ConfigError, RecordingError
 from hil.fieldbus.layout import load_layout
+from hil.progress import Progress
 from hil.recording.reader import open_recording
 from hil.scenario import CONTROLLER_KINDS, parse_overrides
 from hil.transport.batch import wait_for_peer
@@ -73,19 +74,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--fd", action="store_true", default=None,
                    help="open the bus as CAN FD (default: when any selected frame is FD)")
-    p.add_argument("--bitrate", type=int, default=None)
-    p.add_argument("--data-bitrate", type=int, default=None)
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--bitrate", type=int, default=None, help="nominal bit rate of the target bus, bit/s")
+    p.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data-phase bit rate, bit/s")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh target: listen on this loopback endpoint (repeatable)")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh target: connect to this loopback endpoint (repeatable)")
     p.add_argument("--wait-peer", type=float, default=5.0,
                    help="zenoh: wait up to this many seconds for a subscriber before playing")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
 
 def _progress(args: argparse.Namespace, what: str) -> Callable[[int, int], None]:
+    """hil.progress: a bar in a terminal, a line per 25 % in a log."""
+    bar = Progress(f"hil replay: {what}s", 0, unit=what)
+
     def say(done: int, total: int) -> None:
-        if not args.quiet:
-            print(f"hil replay: {what} {done}/{total}", file=sys.stderr)
+        bar.update_to(done, total)
+        if done >= total:
+            bar.close()
     return say
 
 

@@ -31,6 +31,7 @@ from typing import TextIO
 from hil.apps._common import add_run_arguments, check_live_port, setup_logging
 from hil.errors import ConfigError, HilError
 from hil.options import RunOptions, add_option_flags
+from hil.progress import Progress
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,8 @@ class RunOutcome:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser, per_process=False)
-    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"),
+                        help="control law (default iftc)")
     add_option_flags(parser, "run")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder for the MCAP files (default out/<scenario>_<controller>_<transport>)")
@@ -55,7 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "keeps its caches, hand-overs stay cheap), else both on CPU 0")
     parser.add_argument("--timeout", type=float, default=None,
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
-    parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
+    parser.add_argument("--progress", action="store_true",
+                        help="progress on stderr even when it is not a terminal (then one line per "
+                             "25 %%, no redraws)")
     # Per-process flags of `hil control` / `hil plant` that a supervisor of two processes
     # cannot honour as such: refused with what to use instead (check_refused), not ignored.
     for flag in ("--record", "--cpu"):
@@ -156,11 +160,8 @@ def _tail(path: Path, n: int = 12) -> str:
     return "\n".join(lines[-n:])
 
 
-_progress_state = {"tenth": -1}
-
-
-def _draw_progress(log_path: Path, t_start: float) -> None:
-    """Progress bar on stderr from the controller's last `progress k/N` line."""
+def _draw_progress(log_path: Path, bar: Progress) -> None:
+    """Progress (hil.progress) from the controller's last `progress k/N` line."""
     try:
         with open(log_path, "rb") as f:
             f.seek(0, os.SEEK_END)
@@ -168,29 +169,14 @@ def _draw_progress(log_path: Path, t_start: float) -> None:
             tail = f.read().decode(errors="replace").splitlines()
     except OSError:
         return
-    done = total = 0
     for line in reversed(tail):
         if line.startswith("progress "):
             try:
                 a, b = line.split()[1].split("/")
-                done, total = int(a), int(b)
+                bar.update_to(int(a), int(b))
             except ValueError:
                 continue
-            break
-    el = time.monotonic() - t_start
-    if not sys.stderr.isatty():
-        # A log, not a terminal: one line per 10 %, no carriage-return redraws.
-        tenth = 10 * done // total if total else -1
-        if tenth > _progress_state["tenth"]:
-            _progress_state["tenth"] = tenth
-            sys.stderr.write(f"control cycles {done}/{total} ({10 * tenth} %), {el:.1f} s\n")
-        return
-    if total:
-        fill = 30 * done // total
-        sys.stderr.write(f"\rcontrol cycles [{'#' * fill}{'.' * (30 - fill)}] {done}/{total} {el:5.1f} s")
-    else:
-        sys.stderr.write(f"\rstarting plant and controller ... {el:5.1f} s")
-    sys.stderr.flush()
+            return
 
 
 # long function: the supervisor: start both, watch, stop, collect; one sequence to read top-down.
@@ -238,7 +224,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
         procs = {"plant": plant, "controller": ctrl}
         t_start = time.monotonic()
         t_end = t_start + timeout
-        _progress_state["tenth"] = -1
+        bar = Progress("control cycles", 0, unit="cycles") if show_progress else None
         failed: str | None = None
         while True:
             rc_p, rc_c = plant.poll(), ctrl.poll()
@@ -269,11 +255,12 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
                     except subprocess.TimeoutExpired:
                         p.kill()
                 break
-            if show_progress:
-                _draw_progress(logs["controller"], t_start)
+            if bar is not None:
+                _draw_progress(logs["controller"], bar)
             time.sleep(0.1)
-    if show_progress:
-        _draw_progress(logs["controller"], t_start)
+    if bar is not None:
+        _draw_progress(logs["controller"], bar)
+        bar.close()
         if sys.stderr.isatty():
             sys.stderr.write("\n")
     rc_p, rc_c = plant.wait(), ctrl.wait()

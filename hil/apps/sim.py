@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from hil.analysis.metrics import RunMetrics, compute_metrics, csv_text, markdown
 from hil.errors import ConfigError
 from hil.model import ArmModel, load_arm
 from hil.plant.factory import make_plant
+from hil.progress import Progress
 from hil.scenario import (
     CONTROLLER_KINDS,
     Scenario,
@@ -43,28 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant", choices=("fmu", "py"), default="fmu",
                         help="fmu: the built FMU through fmpy (reference); py: the pure-Python plant")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
-
-
-class _Progress:
-    """A one-line text progress bar on stderr (redrawn at most every 1 %)."""
-
-    def __init__(self, label: str, total: int, width: int = 30) -> None:
-        self.label, self.total, self.width = label, total, width
-        self.last = -1
-        self.t0 = time.perf_counter()
-
-    def __call__(self, done: int) -> None:
-        pct = done * 100 // self.total
-        # Not a terminal (a log, CI): no per-percent redraws, one line at 25 % steps.
-        if pct == self.last or (not sys.stderr.isatty() and pct % 25 and done < self.total):
-            return
-        self.last = pct
-        fill = done * self.width // self.total
-        el = time.perf_counter() - self.t0
-        sys.stderr.write(f"\r{self.label:<28} [{'#' * fill}{'.' * (self.width - fill)}] {pct:3d}% {el:5.1f} s")
-        if done >= self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated seconds of every scenario (= --set scenario.duration_s=S; "
+                             "default: each scenario's own)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
 
 def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel | None = None,
@@ -77,11 +59,13 @@ def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel |
     controller = make_controller(kind, sc.controller, ctrl_arm, sc.scenario.period_s)
     sensors = SensorSuite.from_config(sc.sensors, arm)
     plant = make_plant(sc, arm, plant_kind)
-    bar = _Progress(f"{sc.scenario.name} / {kind}", sc.n_steps) if progress else None
+    bar = Progress(f"{sc.scenario.name} / {kind}", sc.n_steps, unit="steps") if progress else None
     try:
         return run_closed_loop(plant, controller, sensors, sc.environment, sc.scenario.period_s,  # type: ignore[arg-type]
                                sc.n_steps, progress=bar)
     finally:
+        if bar is not None:
+            bar.close()
         plant.close()  # type: ignore[attr-defined]
 
 
@@ -93,6 +77,10 @@ def metrics_of(sc: Scenario, kind: str, trace: Trace) -> RunMetrics:
 
 def run(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.overrides)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise ConfigError(f"--duration {args.duration}: must be > 0 s")
+        overrides = [*overrides, ("scenario.duration_s", str(args.duration))]
     names: Sequence[str] = args.scenarios or shipped_scenarios()
     scenarios = [load_scenario(n, overrides) for n in names]
     arm = load_arm()
@@ -105,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--controllers {args.controllers!r}: unknown {bad}; choose from {list(CONTROLLER_KINDS)}")
         traces: dict[str, Trace] = {}
         for kind in kinds:
-            tr = run_one(sc, kind, plant_kind=args.plant, arm=arm, progress=True)
+            tr = run_one(sc, kind, plant_kind=args.plant, arm=arm, progress=not args.quiet)
             traces[kind] = tr
             rows.append(metrics_of(sc, kind, tr))
         if not args.no_plots:
