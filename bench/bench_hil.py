@@ -116,6 +116,27 @@ def run(quick: bool = False) -> BenchReport:
             table.append(f"| lock-step, {name} | {speed:.2f} | {rtt.median_us:.0f} | {rtt.p99_us:.0f} | "
                          f"{rtt.p999_us:.0f} | {s.get('controller_peak_rss_mib', '')} / "
                          f"{s.get('plant_peak_rss_mib', '')} | {_growth(s)} |")
+        # --live (Foxglove WebSocket server in both writer processes, no viewer connected),
+        # beside the same placement without it, in the same run.
+        from hil.apps._common import check_live_port
+        from hil.errors import ConfigError
+
+        live = 18765
+        while True:
+            try:
+                check_live_port(live)
+                check_live_port(live + 1)
+                break
+            except ConfigError:
+                live += 2
+        s, _ = _run(Path(tmp) / "live", "--set", f"scenario.duration_s={dur_ls}", "--transport", "zenoh",
+                    "--cpus", "1,0", "--live", str(live))
+        live_speed = float(s["speed_x_real_time"])  # type: ignore[arg-type]
+        table.append(f"| lock-step, zenoh, plant CPU 1 / controller CPU 0, --live (no viewer) | "
+                     f"{live_speed:.2f} | | | | | |")
+        rows.append(BenchRow("lock-step over Zenoh, CPU 1 / 0, with --live (server up, no viewer)", live_speed,
+                             "x real time", baseline=speeds["zenoh, plant CPU 1 / controller CPU 0"],
+                             baseline_name="same placement without --live"))
         best_name = max((n for n in speeds if n.startswith("zenoh") and n != UNIVERSAL),
                         key=lambda n: speeds[n])
         best = speeds[best_name]
