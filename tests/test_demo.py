@@ -31,7 +31,10 @@ def test_demo_runs_and_reproduces_the_closed_loop(tmp_path: Path, arm_fmu_path: 
     assert "torque commands (0x6071)  identical, bit for bit" in text
     assert "joint positions (0x6064)  identical, bit for bit" in text
     assert "Traceback" not in text
-    assert len(list(out.glob("plane_4_1_*.png"))) == 5
+    assert len(list(out.glob("plane_4_1_*.png"))) == 6  # position, error, force, torques, overview, zoom
+    # Which metrics are which: the closed loop's on the true force, the report's on both.
+    assert "the TRUE contact force" in text
+    assert "measured (controller)" in text and "true (plant)" in text
     assert (out / "report" / "report.html").is_file()
     for name in ("controller.mcap", "plant.mcap"):
         rec = open_recording(out / name, strict=True)

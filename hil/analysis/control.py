@@ -175,11 +175,11 @@ def true_trace(trace: Trace, plant: Recording, sc: Scenario) -> tuple[Trace, str
     w = np.array([[d["force"]["x"], d["force"]["y"], d["force"]["z"], d["torque"]["x"],
                    d["torque"]["y"], d["torque"]["z"]] for d in wrenches[:n]], dtype=np.float64)
     p = trace.p_WE
-    used = "the contact force (/plant/wrench_true); tool point measured (no /plant/tf)"
+    used = "contact force (/plant/wrench_true); tool point measured (no /plant/tf)"
     tf = [m.data["translation"] for m in plant.iter_messages(["/plant/tf"])]
     if len(tf) >= n:
         p = np.array([[v["x"], v["y"], v["z"]] for v in tf[:n]], dtype=np.float64)
-        used = "the contact force (/plant/wrench_true) and tool point (/plant/tf)"
+        used = "contact force (/plant/wrench_true) and tool point (/plant/tf)"
     env = sc.environment
     pen = env.material_side * (p @ np.asarray(env.normal, dtype=np.float64) - trace.surface_pos_m)
     return dataclasses.replace(trace, wrench_W=w, p_WE=p, penetration_m=pen), used
