@@ -229,17 +229,19 @@ class PlantNode:
                 self.recorder.wrench(Wrench(mono, now_wall, "world",
                                             tuple(np.asarray(y.wrench_W).tolist())),
                                      topic="/plant/wrench_true")
-                # The tool pose (foxglove.FrameTransform world -> tool) and, ten times a
-                # second, the contact surface (foxglove.SceneUpdate) for Foxglove's 3D panel.
-                p_we = np.asarray(y.p_WE).tolist()
-                qw, qx, qy, qz = np.asarray(y.quat_WE).tolist()
-                self.recorder.frame_transform("/plant/tf", mono, now_wall, "world", "tool", p_we,
-                                              (qx, qy, qz, qw))
-                if self.k % 100 == 0:
-                    env = self.scenario.environment
-                    self.recorder.generic("/plant/surface", FOXGLOVE_SCENE_UPDATE, surface_scene_update(
-                        now_wall, env.normal, env.material_side, ek.surface_pos_m, p_we,
-                        ek.stiffness_n_m, ek.damping_n_s_m), now_wall)
+                self._record_scene(self.recorder, y, ek, mono, now_wall)
+
+    def _record_scene(self, rec: Recorder, y: Any, ek: Any, mono: int, now_wall: int) -> None:
+        """The tool pose (foxglove.FrameTransform world -> tool) every cycle and, ten times a
+        second, the contact surface (foxglove.SceneUpdate), for Foxglove's 3D panel."""
+        p_we = np.asarray(y.p_WE).tolist()
+        qw, qx, qy, qz = np.asarray(y.quat_WE).tolist()
+        rec.frame_transform("/plant/tf", mono, now_wall, "world", "tool", p_we, (qx, qy, qz, qw))
+        if self.k % 100 == 0:
+            env = self.scenario.environment
+            rec.generic("/plant/surface", FOXGLOVE_SCENE_UPDATE, surface_scene_update(
+                now_wall, env.normal, env.material_side, ek.surface_pos_m, p_we,
+                ek.stiffness_n_m, ek.damping_n_s_m), now_wall)
 
     def _release_times(self, out: Mapping[str, list[can.Message]]) -> list[tuple[int, str, can.Message]]:
         """When each reply frame would be delivered on a real bus, monotonic ns, in send order.
