@@ -28,6 +28,7 @@ def test_every_option_has_help(name: str) -> None:
     missing = [a.option_strings[0] if a.option_strings else a.dest for a in _actions(_parser(name))
                if not a.help]
     assert missing == [], f"hil {name}: options without help text: {missing}"
+    assert "usage: hil" in _parser(name).format_help()  # formats (a stray % would raise here)
 
 
 def test_shared_flags_mean_the_same() -> None:
