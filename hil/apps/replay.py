@@ -1,4 +1,4 @@
-"""`hil replay run.mcap`: closed-loop regression check (`--check`) or frame playback (`--to`).
+"""`hil replay run.mcap`: closed-loop regression check (`--check`) or frame playback (`--onto`).
 
 --check: rebuild the run's scenario from the recording's metadata (plus `--set`
 overrides), build the controller (the recording's "run" metadata names it; older
@@ -7,7 +7,7 @@ and compare its torque commands with the recorded ones. Identical: exit 0. Diffe
 a readable diff (first divergent cycle, joints, magnitudes, how many cycles) and exit 1.
 A user tests a controller change against a recording from real hardware this way.
 
---to CHANNEL: send the recorded frames of the chosen IDs / buses / direction onto a
+--onto CHANNEL: send the recorded frames of the chosen IDs / buses / direction onto a
 python-can bus (`--interface virtual|socketcan|zenoh|...`, or python-can's configuration)
 at the recorded pace (`--speed`) or `--stepped`, like canplayer; bounded by the
 recording's end, `--max-frames` and `--max-seconds`.
@@ -38,6 +38,7 @@ from hil.analysis.replay import (
 )
 from hil.errors import ConfigError, RecordingError
 from hil.fieldbus.layout import load_layout
+from hil.progress import Progress
 from hil.recording.reader import open_recording
 from hil.scenario import CONTROLLER_KINDS, parse_overrides
 from hil.transport.batch import wait_for_peer
@@ -49,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--check", action="store_true",
                       help="replay the recorded feedback through the controller and compare commands")
-    mode.add_argument("--to", metavar="CHANNEL", help="play recorded frames onto this bus channel")
+    mode.add_argument("--onto", metavar="CHANNEL",
+                      help="play recorded frames onto this bus channel (e.g. vcan0)")
     g = parser.add_argument_group("--check")
     g.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                    help="control law (default: the one the recording names; required if it names none)")
@@ -57,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="change the recorded scenario, e.g. --set controller.k_p=600 (repeatable)")
     g.add_argument("--layout", default=None, help="bus layout (default: the recording's)")
     g.add_argument("--json", type=Path, default=None, help="write the comparison as JSON here")
-    p = parser.add_argument_group("--to")
+    p = parser.add_argument_group("--onto")
     p.add_argument("--interface", default=None,
                    help="python-can interface: virtual, socketcan, zenoh, pcan, ... "
                         "(default: python-can's configuration, CAN_INTERFACE)")
@@ -72,19 +74,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--fd", action="store_true", default=None,
                    help="open the bus as CAN FD (default: when any selected frame is FD)")
-    p.add_argument("--bitrate", type=int, default=None)
-    p.add_argument("--data-bitrate", type=int, default=None)
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--bitrate", type=int, default=None, help="nominal bit rate of the target bus, bit/s")
+    p.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data-phase bit rate, bit/s")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh target: listen on this loopback endpoint (repeatable)")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh target: connect to this loopback endpoint (repeatable)")
     p.add_argument("--wait-peer", type=float, default=5.0,
                    help="zenoh: wait up to this many seconds for a subscriber before playing")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
 
 def _progress(args: argparse.Namespace, what: str) -> Callable[[int, int], None]:
+    """hil.progress: a bar in a terminal, a line per 25 % in a log."""
+    bar = Progress(f"hil replay: {what}s", 0, unit=what)
+
     def say(done: int, total: int) -> None:
-        if not args.quiet:
-            print(f"hil replay: {what} {done}/{total}", file=sys.stderr)
+        bar.update_to(done, total)
+        if done >= total:
+            bar.close()
     return say
 
 
@@ -156,11 +164,11 @@ def run_play(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.recording}: no recorded frames match --ids {args.ids or 'all'}, "
                           f"--bus {args.bus or 'all'}, --direction {args.direction}")
     fd = args.fd if args.fd is not None else any(f.msg.is_fd for f in frames)
-    spec = BusSpec(interface=args.interface, channel=args.to, bitrate=args.bitrate, fd=fd or None,
+    spec = BusSpec(interface=args.interface, channel=args.onto, bitrate=args.bitrate, fd=fd or None,
                    data_bitrate=args.data_bitrate,
                    zenoh_listen=tuple(args.zenoh_listen) if args.zenoh_listen else None,
                    zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None)
-    bus = open_bus(spec, where="--to")
+    bus = open_bus(spec, where="--onto")
     try:
         if args.wait_peer > 0:
             wait_for_peer(bus, args.wait_peer)
@@ -169,7 +177,7 @@ def run_play(args: argparse.Namespace) -> int:
                           progress=None if args.quiet else _progress(args, "frame"))
     finally:
         bus.shutdown()
-    print(f"played {res.sent} frames onto {args.interface or 'configured'}:{args.to} in {res.wall_s:.3f} s "
+    print(f"played {res.sent} frames onto {args.interface or 'configured'}:{args.onto} in {res.wall_s:.3f} s "
           f"(recorded span {res.recorded_span_s:.3f} s, "
           + ("stepped" if args.stepped else f"speed {args.speed:g}, max lag {res.max_lag_us:.0f} us")
           + f"); stopped by {res.stopped_by}"

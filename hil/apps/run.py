@@ -28,9 +28,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from hil.apps._common import add_run_arguments, setup_logging
+from hil.apps._common import add_run_arguments, check_live_port, setup_logging
 from hil.errors import ConfigError, HilError
 from hil.options import RunOptions, add_option_flags
+from hil.progress import Progress
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,8 @@ class RunOutcome:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser, per_process=False)
-    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"))
+    parser.add_argument("--controller", default="iftc", choices=("iftc", "ic", "avic"),
+                        help="control law (default iftc)")
     add_option_flags(parser, "run")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder for the MCAP files (default out/<scenario>_<controller>_<transport>)")
@@ -55,7 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "keeps its caches, hand-overs stay cheap), else both on CPU 0")
     parser.add_argument("--timeout", type=float, default=None,
                         help="kill both processes after this many seconds (default 120 + 40 x duration)")
-    parser.add_argument("--progress", action="store_true", help="progress bar even when stderr is not a terminal")
+    parser.add_argument("--progress", action="store_true",
+                        help="progress on stderr even when it is not a terminal (then one line per "
+                             "25 %%, no redraws)")
     # Per-process flags of `hil control` / `hil plant` that a supervisor of two processes
     # cannot honour as such: refused with what to use instead (check_refused), not ignored.
     for flag in ("--record", "--cpu"):
@@ -99,6 +103,16 @@ def placement(args: argparse.Namespace) -> tuple[int | None, int | None, int | N
 def describe_placement(cpu_p: int | None, cpu_c: int | None, pm: int | None) -> str:
     where = "unpinned" if cpu_p is None else f"plant CPU {cpu_p}, controller CPU {cpu_c}"
     return where + ("" if pm is None else f", PM QoS {pm} us")
+
+
+def live_ports(args: argparse.Namespace) -> tuple[int | None, int | None]:
+    """--live PORT of hil run: the controller's recording on PORT, the plant's on PORT+1."""
+    if args.live is None:
+        return None, None
+    if args.no_record:
+        raise ConfigError(f"--live {args.live}: the live view serves the recordings' channels; "
+                          "drop --no-record")
+    return args.live, args.live + 1
 
 
 def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
@@ -146,11 +160,8 @@ def _tail(path: Path, n: int = 12) -> str:
     return "\n".join(lines[-n:])
 
 
-_progress_state = {"tenth": -1}
-
-
-def _draw_progress(log_path: Path, t_start: float) -> None:
-    """Progress bar on stderr from the controller's last `progress k/N` line."""
+def _draw_progress(log_path: Path, bar: Progress) -> None:
+    """Progress (hil.progress) from the controller's last `progress k/N` line."""
     try:
         with open(log_path, "rb") as f:
             f.seek(0, os.SEEK_END)
@@ -158,29 +169,14 @@ def _draw_progress(log_path: Path, t_start: float) -> None:
             tail = f.read().decode(errors="replace").splitlines()
     except OSError:
         return
-    done = total = 0
     for line in reversed(tail):
         if line.startswith("progress "):
             try:
                 a, b = line.split()[1].split("/")
-                done, total = int(a), int(b)
+                bar.update_to(int(a), int(b))
             except ValueError:
                 continue
-            break
-    el = time.monotonic() - t_start
-    if not sys.stderr.isatty():
-        # A log, not a terminal: one line per 10 %, no carriage-return redraws.
-        tenth = 10 * done // total if total else -1
-        if tenth > _progress_state["tenth"]:
-            _progress_state["tenth"] = tenth
-            sys.stderr.write(f"control cycles {done}/{total} ({10 * tenth} %), {el:.1f} s\n")
-        return
-    if total:
-        fill = 30 * done // total
-        sys.stderr.write(f"\rcontrol cycles [{'#' * fill}{'.' * (30 - fill)}] {done}/{total} {el:5.1f} s")
-    else:
-        sys.stderr.write(f"\rstarting plant and controller ... {el:5.1f} s")
-    sys.stderr.flush()
+            return
 
 
 # long function: the supervisor: start both, watch, stop, collect; one sequence to read top-down.
@@ -207,6 +203,12 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
     if not args.no_record:
         plant_argv += ["--record", str(out / "plant.mcap")]
         ctrl_argv += ["--record", str(out / "controller.mcap")]
+    live_c, live_p = live_ports(args)
+    if live_c is not None and live_p is not None:
+        check_live_port(live_c)
+        check_live_port(live_p)
+        ctrl_argv += ["--live", str(live_c)]
+        plant_argv += ["--live", str(live_p)]
     if cpu_p is not None:
         plant_argv += ["--cpu", str(cpu_p)]
     if cpu_c is not None:
@@ -222,7 +224,7 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
         procs = {"plant": plant, "controller": ctrl}
         t_start = time.monotonic()
         t_end = t_start + timeout
-        _progress_state["tenth"] = -1
+        bar = Progress("control cycles", 0, unit="cycles") if show_progress else None
         failed: str | None = None
         while True:
             rc_p, rc_c = plant.poll(), ctrl.poll()
@@ -253,11 +255,12 @@ def run_processes(args: argparse.Namespace, show_progress: bool = False) -> RunO
                     except subprocess.TimeoutExpired:
                         p.kill()
                 break
-            if show_progress:
-                _draw_progress(logs["controller"], t_start)
+            if bar is not None:
+                _draw_progress(logs["controller"], bar)
             time.sleep(0.1)
-    if show_progress:
-        _draw_progress(logs["controller"], t_start)
+    if bar is not None:
+        _draw_progress(logs["controller"], bar)
+        bar.close()
         if sys.stderr.isatty():
             sys.stderr.write("\n")
     rc_p, rc_c = plant.wait(), ctrl.wait()
@@ -313,8 +316,11 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
         raise ConfigError(f"{', '.join(f for f, on in threads.items() if on)}: not for --transport "
                           "virtual, which runs both nodes as threads of this process (use zenoh)")
     plant = make_fmu_plant(sc, arm, opts.fmu)
-    rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant")
-    rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args, "controller")
+    live_c, live_p = live_ports(args)
+    rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant",
+                                                      live_port=live_p)
+    rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args,
+                                                      "controller", live_port=live_c)
     pbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "plant")[0], args.faults, "plant", rec_p),
                   recorder=rec_p, process="plant")
     cbus = BusSet(wrap_faults(open_layout_buses(layout, tc, "controller")[0], args.faults, "controller",
