@@ -135,7 +135,7 @@ def wire_cycles(rec: Recording, layout: Layout, process: str | None = None) -> W
             cur["complete"] = len(seen) >= expected
         per_bus.append({
             "joints": np.asarray(b.joints),
-            **{key: np.asarray([r[key] for r in rows], dtype=np.int64).reshape(len(rows), -1)
+            **{key: np.asarray([r[key] for r in rows], dtype=np.int64).reshape(len(rows), n)
                for key in ("cw", "tq", "sw", "pos", "vel", "ta")},
             "ft": np.asarray([r["ft"] for r in rows], dtype=np.int64).reshape(len(rows), 6),
             "t": np.asarray([r["t"] for r in rows], dtype=np.int64),
