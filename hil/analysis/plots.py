@@ -34,6 +34,12 @@ def timing_histograms(t: ControllerTiming, path: Path, bins: int = 60) -> Path:
               (t.latency, t.latency_ns), (t.compute, t.compute_ns)]
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5))
     for ax, (d, v) in zip(axes.ravel(), series, strict=True):
+        if not d.n:  # e.g. the wake-up error of a lock-step run: there is no schedule
+            ax.set_title(d.name, fontsize=10)
+            ax.text(0.5, 0.5, f"no samples ({t.mode})", ha="center", va="center",
+                    transform=ax.transAxes)
+            ax.set_axis_off()
+            continue
         counts, edges = histogram(np.asarray(v) * 1e-3, bins)
         ax.stairs(counts, edges, fill=True, alpha=0.7)
         ax.set_yscale("log" if counts.max(initial=0) > 0 else "linear")
@@ -85,16 +91,23 @@ def bus_time(loads: Sequence[BusLoadStats], path: Path) -> Path:
 
 
 def control_signals(tr: Trace, path: Path, *, normal: Sequence[float], side: int,
-                    desired_force_n: float, band_n: float) -> Path:
+                    desired_force_n: float, band_n: float, truth: Trace | None = None) -> Path:
+    """Force, penetration and torques as the controller saw them; `truth` (the plant's
+    file): its contact force and penetration drawn beside them."""
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
     f = contact_force_n(tr, normal, side)
     axes[0].plot(tr.t_s, f, lw=0.7, label="F measured (controller's F/T)")
+    if truth is not None:
+        axes[0].plot(truth.t_s, contact_force_n(truth, normal, side), lw=0.7, ls="--",
+                     label="F true (plant)")
+        axes[1].plot(truth.t_s, truth.penetration_m * 1e3, lw=0.7, ls="--",
+                     label="penetration d true (plant)")
     axes[0].axhline(desired_force_n, color="k", lw=0.8, label="F_d")
     axes[0].axhspan(desired_force_n - band_n, desired_force_n + band_n, color="k", alpha=0.1,
                     label=f"settling band +-{band_n:.2f} N")
     axes[0].set_ylabel("contact force [N]")
     axes[0].legend(fontsize=8)
-    axes[1].plot(tr.t_s, tr.penetration_m * 1e3, lw=0.8, label="penetration d (X vs x_e)")
+    axes[1].plot(tr.t_s, tr.penetration_m * 1e3, lw=0.8, label="penetration d measured (X vs x_e)")
     axes[1].set_ylabel("penetration [mm]")
     axes[1].legend(fontsize=8)
     for j in range(3):

@@ -114,6 +114,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     metrics: RunMetrics | None = None
     metrics_true: RunMetrics | None = None
     trace: Trace | None = None
+    trace_true: Trace | None = None
     kind = controller or info.controller or "?"
     if info.scenario is None:
         m_note = "no scenario in the metadata: no control metrics"
@@ -132,6 +133,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
                 say("control metrics from the plant's truth")
                 got = true_trace(trace, prec, info.scenario)
                 if got is not None:
+                    trace_true = got[0]
                     metrics_true = control_metrics(got[0], info.scenario, kind, measured=False)
                     m_note += (f". true: the plant's {got[1]} from {pp}, settling = "
                                f"{metrics_true.settling_definition}")
@@ -156,7 +158,7 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
     notes[:0] = head
     return Report(str(path), rec.report, info, ct, str(pp) if pp is not None and pt else None,
                   plant_read, pt, loads, metrics, m_note, events, dropped, tuple(notes),
-                  time.perf_counter() - t_start, trace, metrics_true)
+                  time.perf_counter() - t_start, trace, metrics_true, trace_true)
 
 
 # ----------------------------------------------------------------------------- output
@@ -259,7 +261,8 @@ def write_report(r: Report, out_dir: str | Path, *, plots: bool = True,
             env = r.info.scenario.environment
             images.append(("Control signals", P.control_signals(
                 r.trace, out / "control.png", normal=env.normal, side=env.material_side,
-                desired_force_n=r.metrics.desired_force_n, band_n=r.metrics.band_n)))
+                desired_force_n=r.metrics.desired_force_n, band_n=r.metrics.band_n,
+                truth=r.trace_true)))
     js = out / "report.json"
     js.write_text(json.dumps(report_json(r), indent=1))
     page = out / "report.html"

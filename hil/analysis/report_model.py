@@ -34,6 +34,7 @@ class Report:
     elapsed_s: float
     trace: Trace | None = field(default=None, repr=False)
     metrics_true: RunMetrics | None = None  # the same from the plant's truth, if its file is here
+    trace_true: Trace | None = field(default=None, repr=False)
 
     @property
     def truncated(self) -> bool:
