@@ -168,7 +168,9 @@ def run(quick: bool = False) -> BenchReport:
         # counted), the run stops only after 20 cycles without feedback. Side by side: the
         # kernel's idle states as they are, and PM QoS 0 us (idle CPUs poll, as cyclictest
         # asks); the goals are judged on the second, the documented real-time set-up.
-        for label, extra in (("default CPU idle", ()), ("PM QoS 0 us", ("--cpu-dma-latency-us", "0"))):
+        # The third: the documented set-up with --live (server up, no viewer), side by side.
+        for label, extra in (("default CPU idle", ()), ("PM QoS 0 us", ("--cpu-dma-latency-us", "0")),
+                             ("PM QoS 0 us, --live", ("--cpu-dma-latency-us", "0", "--live", str(live)))):
             s, mcap = _run(Path(tmp) / f"rt{len(table)}", "--set", f"scenario.duration_s={dur_rt}",
                            "--transport", "zenoh", "--mode", "realtime", "--fifo", "80", "--cpus", "1,0",
                            "--watchdog-cycles", "20", *extra, allow_stop=True)
@@ -176,7 +178,7 @@ def run(quick: bool = False) -> BenchReport:
             cycles = int(s.get("cycles", 0))  # type: ignore[call-overload]
             overruns = int(s.get("overruns", 0))  # type: ignore[call-overload]
             missing = int(s.get("missing_feedback_cycles", 0))  # type: ignore[call-overload]
-            goal = bool(extra)
+            goal = label == "PM QoS 0 us"
             rows.append(BenchRow(f"real time 1 kHz over Zenoh, {label}, {dur_rt:g} s: wake-up jitter p99",
                                  jit.p99_us, "us", goal="< 100" if goal else "",
                                  met=(jit.p99_us < 100.0) if goal else None))
