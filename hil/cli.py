@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 from collections.abc import Sequence
 
 from hil.errors import HilError
+
+FAST_EXIT = ("plant", "control")
 
 # name -> (module, one-line help). Kept explicit on purpose: no scanning of packages.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -64,13 +68,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     module.add_arguments(sub_parser)
     args = sub_parser.parse_args(args_in[1:])
     try:
-        return int(module.run(args))
+        rc = int(module.run(args))
     except HilError as exc:
         print(f"hil {name}: error: {exc}", file=sys.stderr)
-        return 2
+        rc = 2
     except KeyboardInterrupt:
         print(f"hil {name}: interrupted", file=sys.stderr)
-        return 130
+        rc = 130
+    if name in FAST_EXIT and argv is None:
+        # The node processes of `hil run` have closed their buses, session and recording:
+        # skip the interpreter's teardown (0.7 s here, Zenoh's runtime threads), so the
+        # supervisor returns soon after a child's death.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        logging.shutdown()
+        os._exit(rc)
+    return rc
 
 
 if __name__ == "__main__":

@@ -33,12 +33,16 @@ class RunOptions:
 
     # controller process
     mode: Mode = "lockstep"
-    feedback_timeout_s: float = 5.0
+    # Watchdog defaults (docs/reliability.md measures them): a killed or frozen controller
+    # faults the drives on heartbeat loss within consumer_heartbeat_ms, a killed or frozen
+    # plant stops the controller after feedback_timeout_s, both inside 100 ms (`hil run`
+    # schedules the nodes SCHED_FIFO 1 in lock-step so that other programs cannot trip them).
+    feedback_timeout_s: float = 0.09
     boot_timeout_s: float = 30.0
     sdo_timeout_s: float = 2.0
     watchdog_cycles: int | None = None  # None: the scenario's safety.watchdog_cycles
-    heartbeat_ms: int = 50
-    consumer_heartbeat_ms: int = 500
+    heartbeat_ms: int = 10
+    consumer_heartbeat_ms: int = 90
     fifo_priority: int | None = None
     mlockall: bool = False
     # plant process

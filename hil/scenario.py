@@ -16,16 +16,27 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from hil.config import bounds, build, read_toml
 from hil.errors import ConfigError
+from hil.transport.faults import FaultPlan
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 CONTROLLER_KINDS = ("ic", "avic", "iftc")
+
+# Fields of ControllerConfig the loader computes; a TOML file sets them through [task]/[environment].
+_DERIVED = {"derived": "set [task] desired_force_n / ref_depth_m and [environment] surface_* instead"}
+
+# Bounds on a run's length (a typo like duration_s = 1e12 must not start a run that cannot
+# end, nor allocate per-cycle arrays that do not fit in memory; period_s = 1e-300 is no period).
+MIN_PERIOD_S = 1e-5
+MAX_DURATION_S = 3600.0
+MAX_CYCLES = 2_000_000
+
 
 def _six(value: float) -> tuple[float, ...]:
     return (value,) * 6
@@ -65,12 +76,13 @@ class ControllerConfig:
     # AVIC adaptation rate [1]: stable iff sigma / L < B_d / M_d (with an ideal inner loop).
     sigma: float = 0.01
     # Derived by the scenario loader from [task] and [environment] (not settable in [controller]):
-    f_d_w: tuple[float, ...] = (0.0, -10.0, 0.0, 0.0, 0.0, 0.0)  # desired F_e, world [N, N.m]
+    f_d_w: tuple[float, ...] = field(default=(0.0, -10.0, 0.0, 0.0, 0.0, 0.0),
+                                     metadata=_DERIVED)  # desired F_e, world [N, N.m]
     # X_d along each force axis: offset + rate t + amp sin(omega t); other axes hold X(0).
-    ref_offset_m: float = -0.140
-    ref_rate_m_s: float = 0.0
-    ref_amp_m: float = 0.0
-    ref_omega_rad_s: float = 0.0
+    ref_offset_m: float = field(default=-0.140, metadata=_DERIVED)
+    ref_rate_m_s: float = field(default=0.0, metadata=_DERIVED)
+    ref_amp_m: float = field(default=0.0, metadata=_DERIVED)
+    ref_omega_rad_s: float = field(default=0.0, metadata=_DERIVED)
 
     def __post_init__(self) -> None:
         for name in ("m_d_kg", "b_d_ns_m", "k_d_n_m", "k_p", "k_b", "f_d_w"):
@@ -109,8 +121,18 @@ class ScenarioInfo:
     def __post_init__(self) -> None:
         if not (self.period_s > 0.0 and self.duration_s > 0.0):
             raise ConfigError("scenario.period_s and scenario.duration_s must be > 0")
+        if not self.period_s >= MIN_PERIOD_S:
+            raise ConfigError(f"scenario.period_s = {self.period_s:g}: must be >= {MIN_PERIOD_S:g} s "
+                              "(the bound MIN_PERIOD_S; a CAN cycle cannot be shorter)")
+        if not self.duration_s <= MAX_DURATION_S:
+            raise ConfigError(f"scenario.duration_s = {self.duration_s:g}: must be <= "
+                              f"{MAX_DURATION_S:g} s (the bound MAX_DURATION_S); split longer runs")
         if self.duration_s < self.period_s:
             raise ConfigError("scenario.duration_s must be at least one period_s")
+        n = round(self.duration_s / self.period_s)
+        if n > MAX_CYCLES:
+            raise ConfigError(f"scenario.duration_s / period_s = {n} cycles: more than the bound "
+                              f"MAX_CYCLES = {MAX_CYCLES}; shorten the run or lengthen the period")
 
 
 @dataclass(frozen=True)
@@ -253,10 +275,12 @@ class FtConfig:
     noise_force_n: float = 0.05  # Gaussian std per force axis
     noise_torque_nm: float = 0.002
     bias: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # N, N.m, added before quantization
-    seed: int = 1
+    seed: int = field(default=1, metadata=bounds(ge=0, le=2**63 - 1, why="a seed of numpy's generator"))
 
     def __post_init__(self) -> None:
         _check_len("sensors.ft.bias", self.bias, 6)
+        if not 0 <= self.seed < 2**63:
+            raise ConfigError(f"sensors.ft.seed = {self.seed}: must be in 0..2**63-1 (numpy's generator)")
         if not (self.counts_per_n > 0.0 and self.counts_per_nm > 0.0):
             raise ConfigError("sensors.ft.counts_per_n and counts_per_nm must be > 0")
         if self.noise_force_n < 0.0 or self.noise_torque_nm < 0.0:
@@ -312,6 +336,9 @@ class Scenario:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     run: RunConfig = field(default_factory=RunConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    # The run's fault plan (docs/faults.md); `hil run --faults FILE` replaces it.
+    faults: FaultPlan = field(default_factory=FaultPlan,
+                              metadata={"loader": FaultPlan.from_mapping})
 
     @property
     def n_steps(self) -> int:
@@ -322,8 +349,6 @@ class Scenario:
         return (0.0, *self.environment.stiffness_switch_s)
 
 
-# Fields of ControllerConfig the loader computes; a TOML file sets them through [task]/[environment].
-_DERIVED = ("f_d_w", "ref_offset_m", "ref_rate_m_s", "ref_amp_m", "ref_omega_rad_s")
 
 
 def _check_len(name: str, value: Sequence[Any], n: int) -> None:
@@ -331,67 +356,8 @@ def _check_len(name: str, value: Sequence[Any], n: int) -> None:
         raise ConfigError(f"{name} has {len(value)} entries, needs {n}")
 
 
-def _convert(path: str, value: Any, tp: Any, default: Any) -> Any:
-    """Check `value` (from TOML) against the annotation `tp`; return it in the field's type."""
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{path} must be a table, got {type(value).__name__} {value!r}")
-        return _build(tp, value, path)
-    if origin is Literal:
-        choices = typing.get_args(tp)
-        if value not in choices:
-            raise ConfigError(f"{path} = {value!r}: choose one of {list(choices)}")
-        return value
-    if origin is tuple:
-        item_tp = typing.get_args(tp)[0]
-        if isinstance(value, int | float) and not isinstance(value, bool) and item_tp is float:
-            n = len(default) if default else 6
-            value = [value] * n  # a scalar gain means "the same on every axis"
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{path} must be a list of {item_tp.__name__}, got {value!r}")
-        return tuple(_convert(f"{path}[{i}]", v, item_tp, None) for i, v in enumerate(value))
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{path} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{path} must be finite, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"{path}: unsupported schema type {tp}")
-
-
 def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        full = f"{path}.{key}" if path else key
-        if key not in fields:
-            raise ConfigError(f"unknown key {full!r}; valid keys here: {sorted(fields)}")
-        if cls is ControllerConfig and key in _DERIVED:
-            raise ConfigError(f"{full} is derived: set [task] desired_force_n / ref_depth_m and "
-                              "[environment] surface_* instead")
-        f = fields[key]
-        default = f.default if f.default is not dataclasses.MISSING else None
-        kwargs[key] = _convert(full, value, hints[key], default)
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{path or 'scenario'}: {exc}") from exc
+    return build(cls, data, path)
 
 
 def _set_dotted(data: dict[str, Any], dotted: str, raw: str) -> None:
@@ -459,10 +425,7 @@ def load_scenario(path_or_name: str | Path, overrides: Sequence[tuple[str, str]]
             raise ConfigError(f"scenario {path_or_name!r}: no such file and no shipped scenario of that "
                               f"name; shipped: {shipped_scenarios()}")
         path = candidate
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    data = read_toml(path, "scenario")
     try:
         return scenario_from_dict(data, overrides)
     except ConfigError as exc:

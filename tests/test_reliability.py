@@ -137,19 +137,16 @@ def test_sigkill_of_the_controller_faults_every_drive_on_heartbeat_loss(out_root
 @pytest.mark.slow
 @pytest.mark.zenoh
 def test_short_soak_reports_memory_overruns_and_frame_loss(tmp_path: Path, arm_fmu_path: Path) -> None:
+    """The 30 s version of `tools/reliability.py --soak 10`, with its fault plan."""
     del arm_fmu_path
-    res = R.soak(20 / 60, tmp_path)
+    res = R.soak(30 / 60, tmp_path)
     assert res.recordings_ok
     assert res.cycles > 0
     assert res.controller_peak_rss_mib > 0 and res.plant_peak_rss_mib > 0
-    # Real time on this shared 2-vCPU VM is not always stable for 20 s (docs/reliability.md):
-    # the soak must then end in a clean, reported safe stop, with nothing lost before it.
+    # Nothing lost controller -> plant (after a safe stop the plant ends on the NMT stop:
+    # the controller's last few frames find nobody, R.soak allows 8).
+    assert res.lost_ctrl_to_plant <= (0 if res.returncode == 0 else 8)
+    # Every injected fault tolerated (the run completes) or a safe stop after the first one.
+    assert res.ok, res.verdict
     if res.returncode == 0:
-        assert res.frames_ctrl_to_plant > 20_000 and res.frames_plant_to_ctrl > 100_000
-        assert res.lost_ctrl_to_plant == 0
-        # The counts are whole-file totals: the plant's boot-up and last heartbeats go out while
-        # the controller is not yet / no longer listening (tens of frames, outside the run).
-        assert res.lost_plant_to_ctrl <= max(100, res.frames_plant_to_ctrl // 1000)
-    else:
-        assert res.returncode == 3 and "SAFE STOP" in res.message, res.message
-        assert res.lost_ctrl_to_plant == 0
+        assert res.faults_injected.get("drop", 0) > 0, res.faults_injected  # the plan ran

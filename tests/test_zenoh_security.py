@@ -174,3 +174,69 @@ def test_tls_through_a_config_file(pki: Path, tmp_path: Path) -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def _tls_file(pki: Path, d: Path, ident: str, ca: str = "hil-ca") -> Path:
+    tls = (f'root_ca_certificate: "{pki / (ca + ".pem")}", enable_mtls: true, '
+           f'listen_certificate: "{pki / (ident + ".pem")}", '
+           f'listen_private_key: "{pki / (ident + ".key")}", '
+           f'connect_certificate: "{pki / (ident + ".pem")}", '
+           f'connect_private_key: "{pki / (ident + ".key")}"')
+    f = d / f"{ident}.json5"
+    f.write_text("{ mode: 'peer', transport: { link: { tls: { " + tls + " } } } }")
+    return f
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_mtls_through_hil_run_and_a_rogue_client_delivers_nothing(pki: Path, tmp_path: Path) -> None:
+    """`hil run --zenoh-config FILE --endpoint tls/...`: the plant listens, the controller
+    connects, both with the file's mTLS identity; the run completes. A client whose
+    certificate another CA signed gets no session, and none of its frames reach the plant."""
+    import subprocess
+    import sys
+
+    from hil.recording.reader import open_recording
+
+    root = Path(__file__).resolve().parent.parent
+    port = free_tcp_port()
+    ep = f"tls/127.0.0.1:{port}"
+    prefix = f"hil/can/tls{time.monotonic_ns()}"
+    out = tmp_path / "out"
+    run = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "plane_4_1", "--out", str(out),
+                            "--set", "scenario.duration_s=2", "--zenoh-config",
+                            str(_tls_file(pki, tmp_path, "hil-plant")), "--endpoint", ep,
+                            "--key-prefix", prefix],
+                           cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sent = 0
+    try:
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end and run.poll() is None:
+            log = out / "controller.log"
+            if log.is_file() and "progress " in log.read_text():
+                break
+            time.sleep(0.05)
+        rogue_cfg = zenoh_config(connect=[ep], tls_root_ca=pki / "hil-ca.pem",
+                                 tls_cert=pki / "rogue.pem", tls_key=pki / "rogue.key", mtls=True)
+        try:
+            session = zenoh.open(rogue_cfg)
+        except zenoh.ZError:
+            session = None  # refused outright: nothing can be sent
+        if session is not None:
+            bus = ZenohBus(channel="can0", session=session, key_prefix=prefix, fd=True)
+            for _ in range(10):
+                bus.send(pdo.encode_fd_command([(0x0F, 1000)] * 6))
+                sent += 1
+            bus.shutdown()
+            session.close()
+        _, err = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 0, err
+    prec = open_recording(out / "plant.mcap")
+    rogue = [f for f in prec.iter_frames(process="plant") if f.direction == "rx"
+             and f.msg.arbitration_id == pdo.FD_COMMAND_ID and bytes(f.msg.data[2:4]) == b"\xe8\x03"]
+    assert rogue == []
+    assert not [e for e in prec.events() if e.kind == "stranger_frames"]  # it never got in

@@ -55,6 +55,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from hil.analysis.wirelog import control_view, wire_cycles  # noqa: E402
+from hil.apps._common import CONSUMER_HEARTBEAT_MS as DEFAULT_CONSUMER_HEARTBEAT_MS  # noqa: E402
+from hil.apps._common import FEEDBACK_TIMEOUT_S as DEFAULT_FEEDBACK_TIMEOUT_S  # noqa: E402
+from hil.apps._common import HEARTBEAT_MS as DEFAULT_HEARTBEAT_MS  # noqa: E402
 from hil.errors import ConfigError, HilError, RecordingError  # noqa: E402
 from hil.fieldbus import pdo  # noqa: E402
 from hil.fieldbus.cia402 import CW_QUICK_STOP, State, state_from_statusword  # noqa: E402
@@ -66,17 +69,20 @@ SCENARIO = "plane_4_1"
 PERIOD_MS = 1.0  # plane_4_1's control period
 FAULT_CYCLE = 300
 DURATION_S = 0.6
-FEEDBACK_TIMEOUT_S = 0.05
+# The shipped watchdog defaults of `hil run` (two processes); the bus-fault rows run in
+# one process (virtual bus) and are given the same values explicitly.
+FEEDBACK_TIMEOUT_S = DEFAULT_FEEDBACK_TIMEOUT_S
 SEED = 7
-HEARTBEAT_MS = 10
-CONSUMER_HEARTBEAT_MS = 100
+HEARTBEAT_MS = DEFAULT_HEARTBEAT_MS
+CONSUMER_HEARTBEAT_MS = DEFAULT_CONSUMER_HEARTBEAT_MS
 SYNC_TIMEOUT_MS = 20
 RPDO_TIMEOUT_SYNCS = 3
 GOAL = ("every listed fault is detected and the arm is torque-off or in quick stop within "
         "3 control periods of the watchdog's limit; nothing recorded before the fault is lost")
 GRACE_PERIODS = 3
+RETURN_GOAL_S = 2.0  # `hil run` returns within this of a child's death
 
-ProcessFault = Literal["kill_controller", "kill_plant", "stop_controller", "stop_plant"]
+ProcessFault = Literal["kill_controller", "kill_plant", "stop_controller", "stop_plant", "term_run"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,7 @@ class FaultCase:
     limit_unit: Literal["cycles", "ms"] = "cycles"
     limit_text: str = "checked every cycle"
     quick: bool = False  # part of --quick (and of the CI test)
+    tuned: str = ""  # the non-default settings of this row ("" = the shipped defaults)
 
 
 @dataclass
@@ -127,8 +134,9 @@ class Row:
     why_not: str = ""
     wall_s: float = 0.0
     bit_exact: bool | None = None  # tolerated faults: commands identical to a clean run's
-    spurious: bool = False  # the run stopped before the fault (a false trip)
-    attempts: int = 1
+    spurious: bool = False  # the run stopped before the fault (a false trip: a failure)
+    return_s: float | None = None  # process faults: `hil run` returned this long after the signal
+    orphans: int | None = None  # process faults: children of `hil run` alive after it returned
 
 
 def _rule(kind: str, direction: str, **kw: Any) -> str:
@@ -141,13 +149,14 @@ def _rule(kind: str, direction: str, **kw: Any) -> str:
             return "[" + ", ".join(val(x) for x in v) + "]"
         return str(v)
 
-    lines = ["[[{proc}.rule]]", f'kind = "{kind}"', f'direction = "{direction}"']
+    lines = ["[[faults.rule]]", 'process = "{proc}"', f'kind = "{kind}"', f'direction = "{direction}"']
     lines += [f"{k} = {val(v)}" for k, v in kw.items()]
     return "\n".join(lines)
 
 
 def _plan(proc: str, rule: str, seed: int = SEED) -> str:
-    return f"[{proc}]\nseed = {seed}\n\n" + rule.replace("{proc}", proc) + "\n"
+    """A `--faults` file (docs/faults.md): one rule, injected on `proc`'s buses."""
+    return f"[faults]\nseed = {seed}\n\n" + rule.replace("{proc}", proc) + "\n"
 
 
 class _OneFrameBus(can.BusABC):
@@ -174,7 +183,7 @@ def corrupt_seed(byte_positions: Sequence[int], frame: can.Message, rule_toml: s
     The first matching frame of a run sees the same fresh generator, so the same bytes."""
     preview = re.sub(r"start_cycle = \d+\n?", "", rule_toml)
     for seed in range(1000):
-        plan = FaultPlan.from_toml(_plan(proc, preview, seed), table=proc)
+        plan = FaultPlan.from_toml(_plan(proc, preview, seed))
         fb = FaultyBus(_OneFrameBus(frame), plan, name="preview")
         out = fb.recv(0.0)
         fb.shutdown()
@@ -204,13 +213,14 @@ def fault_cases(feedback_timeout_s: float = FEEDBACK_TIMEOUT_S) -> list[FaultCas
         FaultCase("rpdo_drop_x3", "RPDO drop x3 (drive 1), plant rx, rpdo timeout 3 SYNCs",
                   _plan(p, _rule("drop", "rx", ids=[0x201], burst=3, start_cycle=FAULT_CYCLE,
                                  duration_cycles=3)),
-                  layout="classical_3bus",
+                  layout="classical_3bus", tuned=f"--rpdo-timeout-syncs {RPDO_TIMEOUT_SYNCS}",
                   extra_argv=(*common, "--rpdo-timeout-syncs", str(RPDO_TIMEOUT_SYNCS)),
                   limit=RPDO_TIMEOUT_SYNCS, limit_text=f"rpdo timeout {RPDO_TIMEOUT_SYNCS} SYNCs",
                   quick=True),
         FaultCase("sync_loss", "SYNC loss (FD command/SYNC, 1 frame), plant rx, SYNC timeout",
                   _plan(p, _rule("sync_loss", "rx", **win)),
                   extra_argv=(*common, "--sync-timeout-ms", str(SYNC_TIMEOUT_MS)),
+                  tuned=f"--sync-timeout-ms {SYNC_TIMEOUT_MS}",
                   limit=SYNC_TIMEOUT_MS, limit_unit="ms",
                   limit_text=f"SYNC timeout {SYNC_TIMEOUT_MS} ms"),
         FaultCase("corrupt_position", "corrupt TPDO position byte (drive 2), controller rx",
@@ -246,20 +256,26 @@ def fault_cases(feedback_timeout_s: float = FEEDBACK_TIMEOUT_S) -> list[FaultCas
         FaultCase("bus_off", "error frame: bus-off, controller rx",
                   _plan(c, _rule("error_frame", "rx", error="bus_off", **win)), extra_argv=common,
                   quick=True),
+        # Process faults: `hil run` over Zenoh (unix socket) with the shipped defaults.
         FaultCase("kill_controller", "SIGKILL controller mid-run (drives: heartbeat loss)",
-                  process_fault="kill_controller", transport="zenoh", extra_argv=common,
-                  limit=CONSUMER_HEARTBEAT_MS, limit_unit="ms",
-                  limit_text=f"0x1016 consumer {CONSUMER_HEARTBEAT_MS} ms", quick=True),
+                  process_fault="kill_controller", transport="zenoh",
+                  limit=DEFAULT_CONSUMER_HEARTBEAT_MS, limit_unit="ms",
+                  limit_text=f"0x1016 consumer {DEFAULT_CONSUMER_HEARTBEAT_MS} ms", quick=True),
         FaultCase("kill_plant", "SIGKILL plant mid-run (controller: feedback timeout)",
-                  process_fault="kill_plant", transport="zenoh", extra_argv=common,
-                  limit=fb_limit, limit_unit="ms", limit_text=fb_text),
+                  process_fault="kill_plant", transport="zenoh",
+                  limit=DEFAULT_FEEDBACK_TIMEOUT_S * 1000, limit_unit="ms",
+                  limit_text=f"feedback timeout {DEFAULT_FEEDBACK_TIMEOUT_S * 1000:.0f} ms", quick=True),
         FaultCase("stop_plant", "SIGSTOP plant 0.5 s (controller: feedback timeout)",
-                  process_fault="stop_plant", transport="zenoh", extra_argv=common,
-                  limit=fb_limit, limit_unit="ms", limit_text=fb_text),
+                  process_fault="stop_plant", transport="zenoh",
+                  limit=DEFAULT_FEEDBACK_TIMEOUT_S * 1000, limit_unit="ms",
+                  limit_text=f"feedback timeout {DEFAULT_FEEDBACK_TIMEOUT_S * 1000:.0f} ms"),
         FaultCase("stop_controller", "SIGSTOP controller 0.5 s (drives: heartbeat loss)",
-                  process_fault="stop_controller", transport="zenoh", extra_argv=common,
-                  limit=CONSUMER_HEARTBEAT_MS, limit_unit="ms",
-                  limit_text=f"0x1016 consumer {CONSUMER_HEARTBEAT_MS} ms"),
+                  process_fault="stop_controller", transport="zenoh",
+                  limit=DEFAULT_CONSUMER_HEARTBEAT_MS, limit_unit="ms",
+                  limit_text=f"0x1016 consumer {DEFAULT_CONSUMER_HEARTBEAT_MS} ms"),
+        FaultCase("term_run", "SIGTERM to `hil run` mid-run (supervisor: controller safe stop, then plant)",
+                  process_fault="term_run", transport="zenoh", quick=True,
+                  limit=10.0, limit_unit="ms", limit_text="the safe stop's quick stop, 10 ms"),
     ]
 
 
@@ -267,9 +283,11 @@ def fault_cases(feedback_timeout_s: float = FEEDBACK_TIMEOUT_S) -> list[FaultCas
 
 def _run_args(case: FaultCase, out: Path, duration_s: float) -> list[str]:
     argv = [SCENARIO, "--set", f"scenario.duration_s={duration_s}", "--out", str(out),
-            "--transport", case.transport, "--layout", case.layout, "--idle-timeout", "1.0",
-            "--heartbeat-ms", str(HEARTBEAT_MS), "--consumer-heartbeat-ms",
-            str(CONSUMER_HEARTBEAT_MS), *case.extra_argv]
+            "--transport", case.transport, "--layout", case.layout, *case.extra_argv]
+    if case.process_fault is None:
+        # In one process (virtual bus), with the shipped defaults given explicitly.
+        argv += ["--idle-timeout", "1.0", "--heartbeat-ms", str(HEARTBEAT_MS),
+                 "--consumer-heartbeat-ms", str(CONSUMER_HEARTBEAT_MS)]
     if case.plan:
         plan_path = out / "faults.toml"
         plan_path.write_text(case.plan)
@@ -328,27 +346,30 @@ class FaultNotInjected(HilError):
 
 def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
                       at_fraction: float = 0.4, stop_s: float = 0.5,
-                      timeout_s: float = 90.0) -> tuple[int, str, int]:
-    """`hil run` over Zenoh as a subprocess; signal one node mid-run. Returns (exit code,
-    last stderr lines, monotonic ns of the signal)."""
+                      timeout_s: float = 90.0) -> tuple[int, str, int, float | None, int]:
+    """`hil run` over Zenoh as a subprocess; signal one node (or `hil run`) mid-run.
+    Returns (exit code, last stderr lines, monotonic ns of the signal, seconds from the
+    signal to `hil run`'s return, children left running after it returned)."""
     assert case.process_fault is not None
-    role = "controller" if case.process_fault.endswith("controller") else "plant"
+    role = "plant" if case.process_fault.endswith("plant") else "controller"
     argv = [sys.executable, "-m", "hil.cli", "run", *_run_args(case, out, duration_s),
             "--timeout", str(timeout_s - 10)]
-    if case.process_fault == "stop_controller":
-        argv[argv.index("--idle-timeout") + 1] = "2.0"  # the plant must outlive the freeze
+    (out / "controller.log").unlink(missing_ok=True)  # a previous run's progress is not ours
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     t_end = time.monotonic() + timeout_s
     t_fault_ns = 0
+    kids: dict[int, str] = {}
     try:
         while time.monotonic() < t_end and proc.poll() is None:
             done, total = _progress(out / "controller.log")
             if total and done >= at_fraction * total:
-                pid = _node_pid(proc.pid, role)
+                kids = _children(proc.pid)
+                pid = proc.pid if case.process_fault == "term_run" else _node_pid(proc.pid, role)
                 if pid is None:
                     raise HilError(f"{case.name}: no {role} process under hil run {proc.pid}")
-                sig = signal.SIGKILL if case.process_fault.startswith("kill") else signal.SIGSTOP
+                sig = (signal.SIGTERM if case.process_fault == "term_run" else
+                       signal.SIGKILL if case.process_fault.startswith("kill") else signal.SIGSTOP)
                 t_fault_ns = time.monotonic_ns()
                 os.kill(pid, sig)
                 if sig == signal.SIGSTOP:
@@ -357,6 +378,7 @@ def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
                 break
             time.sleep(0.005)
         _, err = proc.communicate(timeout=max(1.0, t_end - time.monotonic()))
+        return_s = (time.monotonic_ns() - t_fault_ns) / 1e9 if t_fault_ns else None
     except subprocess.TimeoutExpired:
         proc.kill()
         _, err = proc.communicate()
@@ -369,9 +391,13 @@ def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
                                f"(exit {proc.returncode}):\n{err[-800:]}")
     lines = [ln for ln in err.splitlines() if ln.startswith("hil run:")]
     msg = "\n".join(lines[-1:])
+    # Every child of `hil run` must be gone when it returns (a zombie is reaped by init).
+    orphans = [k for k in kids if Path(f"/proc/{k}").exists()
+               and Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
     (out / "fault.json").write_text(json.dumps({"returncode": proc.returncode, "message": msg,
-                                                "t_signal_ns": t_fault_ns}))
-    return proc.returncode, msg, t_fault_ns
+                                                "t_signal_ns": t_fault_ns, "return_s": return_s,
+                                                "orphans": orphans}))
+    return proc.returncode, msg, t_fault_ns, return_s, len(orphans)
 
 
 # --- analysis ---------------------------------------------------------------------------
@@ -662,38 +688,37 @@ def clean_commands(out_root: Path, layout: str) -> np.ndarray:
     return _commands(out, layout)
 
 
-def run_case(case: FaultCase, out_root: Path, attempts: int = 2) -> Row:
-    """Run one fault; a run that stopped before its fault (a false trip of a watchdog on a
-    loaded machine) is repeated up to `attempts` times and the row says so."""
+def run_case(case: FaultCase, out_root: Path) -> Row:
+    """Run one fault, once. A run that stops before its fault (a watchdog's false trip)
+    is a failing row, not a run to repeat: a false trip is a defect to fix."""
     out = out_root / case.name
     t0 = time.monotonic()
-    spurious: list[str] = []
-    for attempt in range(1, attempts + 1):
-        out.mkdir(parents=True, exist_ok=True)
-        if case.process_fault is None:
-            rc, msg = run_bus_fault(case, out)
-            row = analyse(case, out, rc, msg)
-        else:
-            try:
-                rc, msg, t_sig = run_process_fault(case, out)
-            except FaultNotInjected as exc:
-                if attempt == attempts:
-                    raise
-                spurious.append(str(exc).replace("\n", " ")[:400])
-                continue
-            row = analyse(case, out, rc, msg, t_sig)
-        row.attempts = attempt
-        if case.expect == "tolerated" and row.returncode == 0:
-            ref = clean_commands(out_root, case.layout)
-            got = _commands(out, case.layout)
-            row.bit_exact = ref.shape == got.shape and bool(np.array_equal(ref, got))
-            _judge(row, row.returncode or 0)
-        if not row.spurious:
-            break
-        spurious.append(row.why_not)
-    if spurious and not row.spurious:
-        row.why_not = row.why_not  # measured on the repeat; the false trip is reported below
-        row.reason = f"{row.reason} [attempt {row.attempts}; earlier: {spurious[0]}]"
+    out.mkdir(parents=True, exist_ok=True)
+    if case.process_fault is None:
+        rc, msg = run_bus_fault(case, out)
+        row = analyse(case, out, rc, msg)
+    else:
+        try:
+            rc, msg, t_sig, return_s, orphans = run_process_fault(case, out)
+        except FaultNotInjected as exc:
+            row = Row(case, spurious=True, why_not="false trip: the run ended before the fault "
+                      "was injected: " + str(exc).replace("\n", " ")[:300])
+            row.wall_s = time.monotonic() - t0
+            return row
+        row = analyse(case, out, rc, msg, t_sig)
+        row.return_s, row.orphans = return_s, orphans
+        if orphans:
+            row.meets = False
+            row.why_not = "; ".join(w for w in (row.why_not, f"{orphans} children left running") if w)
+        if return_s is not None and case.process_fault.startswith("kill") and return_s > RETURN_GOAL_S:
+            row.meets = False
+            row.why_not = "; ".join(w for w in (row.why_not, f"hil run returned {return_s:.1f} s "
+                                                f"after the child's death (goal {RETURN_GOAL_S:g} s)") if w)
+    if case.expect == "tolerated" and row.returncode == 0:
+        ref = clean_commands(out_root, case.layout)
+        got = _commands(out, case.layout)
+        row.bit_exact = ref.shape == got.shape and bool(np.array_equal(ref, got))
+        _judge(row, row.returncode or 0)
     row.wall_s = time.monotonic() - t0
     return row
 
@@ -711,8 +736,9 @@ def _cell(text: str, n: int = 110) -> str:
 
 def markdown_table(rows: Sequence[Row]) -> str:
     head = ("| fault | transport | detected (by) | reason | limit | fault cycle | torque off: "
-            "SYNC groups / ms | frames lost before fault | recordings | exit | outcome | goal |")
-    lines = [head, "|" + "---|" * 12]
+            "SYNC groups / ms | frames lost before fault | recordings | hil run returned / "
+            "orphans | exit | outcome | goal |")
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         c = r.case
         if c.expect == "tolerated":
@@ -728,10 +754,13 @@ def markdown_table(rows: Sequence[Row]) -> str:
         lost = f"{_fmt(r.frames_lost)} of {r.frames_before_fault}" + ("" if r.in_order else
                                                                         " (out of order)")
         outcome = "tolerated" if (c.expect == "tolerated" and r.returncode == 0) else r.message
+        label = c.label + (f" *[tuned: {c.tuned}]*" if c.tuned else " *[defaults]*")
+        sup = "-" if r.return_s is None else f"{r.return_s:.2f} s / {r.orphans}"
         lines.append(
-            f"| {c.label} | {c.transport} | {det} | {_cell(r.reason)} | {c.limit_text} | "
+            f"| {label} | {c.transport} | {det} | {_cell(r.reason)} | {c.limit_text} | "
             f"{_fmt(r.fault_cycle)} | {off} | {lost} | {'readable' if r.recordings_ok else '**no**'}"
-            f" | {r.returncode} | {_cell(outcome, 90)} | {'yes' if r.meets else '**no**: ' + r.why_not} |")
+            f" | {sup} | {r.returncode} | {_cell(outcome, 90)} | "
+            f"{'yes' if r.meets else '**no**: ' + r.why_not} |")
     return "\n".join(lines)
 
 
@@ -763,6 +792,10 @@ class SoakResult:
     frames_plant_to_ctrl: int
     lost_plant_to_ctrl: int
     recordings_ok: bool
+    faults_injected: dict[str, int] = field(default_factory=dict)  # kind -> count
+    stop_reason: str = ""  # the safe stop's reason ("" when the soak completed)
+    verdict: str = ""  # whether the plan's faults were tolerated or ended in a safe stop
+    ok: bool = False
 
     def markdown(self) -> str:
         rows = [("duration", f"{self.minutes:g} min at 1 kHz, real-time mode, Zenoh, two processes"),
@@ -779,7 +812,11 @@ class SoakResult:
                                                       f"({self.lost_ctrl_to_plant})"),
                 ("frames plant -> controller (lost)", f"{self.frames_plant_to_ctrl} "
                                                       f"({self.lost_plant_to_ctrl})"),
-                ("recordings finished", "yes" if self.recordings_ok else "no")]
+                ("recordings finished", "yes" if self.recordings_ok else "no"),
+                ("fault plan", SOAK_PLAN_TEXT),
+                ("faults injected", ", ".join(f"{k} {v}" for k, v in self.faults_injected.items())
+                 or "none"),
+                ("verdict", f"{'ok' if self.ok else '**not ok**'}: {self.verdict}")]
         return "| | |\n|---|---|\n" + "\n".join(f"| {a} | {b} |" for a, b in rows)
 
 
@@ -799,13 +836,42 @@ def _channel_counts(path: Path) -> dict[tuple[str, str], int]:
     return dict(out)
 
 
+# The soak's faults, at low rates, towards the master: dropped feedback (a real-time cycle
+# without complete feedback, tolerated up to the watchdog's cycles) and corrupted F/T
+# frames (a force glitch: tolerated, or a safe stop on the force limit).
+SOAK_PLAN = """[faults]
+seed = 11
+
+[[faults.rule]]
+kind = "drop"
+process = "controller"
+direction = "rx"
+match = [[0x180, 0x780]]
+rate = 0.0001
+
+[[faults.rule]]
+kind = "corrupt"
+process = "controller"
+direction = "rx"
+ids = [0x25, 0x26]
+rate = 0.00001
+"""
+SOAK_PLAN_TEXT = ("controller rx: drop TPDOs at rate 1e-4, corrupt one byte of F/T frames at "
+                  "rate 1e-5 (seed 11)")
+
+
 def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
-    """One real-time 1 kHz run over Zenoh for `minutes`; bounded by `hil run --timeout`."""
+    """One real-time 1 kHz run over Zenoh for `minutes` with `SOAK_PLAN`; bounded by
+    `hil run --timeout`. Judged: completed with every fault tolerated, or a safe stop after
+    the first fault; nothing lost controller -> plant; plant -> controller loses only the
+    dropped frames; both recordings finished."""
     duration_s = minutes * 60.0
     out.mkdir(parents=True, exist_ok=True)
+    plan = out / "soak_faults.toml"
+    plan.write_text(SOAK_PLAN)
     argv = [sys.executable, "-m", "hil.cli", "run", SCENARIO, "--transport", "zenoh",
             "--mode", "realtime", "--set", f"scenario.duration_s={duration_s}",
-            "--watchdog-cycles", str(watchdog_cycles), "--out", str(out),
+            "--watchdog-cycles", str(watchdog_cycles), "--out", str(out), "--faults", str(plan),
             # After a safe stop the plant must end by itself (and finish its MCAP) before
             # `hil run` gives up waiting for it (10 s) and terminates it.
             "--idle-timeout", "3.0",
@@ -833,6 +899,37 @@ def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
             ok = False
     c_tx, p_rx = counts.get(("controller", "tx"), 0), counts.get(("plant", "rx"), 0)
     p_tx, c_rx = counts.get(("plant", "tx"), 0), counts.get(("controller", "rx"), 0)
+    kinds: Counter[str] = Counter()
+    t_first_fault: int | None = None
+    stop_reason, t_stop = "", None
+    try:
+        crec = open_recording(out / "controller.mcap")
+        for e in crec.events():
+            if e.kind == "fault_injected":
+                m = re.search(r"cycle \d+: (\w+)", e.message)
+                kinds[m.group(1) if m else "?"] += 1
+                t_first_fault = e.mono_ns if t_first_fault is None else t_first_fault
+            elif e.kind == "safe_stop" and not stop_reason:
+                stop_reason, t_stop = e.message, e.mono_ns
+    except RecordingError:
+        ok = False
+    # Frames the plan dropped never reach the controller's recording (RecordedBus is outside
+    # FaultyBus); the boot-up / last heartbeats go out while nobody listens (tens of frames).
+    slack = max(100, p_tx // 1000)
+    # After a safe stop the plant ends on the NMT stop: the controller's last frames (the
+    # NMT stop's repeat, a final command) may find nobody listening.
+    end_slack = 0 if r.returncode == 0 else 8
+    lost_ok = 0 <= c_tx - p_rx <= end_slack and 0 <= (p_tx - c_rx) - kinds.get("drop", 0) <= slack
+    if r.returncode == 0:
+        verdict, good = "completed: every injected fault tolerated", True
+    elif r.returncode == 3 and t_stop is not None and t_first_fault is not None \
+            and t_stop >= t_first_fault:
+        verdict, good = f"safe stop after the first fault: {stop_reason}", True
+    else:
+        verdict, good = f"exit {r.returncode} without a fault to explain it: {stop_reason}", False
+    if not lost_ok:
+        verdict += (f"; frames lost beyond the plan's drops (controller -> plant {c_tx - p_rx}, "
+                    f"plant -> controller {p_tx - c_rx} with {kinds.get('drop', 0)} dropped)")
     return SoakResult(
         minutes=minutes, returncode=r.returncode,
         message="completed" if r.returncode == 0 else (lines[-1] if lines else ""),
@@ -844,13 +941,83 @@ def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
         plant_peak_rss_mib=float(summary.get("plant_peak_rss_mib", 0.0)),
         plant_rss_growth_kib_min=float(summary.get("plant_rss_growth_kib_min", 0.0)),
         frames_ctrl_to_plant=c_tx, lost_ctrl_to_plant=c_tx - p_rx,
-        frames_plant_to_ctrl=p_tx, lost_plant_to_ctrl=p_tx - c_rx, recordings_ok=ok)
+        frames_plant_to_ctrl=p_tx, lost_plant_to_ctrl=p_tx - c_rx, recordings_ok=ok,
+        faults_injected=dict(kinds), stop_reason=stop_reason, verdict=verdict,
+        ok=good and lost_ok and ok)
+
+
+# --- strangers ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StrangerResult:
+    sent: int  # FD command frames the stranger published (+1000 per-mille on every joint)
+    applied: int  # of them in the plant's recording (what reached the drives)
+    returncode: int
+    message: str
+    event: str  # the plant's stranger_frames event
+
+    def markdown(self) -> str:
+        return ("| stranger | frames sent | frames applied by the drives | exit | outcome | event |\n"
+                "|---|---|---|---|---|---|\n"
+                f"| a local process on the run's TCP endpoint and key (`--endpoint tcp/...`) | "
+                f"{self.sent} | {self.applied} | {self.returncode} | {_cell(self.message, 120)} | "
+                f"{_cell(self.event, 120)} |")
+
+
+def stranger_injection(out: Path) -> StrangerResult:
+    """`hil run` over TCP loopback, and a stranger that connects and publishes FD command
+    frames at +1000 per-mille on the run's key (the issue's probe)."""
+    import zenoh
+
+    from hil.transport.zenoh_bus import ZenohBus
+    from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint, zenoh_config
+
+    ep = tcp_endpoint(free_tcp_port())
+    prefix = f"hil/can/stranger{time.monotonic_ns()}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "controller.log").unlink(missing_ok=True)
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", SCENARIO, "--out", str(out),
+                             "--set", "scenario.duration_s=4", "--endpoint", ep,
+                             "--key-prefix", prefix],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sent = 0
+    try:
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end and proc.poll() is None:
+            if _progress(out / "controller.log")[0] > 0:
+                break
+            time.sleep(0.05)
+        session = zenoh.open(zenoh_config(connect=[ep]))
+        bus = ZenohBus(channel="can0", session=session, key_prefix=prefix, fd=True)
+        try:
+            time.sleep(0.3)
+            for _ in range(20):
+                if proc.poll() is not None:
+                    break
+                bus.send(pdo.encode_fd_command([(0x0F, 1000)] * 6))
+                sent += 1
+                time.sleep(0.01)
+        finally:
+            bus.shutdown()
+            session.close()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    prec = open_recording(out / "plant.mcap")
+    applied = sum(1 for f in prec.iter_frames(process="plant") if f.direction == "rx"
+                  and f.msg.arbitration_id == pdo.FD_COMMAND_ID and bytes(f.msg.data[2:4]) == b"\xe8\x03")
+    ev = next((e.message for e in prec.events() if e.kind == "stranger_frames"), "none")
+    lines = [ln for ln in err.splitlines() if ln.startswith("hil run:")]
+    return StrangerResult(sent, applied, proc.returncode, lines[-1] if lines else "", ev)
 
 
 # --- document -----------------------------------------------------------------------------
 
 def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, quick: bool,
-              feedback_timeout_s: float = FEEDBACK_TIMEOUT_S) -> None:
+              feedback_timeout_s: float = FEEDBACK_TIMEOUT_S,
+              stranger: StrangerResult | None = None) -> None:
     n_ok = sum(r.meets for r in rows)
     failing = [r for r in rows if not r.meets]
     parts = [
@@ -872,6 +1039,10 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
         f"seed {SEED} (the corrupt row's seed is chosen so the XOR hits the position's most "
         "significant bytes). Process faults run `hil run` over Zenoh (two processes, "
         "loopback) for 3 s and signal the node at 40 % of the run; SIGSTOP lasts 0.5 s.",
+        "- Process-fault rows run `hil run` with its shipped defaults (*[defaults]*); rows "
+        "marked *[tuned: ...]* add the watchdog they test (off by default). The bus-fault rows "
+        "run both nodes in the harness's process, given the two-process defaults and, as "
+        "`hil run` gives its nodes, SCHED_FIFO 1 when permitted.",
         f"- Watchdogs: `--feedback-timeout {feedback_timeout_s:g}` (lock-step feedback), "
         f"master heartbeat {HEARTBEAT_MS} ms with 0x1016 consumer time "
         f"{CONSUMER_HEARTBEAT_MS} ms, `--sync-timeout-ms {SYNC_TIMEOUT_MS}` (SYNC row), "
@@ -909,16 +1080,38 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
         parts += ["### Rows that miss the goal", ""]
         parts += [f"- `{r.case.name}`: {r.why_not}. Outcome: {r.message or '-'}" for r in failing]
         parts.append("")
+    parts += ["## Supervisor", "",
+              "The process-fault rows also measure `hil run` itself: *hil run returned* is the "
+              "time from the signal to its return (for a killed child: the goal is "
+              f"{RETURN_GOAL_S:g} s), *orphans* the children of `hil run` still running after "
+              "it returned (read from /proc before the signal). The SIGTERM row signals `hil "
+              "run`: it stops the controller (safe stop: quick stop, torque off, NMT stop), the "
+              "plant ends on the NMT stop, exit 143. A SIGKILL of `hil run` is covered by "
+              "`tests/test_supervisor.py` (PR_SET_PDEATHSIG: no child outlives it).", ""]
+    if stranger is not None:
+        parts += ["## Strangers", "", stranger.markdown(), "",
+                  "The sender lock (docs/security.md) refuses every frame from a sender other "
+                  "than the run's peer; the plant's recording holds every frame it received.", ""]
     parts += ["## Soak", ""]
     if soak_result is not None:
         parts += [f"One short soak (`python tools/reliability.py --soak {soak_result.minutes:g}`):",
                   "", soak_result.markdown(), ""]
-        if soak_result.returncode != 0:
-            parts += [f"The soak did not complete (exit {soak_result.returncode}): real-time "
-                      "mode on this machine, shared with other jobs, stopped the arm on a "
-                      "safety limit; the counts above are of the part that ran.", ""]
-    parts += ["The long soak (`python tools/reliability.py --soak 10`, 10 minutes at 1 kHz) runs "
-              "outside CI; `tests/test_reliability.py` has a 20 s one (marker `slow`). Memory "
+        if soak_result.returncode != 0 and soak_result.faults_injected:
+            parts += [f"The soak did not complete (exit {soak_result.returncode}): it stopped "
+                      "safely after an injected fault (the plan allows it), but the stop came "
+                      "50 cycles after a single dropped TPDO: in real-time mode no cycle after "
+                      "the drop had complete feedback until the watchdog's limit, i.e. one lost "
+                      "frame is not recovered (`hil/control/node.py`, reported, not fixed here). "
+                      "The counts above are of the part that ran.", ""]
+        elif soak_result.returncode != 0:
+            parts += [f"The soak did not complete (exit {soak_result.returncode}) before any "
+                      "fault was injected: real-time mode on this machine, shared with other "
+                      "jobs, stopped the arm on a safety limit.", ""]
+    parts += ["The long soak (`python tools/reliability.py --soak 10`, 10 minutes at 1 kHz with "
+              f"the fault plan: {SOAK_PLAN_TEXT}) runs outside CI; `tests/test_reliability.py` "
+              "has a 30 s one (marker `slow`). Its verdict: completed with every fault "
+              "tolerated, or a safe stop after the first fault; nothing lost controller -> "
+              "plant, plant -> controller only the dropped frames. Memory "
               "growth is the least-squares slope of each process's RSS after a 1 s warm-up "
               "(`hil.procstats`); frames lost compare the frame counts of the controller's and "
               "the plant's recordings, both directions.", ""]
@@ -946,11 +1139,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="with --doc: also run a soak of this many minutes for the document")
     args = ap.parse_args(argv)
     logging_quiet()
+    from hil.apps.run import NODE_FIFO_PRIORITY, fifo_allowed
+
+    if fifo_allowed(NODE_FIFO_PRIORITY):
+        # The bus-fault rows run both nodes in this process: schedule it as `hil run`
+        # schedules its node processes (SCHED_FIFO 1), or the short watchdogs trip on a
+        # machine shared with other programs.
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(NODE_FIFO_PRIORITY))
     if args.soak is not None:
         res = soak(args.soak, args.out / "soak")
         print(res.markdown())
         (args.out / "soak.json").write_text(json.dumps(dataclasses.asdict(res), indent=1))
-        return 0 if res.returncode == 0 and res.recordings_ok else 1
+        return 0 if res.ok else 1
     cases = fault_cases(args.feedback_timeout)
     if args.only:
         names = set(args.only.split(","))
@@ -968,7 +1168,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.doc is not None:
         if args.soak_doc:
             soak_result = soak(args.soak_doc, args.out / "soak")
-        write_doc(args.doc, rows, soak_result, args.quick, args.feedback_timeout)
+        stranger = stranger_injection(args.out / "stranger")
+        print(stranger.markdown())
+        write_doc(args.doc, rows, soak_result, args.quick, args.feedback_timeout, stranger)
     return 0 if all(r.meets for r in rows) else 1
 
 

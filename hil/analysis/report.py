@@ -162,6 +162,22 @@ def build_report(path: str | Path, *, plant_path: str | Path | None = None, find
 # ----------------------------------------------------------------------------- output
 
 
+# Events that record a fault: injected by a plan, or found on the bus (a stranger's frames).
+FAULT_EVENT_KINDS = ("fault_injected", "stranger_frames", "unexpected_frame")
+MAX_FAULT_LINES = 20
+
+
+def stop_line(r: Report) -> str:
+    """Why the run ended, from its events: the safe stop or error that stopped it, or the end."""
+    stops = [e for e in r.events if e.kind == "safe_stop"] or \
+        [e for e in r.events if e.level in ("error", "fatal")]
+    if stops:
+        return f"run stopped: {stops[0].kind}: {stops[0].message}"
+    if r.truncated:
+        return "run stopped: the recording ends early (the process was killed?)"
+    return "run ended: no safe stop or error recorded"
+
+
 def text_summary(r: Report) -> str:
     i = r.info
     out = [f"recording  {r.path}  ({i.process or 'process ?'}, scenario {i.scenario_name or '?'}, "
@@ -193,6 +209,16 @@ def text_summary(r: Report) -> str:
     errs = [e for e in r.events if e.level in ("error", "fatal")]
     if errs:
         out.append(f"events: {len(r.events)} ({len(errs)} errors), first error: {errs[0].kind}: {errs[0].message}")
+    out.append(stop_line(r))
+    faults = [e for e in r.events if e.kind in FAULT_EVENT_KINDS]
+    if faults:
+        kinds: dict[str, int] = {}
+        for e in faults:
+            kinds[e.kind] = kinds.get(e.kind, 0) + e.count
+        out.append("fault events: " + ", ".join(f"{k} {n}" for k, n in kinds.items()))
+        out += [f"  {e.process} {e.kind}: {e.message}" for e in faults[:MAX_FAULT_LINES]]
+        if len(faults) > MAX_FAULT_LINES:
+            out.append(f"  ... {len(faults) - MAX_FAULT_LINES} more in report.json")
     out += [f"note: {n}" for n in r.notes]
     return "\n".join(out)
 

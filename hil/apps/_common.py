@@ -24,13 +24,22 @@ from hil.errors import ConfigError
 from hil.fieldbus.layout import Layout, load_layout
 from hil.fieldbus.profile import EDS_PATH
 from hil.model import ArmModel, load_arm
+from hil.options import RunOptions
 from hil.recording.provenance import attachment_from_file, collect_provenance
 from hil.recording.recorder import Recorder
 from hil.scenario import Scenario, load_scenario, parse_overrides
 from hil.sensors import SensorSuite
 from hil.transport.buses import TRANSPORTS, ZENOH_TRANSPORTS, TransportConfig, parse_channel_map
+from hil.transport.faults import FaultPlan
+
+log = logging.getLogger(__name__)
 
 DEFAULT_LAYOUT = "canfd_1bus"
+DEFAULT_TCP_ENDPOINT = "tcp/127.0.0.1:7447"
+# The shipped watchdog defaults (hil.options.RunOptions), named for tools/reliability.py.
+HEARTBEAT_MS = RunOptions.heartbeat_ms
+CONSUMER_HEARTBEAT_MS = RunOptions.consumer_heartbeat_ms
+FEEDBACK_TIMEOUT_S = RunOptions.feedback_timeout_s
 GIL_SWITCH_INTERVAL_S = 50e-6
 
 
@@ -44,8 +53,9 @@ def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -
                    help=f"bus layout name (hil/data/layouts) or TOML path (default {DEFAULT_LAYOUT})")
     p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
                    help="what carries the CAN frames (default zenoh on loopback)")
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447",
-                   help="Zenoh endpoint: the plant listens, the controller connects (loopback)")
+    p.add_argument("--endpoint", default=None,
+                   help="Zenoh endpoint: the plant listens, the controller connects (loopback; "
+                        f"`hil run`: a unix socket in a private run directory, else {DEFAULT_TCP_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, help="your own Zenoh json5 config (routers, TLS)")
     p.add_argument("--key-prefix", default="hil/can", help="Zenoh key prefix of the buses")
     p.add_argument("--zenoh-transport", choices=ZENOH_TRANSPORTS, default=None,
@@ -60,8 +70,9 @@ def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -
     if per_process:
         p.add_argument("--record", type=Path, default=None, help="write this process's MCAP here")
     p.add_argument("--faults", type=Path, default=None,
-                   help="fault plan TOML: its [plant] / [controller] table is injected on that "
-                        "process's buses (docs/faults.md)")
+                   help="fault plan TOML: one [faults] table whose [[faults.rule]] entries say "
+                        "process = plant / controller / both (docs/faults.md); replaces the "
+                        "scenario's [faults]")
     add_live_argument(p)
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
@@ -126,7 +137,7 @@ def transport_of(args: argparse.Namespace) -> TransportConfig:
     if unused:
         raise ConfigError(f"{', '.join(unused)}: not for --transport {args.transport}")
     zt = args.zenoh_transport
-    return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint,
+    return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint or DEFAULT_TCP_ENDPOINT,
                            zenoh_config=args.zenoh_config, key_prefix=args.key_prefix,
                            zenoh_lowlatency=None if zt is None else zt == "lowlatency",
                            socketcan_channels=parse_channel_map(args.channels),
@@ -173,7 +184,9 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
         check_live_port(live_port)
     path.parent.mkdir(parents=True, exist_ok=True)
     md = collect_provenance(fmu_path=fmu_path)
-    md["scenario"] = {"name": sc.scenario.name, "json": json.dumps(dataclasses.asdict(sc))}
+    sc_dict = dataclasses.asdict(sc)
+    sc_dict["faults"] = sc.faults.to_mapping()  # in its TOML form, so it loads back
+    md["scenario"] = {"name": sc.scenario.name, "json": json.dumps(sc_dict)}
     md["run"] = {"process": process, "layout": layout.name, "transport": args.transport,
                  "controller": str(getattr(args, "controller", "")), "mode": str(getattr(args, "mode", "")),
                  "overrides": json.dumps(args.overrides), "period_ns": str(round(sc.scenario.period_s * 1e9))}
@@ -188,27 +201,50 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu, live_port=live_port)
 
 
-def wrap_faults(raw: dict[str, can.BusABC], path: Path | None, process: str,
-                rec: Recorder | None) -> dict[str, can.BusABC]:
-    """Wrap this process's buses in FaultyBus when the fault plan has a [<process>] table;
-    every injected fault becomes an MCAP event."""
-    if path is None:
-        return raw
-    from hil.transport.faults import FaultEvent, FaultPlan, FaultyBus
+def fault_plan_of(path: Path | None, sc: Scenario) -> FaultPlan:
+    """The run's fault plan: the `--faults` file, else the scenario's `[faults]` table.
+    Every rule must say whose buses it is injected on (`process`)."""
+    from hil.transport.faults import FaultPlan
 
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"--faults {path}: cannot read it ({exc})") from exc
-    if f"[{process}" not in text:
+    plan = FaultPlan.from_file(path) if path is not None else sc.faults
+    where = f"--faults {path}: faults" if path is not None else "scenario faults"
+    plan.require_processes(where)
+    return plan
+
+
+def wrap_faults(raw: dict[str, can.BusABC], plan: FaultPlan, process: str,
+                rec: Recorder | None) -> dict[str, can.BusABC]:
+    """Wrap this process's buses in FaultyBus when the plan has rules for it; every
+    injected fault becomes an MCAP event."""
+    if not plan.for_process(process):
         return raw
-    plan = FaultPlan.from_toml(text, table=process)
+    from hil.transport.faults import FaultEvent, FaultyBus
 
     def on_event(e: FaultEvent) -> None:
         if rec is not None:
             rec.event("fault_injected", e.message(), level="warning", process=process)
 
-    return {name: FaultyBus(b, plan, on_event=on_event, name=name) for name, b in raw.items()}
+    log.info("fault plan: %d rule(s) on the %s's buses", sum(
+        r.injected_by(process) for r in plan.rules), process)
+    return {name: FaultyBus(b, plan, on_event=on_event, name=name, process=process)
+            for name, b in raw.items()}
+
+
+def lock_senders(raw: dict[str, can.BusABC], kind: str, process: str,
+                 rec: Recorder | None) -> dict[str, can.BusABC]:
+    """Zenoh: each bus accepts frames from the run's peer only (hil.transport.senderlock);
+    a stranger's frame is refused, recorded as a `stranger_frames` event and stops the run."""
+    if kind != "zenoh":
+        return raw
+    from hil.transport.senderlock import SenderLock
+
+    def on_stranger(sender_id: int, msg: can.Message) -> None:
+        if rec is not None:
+            rec.event("stranger_frames", f"{process}: frame 0x{msg.arbitration_id:X} from sender "
+                      f"{sender_id:016x}, not the run's peer: refused, run stopped",
+                      level="error", process=process)
+
+    return {name: SenderLock(b, name=name, on_stranger=on_stranger) for name, b in raw.items()}
 
 
 def load_arms(sc: Scenario) -> tuple[ArmModel, ArmModel]:

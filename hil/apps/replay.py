@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from hil.analysis.context import run_info
 from hil.analysis.control import read_control_signals
 from hil.analysis.replay import (
@@ -96,6 +98,7 @@ def _progress(args: argparse.Namespace, what: str) -> Callable[[int, int], None]
     return say
 
 
+# long function: the replay check, one sequence (open, rebuild, replay, compare, a gap named).
 def run_check(args: argparse.Namespace) -> int:
     from controller import make_controller
     from hil.analysis.wirelog import control_view, wire_cycles
@@ -133,13 +136,28 @@ def run_check(args: argparse.Namespace) -> int:
                                 differentiate_position=velocity_from_position(layout),
                                 progress=None if args.quiet else _progress(args, "cycle"))
     rec_nm = None
+    gap: tuple[int, int] | None = None  # (last cycle before, first cycle after) a damaged gap
     try:
         sig = read_control_signals(rec)
+        steps = np.diff(np.asarray(sig.cycle, dtype=np.int64)) if sig.n > 1 else np.zeros(0)
+        jumps = np.nonzero(steps != 1)[0]
+        if jumps.size and not rec.report.complete:
+            i = int(jumps[0])
+            gap = (int(sig.cycle[i]), int(sig.cycle[i + 1]))
         # The float outputs line up with the wire commands only if every cycle was recorded.
-        if sig.n >= view.n_cycles and sig.cycle[0] == 0:
+        if gap is None and sig.n >= view.n_cycles and sig.cycle[0] == 0:
             rec_nm = sig.tau_request_nm[:view.n_cycles]
     except RecordingError:
         rec_nm = None
+    if gap is not None:
+        # Cycles lost to damage: after the gap the replayed controller lacks their feedback
+        # and would "diverge"; compare what precedes it and name the gap as a gap.
+        n_ok = gap[0] + 1
+        diff = compare_commands(view.cmd_torque_permille[:n_ok], wire[:n_ok])
+        print(format_diff(diff, period_s=sc.scenario.period_s))
+        print(f"replay check: GAP: cycles {gap[0] + 1}..{gap[1] - 1} are missing from the recording "
+              f"({rec.report.describe()}); only the {n_ok} cycles before the gap were compared")
+        return 1
     diff = compare_commands(view.cmd_torque_permille, wire, rec_nm, tau if rec_nm is not None else None)
     text = format_diff(diff, period_s=sc.scenario.period_s)
     print(text)

@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import can
 
+from hil.config import bounds, build, read_toml
 from hil.errors import ConfigError
 from hil.fieldbus import pdo
 from hil.fieldbus.ftsensor import FtSensorConfig
@@ -285,6 +284,8 @@ class Layout:
 
     def loads(self, period_ns: int | None = None) -> list[BusLoad]:
         p = self.period_ns if period_ns is None else period_ns
+        if p <= 0:
+            raise ConfigError(f"layout {self.name}: period {p} ns must be > 0")
         return [
             BusLoad(b.name, len(b.cycle_frames()), b.cycle_time_ns(), b.cycle_time_ns() / p,
                     b.blocking_time_ns(), b.acyclic_time_ns(), p)
@@ -326,42 +327,36 @@ class Layout:
         return loads
 
 
-def _bus_from_dict(d: dict[str, Any]) -> BusConfig:
-    ft = d.get("ft_sensor")
-    ft_cfg = FtSensorConfig(**ft) if isinstance(ft, dict) else None
-    known = {f for f in BusConfig.__dataclass_fields__ if f != "ft_sensor"}
-    unknown = set(d) - known - {"ft_sensor"}
-    if unknown:
-        raise ConfigError(f"bus {d.get('name')}: unknown keys {sorted(unknown)}")
-    kw = {k: v for k, v in d.items() if k in known}
-    for k in ("node_ids", "joints"):
-        kw[k] = tuple(kw.get(k, ()))
-    return BusConfig(ft_sensor=ft_cfg, **kw)
+@dataclass(frozen=True)
+class LayoutFile:
+    """The TOML form of a layout (hil/data/layouts/*.toml), read by `hil.config.build`."""
+
+    name: str
+    period_us: int = field(metadata=bounds(gt=0, why="the control period the layout was designed for"))
+    bus: tuple[BusConfig, ...] = ()
+    warn_load: float = field(default=0.8, metadata=bounds(gt=0, le=1))
+    description: str = ""
 
 
 def load_layout(path: Path | str, *, check: bool = True) -> Layout:
     """Read a layout TOML; a bare name means `hil/data/layouts/<name>.toml`."""
     p = Path(path)
     if p.suffix != ".toml":
+        if not p.name or p.name != str(path) or not (LAYOUT_DIR / f"{p}.toml").is_file():
+            raise ConfigError(f"layout {str(path)!r} not found: not a shipped layout nor a .toml "
+                              f"file (shipped: {shipped_layouts()})")
         p = LAYOUT_DIR / f"{p}.toml"
+    if not p.is_file():
+        raise ConfigError(f"layout file {p} not found (shipped: {shipped_layouts()})")
+    data = read_toml(p, "layout file")
     try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"layout file {p} not found (shipped: {shipped_layouts()})") from None
-    except tomllib.TOMLDecodeError as exc:
+        f = build(LayoutFile, data)
+        if not f.bus:
+            raise ConfigError("bus: a layout needs at least one [[bus]] table")
+        return Layout(name=f.name, period_ns=f.period_us * 1000, buses=f.bus,
+                      warn_load=f.warn_load, description=f.description, _check=check)
+    except ConfigError as exc:
         raise ConfigError(f"layout file {p}: {exc}") from None
-    try:
-        buses = tuple(_bus_from_dict(b) for b in data["bus"])
-        return Layout(
-            name=data["name"],
-            period_ns=int(data["period_us"]) * 1000,
-            buses=buses,
-            warn_load=float(data.get("warn_load", 0.8)),
-            description=str(data.get("description", "")),
-            _check=check,
-        )
-    except (KeyError, TypeError) as exc:
-        raise ConfigError(f"layout file {p}: missing or bad field {exc}") from None
 
 
 def shipped_layouts() -> list[str]:

@@ -315,6 +315,7 @@ class PlantNode:
         for name, h in self.hosts.items():
             self.buses.send_all(name, h.start())
         last_sync = time.monotonic()
+        tick_ns = 0  # the drives' clock never runs backwards
         reason = "stopped by the master (NMT stop)"
         while True:
             # Wake in time for the drives' own supervision (SYNC / heartbeat timeouts).
@@ -325,8 +326,17 @@ class PlantNode:
                     wait_s = min(wait_s, max(0.0, (dl - time.monotonic_ns()) * 1e-9))
             item = self.buses.recv(wait_s)
             now = time.monotonic()
+            now_ns = time.monotonic_ns()
+            if item is not None and item[1].timestamp > 0:
+                # Supervise as of the frame's arrival: frames queued behind it (a heartbeat
+                # among them) are not read yet, and a plant that was itself stalled must not
+                # fault its drives on a master heartbeat that waits in its own queue.
+                age_ns = int((time.time() - item[1].timestamp) * 1e9)
+                if 0 < age_ns < 1_000_000_000:
+                    now_ns -= age_ns
+            tick_ns = now_ns = max(now_ns, tick_ns)
             for name, h in self.hosts.items():
-                hb = h.tick(time.monotonic_ns())
+                hb = h.tick(now_ns)
                 if hb:
                     self.buses.send_all(name, hb)
             if item is None:

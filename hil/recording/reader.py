@@ -257,6 +257,7 @@ def _count_indexed(f: io.BufferedReader, index_offsets: dict[int, int], file_siz
     return total
 
 
+# long function: one pass over the records, each opcode's handling next to the framing checks.
 def _scan(path: str) -> _Scan:
     sc = _Scan()
     file_size = os.path.getsize(path)
@@ -295,6 +296,8 @@ def _scan(path: str) -> _Scan:
                     rec = _RECORD_TYPES[opcode].read(ReadDataStream(io.BytesIO(body)))
                     if isinstance(rec, Header):
                         sc.header = rec
+                    elif offset == MAGIC_SIZE:
+                        raise McapError(f"the first record is opcode 0x{opcode:02x}, not a Header")
                     elif isinstance(rec, Schema):
                         sc.schemas[rec.id] = rec
                     elif isinstance(rec, Channel):
@@ -305,9 +308,23 @@ def _scan(path: str) -> _Scan:
                         sc.attachments.append(rec)
                     elif isinstance(rec, Footer):
                         sc.footer = True
+                        f.seek(nxt)
+                        tail = f.read(MAGIC_SIZE + 1)
+                        if tail != MCAP_MAGIC:
+                            # A footer without its trailing magic: the file was cut (or
+                            # damaged) in its last bytes; the writer's last write is missing.
+                            sc.footer = False
+                            sc.damage.append(Damage(nxt, "trailing magic missing or damaged "
+                                                    f"({len(tail)} of {MAGIC_SIZE} bytes after "
+                                                    "the footer): the file is unfinished"))
+                            sc.readable_until = file_size
+                            return sc
                         break
                 # other opcodes (indexes, statistics, summary offsets) are not needed
             except _CONTENT_ERRORS as exc:
+                if offset == MAGIC_SIZE:  # without its Header the file is not an MCAP to trust
+                    raise RecordingError(f"{path}: damaged MCAP Header record at byte {offset}: "
+                                         f"{type(exc).__name__}: {exc}") from None
                 # Framing intact, content bad (CRC, compression, garbled fields): skip this record.
                 sc.damage.append(Damage(offset, f"opcode 0x{opcode:02x}, {length} bytes: "
                                                 f"{type(exc).__name__}: {exc}"))
@@ -498,13 +515,16 @@ def open_recording(path: str | os.PathLike[str], *, strict: bool = False, verify
     size = os.path.getsize(p)
     # strict: the caller refuses any damage, so it must be known now, not mid-iteration.
     if not verify and not strict and _is_finished(p):
-        with open(p, "rb") as f:
-            summary = make_reader(f).get_summary()
-            assert summary is not None
-            stats = summary.statistics
-            n = stats.message_count if stats else 0
-            chunks = len(summary.chunk_indexes)
-        return Recording(p, ReadReport(p, size, True, None, n, chunks), None)
+        try:
+            with open(p, "rb") as f:
+                summary = make_reader(f).get_summary()
+                assert summary is not None
+                stats = summary.statistics
+                n = stats.message_count if stats else 0
+                chunks = len(summary.chunk_indexes)
+            return Recording(p, ReadReport(p, size, True, None, n, chunks), None)
+        except _CONTENT_ERRORS:
+            pass  # damaged where the indexed reader looks (the Header, the summary): scan it
     sc = _scan(p)
     report = ReadReport(p, size, sc.footer, None if (sc.footer and sc.readable_until in (None, size)
                                                     and not sc.damage) else sc.readable_until,

@@ -4,7 +4,8 @@ The layout names its buses ("can0", "can1", ...); the transport says what carrie
 - `zenoh`: one Zenoh session per process on loopback (multicast scouting and gossip off,
   explicit endpoints, see `hil.transport.zenoh_config`); the plant listens, the controller
   connects; each layout bus is one key expression `hil/can/<run>/<bus>`. A user Zenoh
-  config file (routers, TLS) replaces the endpoints.
+  config file (routers, TLS, ACL) is the rest of the configuration; its endpoints are
+  replaced by the run's (the plant listens, the controller connects).
 - `socketcan`: each layout bus maps to an interface (`can0=vcan0` by default, or real
   `can0`); CAN FD buses are opened with `fd=True`.
 - `virtual`: python-can's in-process bus, for both nodes in one process (tests).
@@ -22,7 +23,7 @@ from typing import Literal
 
 import can
 
-from hil.errors import ConfigError
+from hil.errors import ConfigError, TransportError
 from hil.fieldbus.layout import Layout
 from hil.transport.bus import BusSpec, open_bus
 
@@ -76,13 +77,19 @@ def open_layout_buses(layout: Layout, tc: TransportConfig, role: Role
         from hil.transport.zenoh_config import zenoh_config
 
         ll = tc.zenoh_lowlatency
-        if tc.zenoh_config:
-            cfg = zenoh_config(config_file=tc.zenoh_config, lowlatency=ll)
-        elif role == "plant":
-            cfg = zenoh_config(listen=[tc.zenoh_endpoint], lowlatency=ll)
-        else:
-            cfg = zenoh_config(connect=[tc.zenoh_endpoint], lowlatency=ll)
-        session = zenoh.open(cfg)
+        # The plant listens on the endpoint, the controller connects to it, also with a
+        # user file (its TLS / ACL settings are kept, its endpoints replaced): both
+        # processes of a run get the same file, and two listeners on one port cannot work.
+        ep = [tc.zenoh_endpoint]
+        listen, connect = (ep, []) if role == "plant" else ([], ep)
+        cfg = zenoh_config(config_file=tc.zenoh_config, listen=listen, connect=connect,
+                           lowlatency=ll)
+        try:
+            session = zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            what = "listen on" if role == "plant" else "connect to"
+            raise TransportError(f"zenoh: cannot {what} {tc.zenoh_endpoint} ({exc}); "
+                                 "pick another endpoint or check the TLS files") from None
         for b in layout.buses:
             buses[b.name] = ZenohBus(channel=b.name, session=session, key_prefix=tc.key_prefix,
                                      fd=b.fd)

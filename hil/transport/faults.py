@@ -24,11 +24,12 @@ through the rules again. A plan is a frozen dataclass loaded from a TOML table (
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import random
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from typing import Any, Literal
 
 import can
 
+from hil.config import bounds, build, convert, parse_toml, read_toml
 from hil.errors import ConfigError
 from hil.transport.batch import BatchBus, send_batch, wait_for_peer
 
@@ -53,8 +55,8 @@ _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 # Fields every rule has, and those that only some kinds use (a TOML key of another kind
 # is refused, so a typo like `burst` on `corrupt` cannot silently do nothing).
-_COMMON = {"kind", "direction", "ids", "match", "start_cycle", "duration_cycles", "start_s",
-           "duration_s"}
+_COMMON = {"kind", "direction", "process", "ids", "match", "start_cycle", "duration_cycles",
+           "start_s", "duration_s"}
 _KIND_FIELDS: dict[str, set[str]] = {
     "drop": {"rate", "burst"},
     "sync_loss": {"rate", "burst"},
@@ -69,26 +71,36 @@ _KIND_FIELDS: dict[str, set[str]] = {
 }
 
 
+_ONE = {"scalar_fill": 1}  # `ids = 0x181` is the list [0x181]
+_WINDOW_S = bounds(ge=0, why="seconds after the wrapper was made")
+Process = Literal["plant", "controller", "both"]
+
+
 @dataclass(frozen=True)
 class FaultRule:
-    """One fault. `rate`: probability per matching frame (per cycle for stray/error_frame)."""
+    """One fault. `rate`: probability per matching frame (per cycle for stray/error_frame).
+
+    `process`: whose buses the rule is injected on when a run wraps them (`hil run`,
+    `hil plant`, `hil control`: a plan must say, for each rule); None (the default, for a
+    `FaultyBus` made by hand) applies it on whatever bus the plan wraps."""
 
     kind: str
-    direction: str = "both"  # tx, rx or both
-    ids: tuple[int, ...] = ()  # exact CAN IDs; with `match` empty too: every frame
+    direction: Literal["tx", "rx", "both"] = "both"
+    process: Process | None = None
+    ids: tuple[int, ...] = field(default=(), metadata=_ONE)  # exact CAN IDs; with `match` empty too: every frame
     match: tuple[tuple[int, int], ...] = ()  # (can_id, mask) pairs, python-can semantics
-    start_cycle: int = 0
-    duration_cycles: int | None = None  # None: until the end
-    start_s: float | None = None  # also wait this long after the wrapper was made
-    duration_s: float | None = None
-    rate: float = 1.0
-    burst: int = 1  # drop / sync_loss: frames dropped per trigger
-    cycles: int = 1  # delay: SYNCs a frame is held for
-    copies: int = 1  # duplicate: extra copies
-    n_bytes: int = 1  # corrupt: payload bytes XORed with a random non-zero mask
+    start_cycle: int = field(default=0, metadata=bounds(ge=0))
+    duration_cycles: int | None = field(default=None, metadata=bounds(ge=0))  # None: until the end
+    start_s: float | None = field(default=None, metadata=_WINDOW_S)  # also wait this long after the wrapper was made
+    duration_s: float | None = field(default=None, metadata=_WINDOW_S)
+    rate: float = field(default=1.0, metadata=bounds(ge=0, le=1, why="a probability"))
+    burst: int = field(default=1, metadata=bounds(ge=1))  # drop / sync_loss: frames dropped per trigger
+    cycles: int = field(default=1, metadata=bounds(ge=1))  # delay: SYNCs a frame is held for
+    copies: int = field(default=1, metadata=bounds(ge=1))  # duplicate: extra copies
+    n_bytes: int = field(default=1, metadata=bounds(ge=1))  # corrupt: payload bytes XORed with a random non-zero mask
     dlc: int | None = None  # wrong_dlc: the new length (None: random); stray: its length
-    stray_ids: tuple[int, ...] = ()
-    count: int = 1  # stray: frames per trigger
+    stray_ids: tuple[int, ...] = field(default=(), metadata=_ONE)
+    count: int = field(default=1, metadata=bounds(ge=1))  # stray: frames per trigger
     extended: bool = False  # stray: 29-bit IDs
     error: str = "bus_off"  # error_frame: one of ERROR_CLASSES
 
@@ -98,6 +110,8 @@ class FaultRule:
             raise ConfigError(f"fault rule kind {self.kind!r}: choose one of {KINDS}")
         if self.direction not in ("tx", "rx", "both"):
             raise ConfigError(f"{w}: direction {self.direction!r} must be tx, rx or both")
+        if self.process not in (None, "plant", "controller", "both"):
+            raise ConfigError(f"{w}: process {self.process!r} must be plant, controller or both")
         if not 0.0 <= self.rate <= 1.0:
             raise ConfigError(f"{w}: rate {self.rate} must be a probability in 0..1")
         for name in ("burst", "cycles", "copies", "n_bytes", "count"):
@@ -105,9 +119,10 @@ class FaultRule:
                 raise ConfigError(f"{w}: {name} = {getattr(self, name)} must be >= 1")
         if self.start_cycle < 0 or (self.duration_cycles is not None and self.duration_cycles < 0):
             raise ConfigError(f"{w}: start_cycle / duration_cycles must be >= 0")
-        if (self.start_s is not None and self.start_s < 0) or \
-                (self.duration_s is not None and self.duration_s < 0):
-            raise ConfigError(f"{w}: start_s / duration_s must be >= 0 seconds")
+        for name in ("start_s", "duration_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{w}: {name} = {v} must be finite and >= 0 seconds")
         if self.dlc is not None and self.dlc not in _FD_LENGTHS:
             raise ConfigError(f"{w}: dlc {self.dlc} is not a CAN length {_FD_LENGTHS}")
         if self.kind == "stray" and not self.stray_ids:
@@ -121,6 +136,10 @@ class FaultRule:
 
     def applies_to(self, direction: Direction) -> bool:
         return self.direction in ("both", direction)
+
+    def injected_by(self, process: str | None) -> bool:
+        """Whether a wrapper made for `process` (None: any) injects this rule."""
+        return process is None or self.process in (None, "both", process)
 
     def matches(self, msg: can.Message) -> bool:
         if not self.ids and not self.match:
@@ -146,7 +165,7 @@ class FaultRule:
 
 @dataclass(frozen=True)
 class FaultPlan:
-    """The faults of one scenario (TOML: `[faults]` with `[[faults.rule]]` entries)."""
+    """The faults of one run (TOML: `[faults]` with `[[faults.rule]]` entries)."""
 
     rules: tuple[FaultRule, ...] = ()
     seed: int = 0
@@ -154,6 +173,8 @@ class FaultPlan:
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], where: str = "faults") -> FaultPlan:
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where} must be a table ([{where}])")
         unknown = sorted(set(table) - {"rule", "seed", "sync_ids"})
         if unknown:
             raise ConfigError(f"{where}.{unknown[0]}: unknown key; a fault plan has seed, "
@@ -162,35 +183,63 @@ class FaultPlan:
         if not isinstance(rules_raw, list):
             raise ConfigError(f"{where}.rule must be an array of tables ([[{where}.rule]])")
         rules = tuple(_rule_from_mapping(r, f"{where}.rule[{i}]") for i, r in enumerate(rules_raw))
-        seed = table.get("seed", 0)
-        if not isinstance(seed, int) or isinstance(seed, bool):
-            raise ConfigError(f"{where}.seed must be an integer, got {seed!r}")
-        sync_ids = _int_tuple(table.get("sync_ids", DEFAULT_SYNC_IDS), f"{where}.sync_ids")
+        seed = convert(f"{where}.seed", table.get("seed", 0), int)
+        sync_ids = convert(f"{where}.sync_ids", table.get("sync_ids", list(DEFAULT_SYNC_IDS)),
+                           tuple[int, ...], scalar_fill=1)
         return cls(rules=rules, seed=seed, sync_ids=sync_ids)
 
     @classmethod
     def from_toml(cls, text_or_path: str | Path, table: str = "faults") -> FaultPlan:
         """Load from TOML text or a file; `table` is the dotted table holding the plan."""
-        text = (Path(text_or_path).read_text() if isinstance(text_or_path, Path)
-                else text_or_path)
-        try:
-            doc: Any = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"fault plan: not valid TOML: {exc}") from exc
+        doc: Any = (read_toml(text_or_path, "fault plan") if isinstance(text_or_path, Path)
+                    else parse_toml(text_or_path, "fault plan"))
         for part in table.split("."):
             if not isinstance(doc, dict) or part not in doc:
                 raise ConfigError(f"fault plan: no [{table}] table")
             doc = doc[part]
         return cls.from_mapping(doc, table)
 
+    @classmethod
+    def from_file(cls, path: Path) -> FaultPlan:
+        """A `--faults` file: exactly one `[faults]` table (anything else is refused, so a
+        misspelled table cannot leave a run without its faults)."""
+        doc = read_toml(path, "--faults")
+        other = sorted(set(doc) - {"faults"})
+        if other:
+            hint = (" (the old per-process tables: write [[faults.rule]] entries with "
+                    "process = \"plant\" or \"controller\", docs/faults.md)"
+                    if set(other) & {"plant", "controller"} else "")
+            raise ConfigError(f"--faults {path}: unknown table or key {other[0]!r}; a fault plan "
+                              f"file has one [faults] table with [[faults.rule]] entries{hint}")
+        if "faults" not in doc:
+            raise ConfigError(f"--faults {path}: no [faults] table (docs/faults.md)")
+        try:
+            return cls.from_mapping(doc["faults"], "faults")
+        except ConfigError as exc:
+            raise ConfigError(f"--faults {path}: {exc}") from None
 
-def _int_tuple(v: Any, where: str) -> tuple[int, ...]:
-    if isinstance(v, int) and not isinstance(v, bool):
-        return (v,)
-    if not isinstance(v, list | tuple) or not all(
-            isinstance(x, int) and not isinstance(x, bool) for x in v):
-        raise ConfigError(f"{where} must be a list of integers (CAN IDs), got {v!r}")
-    return tuple(v)
+    def to_mapping(self) -> dict[str, Any]:
+        """The plan as its TOML table (what `from_mapping` reads back): fields left at their
+        default are omitted, so a rule holds only its kind's keys."""
+        defaults = {f.name: f.default for f in dataclasses.fields(FaultRule)}
+        rules = [{k: (list(v) if isinstance(v, tuple) else v)
+                  for k, v in dataclasses.asdict(r).items()
+                  if k == "kind" or v != defaults[k]} for r in self.rules]
+        for r in rules:
+            if "match" in r:
+                r["match"] = [list(m) for m in r["match"]]
+        return {"seed": self.seed, "sync_ids": list(self.sync_ids), "rule": rules}
+
+    def require_processes(self, where: str = "faults") -> None:
+        """A run's plan must say whose buses every rule is injected on."""
+        for i, r in enumerate(self.rules):
+            if r.process is None:
+                raise ConfigError(f"{where}.rule[{i}].process: missing; say whose buses the rule "
+                                  "is injected on: \"plant\", \"controller\" or \"both\"")
+
+    def for_process(self, process: str) -> bool:
+        """Whether any rule is injected on `process`'s buses."""
+        return any(r.injected_by(process) for r in self.rules)
 
 
 def _rule_from_mapping(raw: Any, where: str) -> FaultRule:
@@ -204,36 +253,12 @@ def _rule_from_mapping(raw: Any, where: str) -> FaultRule:
         if key not in allowed:
             raise ConfigError(f"{where}.{key}: not a field of a {kind!r} rule "
                               f"(fields: {sorted(allowed)})")
-    kw: dict[str, Any] = {}
-    for key, v in raw.items():
-        if key in ("ids", "stray_ids"):
-            kw[key] = _int_tuple(v, f"{where}.{key}")
-        elif key == "match":
-            if not isinstance(v, list) or not all(
-                    isinstance(p, list) and len(p) == 2 and all(isinstance(x, int) for x in p)
-                    for p in v):
-                raise ConfigError(f"{where}.match must be a list of [can_id, mask] pairs")
-            kw[key] = tuple((int(p[0]), int(p[1])) for p in v)
-        elif key in ("rate", "start_s", "duration_s"):
-            if not isinstance(v, int | float) or isinstance(v, bool):
-                raise ConfigError(f"{where}.{key} must be a number, got {v!r}")
-            kw[key] = float(v)
-        elif key in ("kind", "direction", "error"):
-            if not isinstance(v, str):
-                raise ConfigError(f"{where}.{key} must be a string, got {v!r}")
-            kw[key] = v
-        elif key == "extended":
-            if not isinstance(v, bool):
-                raise ConfigError(f"{where}.extended must be true or false")
-            kw[key] = v
-        else:
-            if not isinstance(v, int) or isinstance(v, bool):
-                raise ConfigError(f"{where}.{key} must be an integer, got {v!r}")
-            kw[key] = v
     try:
-        return FaultRule(**kw)
+        return build(FaultRule, raw, where)
     except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+        msg = str(exc)
+        raise ConfigError(msg if msg.startswith(where) or where in msg
+                          else f"{where}: {msg}") from None
 
 
 @dataclass(frozen=True)
@@ -290,6 +315,8 @@ class FaultyBus(BatchBus):
 
     `seed` (default: the plan's) makes the faults reproducible; `on_event` receives every
     `FaultEvent`; `clock_ns` is the clock of `start_s` and of the events (monotonic ns).
+    `process` ("plant" / "controller"; None: every rule) keeps only the rules injected on
+    that process's buses (rule indices, and so their random streams, stay the plan's).
     `shutdown()` shuts `inner` down too (as `RecordedBus` does). The batch interface
     (`hil.transport.batch.BatchBus`) is forwarded: a batch goes through the fault pipeline
     and on to `inner` as one batch, `wait_for_peer` waits for `inner`'s peer; received
@@ -299,7 +326,8 @@ class FaultyBus(BatchBus):
     def __init__(self, inner: can.BusABC, plan: FaultPlan, seed: int | None = None, *,
                  on_event: Callable[[FaultEvent], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns, name: str = "",
-                 can_filters: can.typechecking.CanFilters | None = None) -> None:
+                 can_filters: can.typechecking.CanFilters | None = None,
+                 process: str | None = None) -> None:
         self.inner = inner
         self.plan = plan
         self.seed = plan.seed if seed is None else seed
@@ -316,7 +344,7 @@ class FaultyBus(BatchBus):
         for d in ("tx", "rx"):
             self._dirs[d] = _Dir(d, [
                 _RuleState(r, i, random.Random(f"hil.faults:{self.seed}:{i}:{d}"))
-                for i, r in enumerate(plan.rules) if r.applies_to(d)])
+                for i, r in enumerate(plan.rules) if r.applies_to(d) and r.injected_by(process)])
         self.channel_info = f"faulty:{inner.channel_info}"
         super().__init__(channel=self.name, can_filters=can_filters)
 

@@ -482,8 +482,10 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
                 parts = split_batch(payload)
             except FrameError as exc:
                 self._rx_malformed += 1
-                log.warning("ZenohBus %s: dropped malformed batch (%d bytes): %s",
-                            self.key_expr, len(payload), exc)
+                n = self._rx_malformed
+                if n <= 10 or n % 1000 == 0:  # rate-limited: a flood must not flood the log
+                    log.warning("ZenohBus %s: dropped malformed batch #%d (%d bytes): %s",
+                                self.key_expr, n, len(payload), exc)
                 return
             for part in parts:
                 self._on_payload(part, arrival_s)

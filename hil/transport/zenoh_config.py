@@ -126,11 +126,26 @@ def _as_tuple(endpoints: str | Iterable[str] | None) -> tuple[str, ...]:
     return tuple(str(e) for e in endpoints)
 
 
+def check_endpoint(what: str, endpoint: str) -> None:
+    """Refuse a malformed locator (no protocol, a port that is not 1..65535) with a message,
+    before Zenoh refuses it with a traceback."""
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    proto, sep, addr = locator.partition("/")
+    if not sep or not addr:
+        raise ConfigError(f"{what} {endpoint!r} must look like tcp/127.0.0.1:<port> "
+                          "or unixsock-stream/<path>")
+    if proto in ("tcp", "tls", "quic", "udp", "ws"):
+        port = addr.rsplit(":", 1)[1] if ":" in addr else ""
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"{what} {endpoint!r}: port {port!r} is not a number in 1..65535")
+    elif proto != "unixsock-stream":
+        raise ConfigError(f"{what} {endpoint!r}: protocol {proto!r} is not one of tcp, tls, "
+                          "quic, udp, ws, unixsock-stream")
+
+
 def _check_endpoints(kind: str, endpoints: Sequence[str], allow_remote: bool) -> None:
     for e in endpoints:
-        if "/" not in e:
-            raise ConfigError(f"zenoh {kind} endpoint {e!r} must look like tcp/127.0.0.1:<port> "
-                              "or unixsock-stream/<path>")
+        check_endpoint(f"zenoh {kind} endpoint", e)
         if not allow_remote and not is_loopback_endpoint(e):
             raise ConfigError(
                 f"zenoh {kind} endpoint {e!r} is not on loopback; the project only opens "
