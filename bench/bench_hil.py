@@ -6,8 +6,9 @@ user runs it) and reads the controller's MCAP back:
   median, p99, p99.9;
 - lock-step speed: simulated seconds per wall second (issue goal >= 3x over Zenoh), for
   each placement: both on CPU 0, unpinned, plant CPU 1 / controller CPU 0 without and with
-  PM QoS 0 us (`--cpu-dma-latency-us 0`, what `hil run --cpus auto` picks as root), and
-  the last with Zenoh's universal transport instead of the default lowlatency one;
+  PM QoS 0 us (`--cpu-dma-latency-us 0`, what `hil run --cpus auto` picks as root), the
+  last with Zenoh's universal transport instead of the default lowlatency one, and with the
+  plant timing after_step (FMU step on the round trip) beside the default at_sync;
 - real-time mode at 1 kHz: wake-up jitter (median, p99, p99.9), overruns and cycles with
   missing feedback (goal p99 < 100 us, < 0.1 % overruns), SCHED_FIFO as root, without and
   with PM QoS;
@@ -45,6 +46,8 @@ from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
 # measured 0 there); a process that keeps allocating per cycle grows by MiB a minute.
 FLAT_KIB_MIN = 64.0
 UNIVERSAL = "zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us, Zenoh universal transport"
+BEST_PLACEMENT = "zenoh, plant CPU 1 / controller CPU 0, PM QoS 0 us"
+AFTER_STEP = BEST_PLACEMENT + ", plant timing after_step"
 
 
 def _run(out: Path, *argv: str, allow_stop: bool = False) -> tuple[dict[str, object], Path]:
@@ -108,6 +111,10 @@ def run(quick: bool = False) -> BenchReport:
              ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0")),
             (UNIVERSAL, ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0",
                          "--zenoh-transport", "universal")),
+            # The plant timing before issue #16: the FMU step on the round trip (the default
+            # at_sync answers first and steps while the controller computes).
+            (AFTER_STEP, ("--transport", "zenoh", "--cpus", "1,0", "--cpu-dma-latency-us", "0",
+                          "--set", 'plant.timing="after_step"')),
         ):
             s, mcap = _run(Path(tmp) / f"ls{len(speeds)}", "--set", f"scenario.duration_s={dur_ls}", *argv)
             rtt, _ = _cycle_stats(mcap)
@@ -137,7 +144,7 @@ def run(quick: bool = False) -> BenchReport:
         rows.append(BenchRow("lock-step over Zenoh, CPU 1 / 0, with --live (server up, no viewer)", live_speed,
                              "x real time", baseline=speeds["zenoh, plant CPU 1 / controller CPU 0"],
                              baseline_name="same placement without --live"))
-        best_name = max((n for n in speeds if n.startswith("zenoh") and n != UNIVERSAL),
+        best_name = max((n for n in speeds if n.startswith("zenoh") and n not in (UNIVERSAL, AFTER_STEP)),
                         key=lambda n: speeds[n])
         best = speeds[best_name]
         rows.append(BenchRow(f"lock-step over Zenoh ({best_name[7:]}), sim s per wall s", best, "x real time",
@@ -155,7 +162,12 @@ def run(quick: bool = False) -> BenchReport:
         rows.append(BenchRow("ceiling of lock-step over Zenoh on this machine (bench_floor, same run)", ceiling,
                              "x real time", goal=">= 3 (the goal reachable here at all)", met=ceiling >= 3.0))
         rows.append(BenchRow("best lock-step over Zenoh against that ceiling", best, "x real time",
-                             baseline=ceiling, baseline_name="ceiling (bare round trip + FMU step + kinematics)"))
+                             baseline=ceiling, baseline_name="ceiling (bare round trip + FMU step + kinematics)",
+                             goal=">= 0.6 x ceiling" + (" and >= 3" if ceiling >= 5.0 else ""),
+                             met=best >= 0.6 * ceiling and (best >= 3.0 or ceiling < 5.0)))
+        rows.append(BenchRow("lock-step over Zenoh, plant timing at_sync (default), CPU 1 / 0, PM QoS",
+                             speeds[BEST_PLACEMENT], "x real time", baseline=speeds[AFTER_STEP],
+                             baseline_name="plant timing after_step, same placement"))
         notes.append("ceiling = 1 ms / (bare zenoh-python round trip + FMU doStep + bare Pinocchio "
                      "kinematics), medians of bench/bench_floor.py --quick in this run; the ratio of the row "
                      "'best lock-step over Zenoh against that ceiling' is how many times slower than "
@@ -174,7 +186,14 @@ def run(quick: bool = False) -> BenchReport:
             s, mcap = _run(Path(tmp) / f"rt{len(table)}", "--set", f"scenario.duration_s={dur_rt}",
                            "--transport", "zenoh", "--mode", "realtime", "--fifo", "80", "--cpus", "1,0",
                            "--watchdog-cycles", "20", *extra, allow_stop=True)
-            rtt, jit = _cycle_stats(mcap)
+            try:
+                rtt, jit = _cycle_stats(mcap)
+            except ValueError:  # the run stopped within its first cycles: nothing to take percentiles of
+                notes.append(f"the real-time run ({label}) had no cycles to measure: {s.get('outcome')}: "
+                             f"{s.get('reason')}")
+                rows.append(BenchRow(f"real time 1 kHz, {label}: overruns", float("nan"), "% of cycles",
+                                     goal="< 0.1" if extra else "", met=False if extra else None))
+                continue
             cycles = int(s.get("cycles", 0))  # type: ignore[call-overload]
             overruns = int(s.get("overruns", 0))  # type: ignore[call-overload]
             missing = int(s.get("missing_feedback_cycles", 0))  # type: ignore[call-overload]
@@ -187,6 +206,8 @@ def run(quick: bool = False) -> BenchReport:
                                  met=(overruns / max(cycles, 1) < 0.001) if goal else None))
             rows.append(BenchRow(f"real time 1 kHz, {label}: cycles with late feedback (used, counted)",
                                  100.0 * missing / max(cycles, 1), "% of cycles"))
+            rows.append(BenchRow(f"real time 1 kHz, {label}: SYNC -> feedback complete, p99", rtt.p99_us, "us",
+                                 goal="< 500" if goal else "", met=(rtt.p99_us < 500.0) if goal else None))
             if goal:
                 growth = max(float(s.get("controller_rss_growth_kib_min", 0.0)),  # type: ignore[arg-type]
                              float(s.get("plant_rss_growth_kib_min", 0.0)))  # type: ignore[arg-type]

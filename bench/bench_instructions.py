@@ -19,9 +19,12 @@ Workloads (all deterministic, seeded):
 - `closed_loop`: one cycle of the in-process closed loop (sensor encode / decode, IFTC,
   command encode / decode, FMU step): what the HIL adds on top of it is transport and
   the drives;
-- `zenoh_codec`: a lock-step cycle's frames through hil.transport.zenoh_bus's codec
-  without Zenoh: the FD command frame packed, eight feedback frames batched, split and
-  decoded back to python-can messages.
+- `zenoh_codec`: a lock-step cycle's frames through hil.transport.zenoh_codec without
+  Zenoh: the FD command frame packed, eight feedback frames packed as one sample and
+  decoded back to python-can messages;
+- `plant_cycle` / `controller_cycle`: each process's share of a whole lock-step cycle, the
+  real PlantNode and ControllerNode joined by bench/node_pair.py's in-process loopback
+  (no transport codec: that is the row above).
 Instructions are not time (a cache miss costs more than an add), so compare a workload with
 itself before and after a change, or with the baseline row, not across machines.
 
@@ -56,6 +59,11 @@ void hil_bench_region(hil_cycle_fn fn, long n) {
     CALLGRIND_TOGGLE_COLLECT;
     for (long i = 0; i < n; i++) fn();
     CALLGRIND_TOGGLE_COLLECT;
+}
+/* For workloads that switch counting on and off themselves (one process's share of a cycle). */
+void hil_bench_toggle(void) { CALLGRIND_TOGGLE_COLLECT; }
+void hil_bench_calls(hil_cycle_fn fn, long n) {
+    for (long i = 0; i < n; i++) fn();
 }
 """
 
@@ -152,32 +160,78 @@ def _closed_loop() -> Callable[[], None]:
 
 
 def _zenoh_codec() -> Callable[[], None]:
+    """A lock-step cycle's frames through ZenohBus's codec, without Zenoh: the FD command
+    frame packed, the eight feedback frames packed as one sample and decoded back to
+    python-can messages, as `ZenohBus.send_batch` / `_decode_sample` do
+    (`hil.transport.zenoh_codec.SampleCodec`: one struct call per sample)."""
     import can
 
-    from hil.transport.zenoh_bus import (
-        HEADER_SIZE,
-        decode_frame,
-        encode_batch,
-        encode_frame,
-        split_batch,
-    )
+    from hil.transport.zenoh_codec import SampleCodec
 
     cmd = can.Message(arbitration_id=0x080, is_extended_id=False, is_fd=True, data=bytes(48))
     feedback = [can.Message(arbitration_id=0x180 + j, is_extended_id=False, is_fd=True, data=bytes(12))
                 for j in range(1, 7)]
     feedback += [can.Message(arbitration_id=0x1A0 + j, is_extended_id=False, data=bytes(8)) for j in range(2)]
+    codec = SampleCodec()
     seq = [0]
-    assert HEADER_SIZE > 0
 
     def cycle() -> None:
         s = seq[0]
-        encode_frame(cmd, 1, s, 0)
-        payload = encode_batch([encode_frame(m, 2, s + i, 0) for i, m in enumerate(feedback)])
-        for part in split_batch(payload):
-            decode_frame(part)
+        codec.encode([cmd], 1, s, 0)
+        codec.decode(codec.encode(feedback, 2, s + 1, 0))
         seq[0] = s + len(feedback) + 1
 
     return cycle
+
+
+# -- whole cycles of the two processes: the real nodes over bench/node_pair.py's loopback --------
+# These count only their own process's share: the cycle switches counting on and off itself
+# (`toggle`, callgrind's client request through ctypes), and its toggles' own cost, measured by
+# `toggle_pair`, is subtracted.
+def _pair(toggle: Callable[[], None], share: str) -> tuple[Callable[[], None], Callable[[], None]]:
+    """(warm-up cycle, counted cycle) of one process's share of a whole lock-step cycle."""
+    from node_pair import NodePair
+
+    pair = NodePair(PAIR_OVERRIDES)
+    if share == "plant":
+        def cycle() -> None:
+            pair.on_plant = (toggle, toggle)  # counted: the plant serving the controller's frames
+            pair.controller_cycle()
+    else:
+        def cycle() -> None:
+            toggle()
+            pair.on_plant = (toggle, toggle)  # not counted: the plant's share inside the send
+            pair.controller_cycle()
+            toggle()
+
+    def warm_up() -> None:
+        pair.on_plant = None
+        pair.controller_cycle()
+
+    return warm_up, cycle
+
+
+def _toggle_pair(toggle: Callable[[], None]) -> tuple[Callable[[], None], Callable[[], None]]:
+    def cycle() -> None:
+        toggle()
+        toggle()
+
+    return (lambda: None), cycle
+
+
+# This benchmark's counts before issue #16's changes (git 75744fd, 2026-12-18, plant timing
+# after_step, the only one then): instruction counts repeat within ~0.2 % between runs, so a
+# recorded count is a fair baseline for the same workload on the same code path.
+BEFORE_16_NAME = "before #16 (75744fd)"
+BEFORE_16: dict[str, float] = {"plant_cycle": 1_563_802.0, "controller_cycle": 1_023_449.0,
+                               "iftc_update": 299_600.0, "zenoh_codec": 239_900.0}
+PAIR_OVERRIDES: tuple[tuple[str, str], ...] = ()
+# name -> (factory given the toggle, toggle pairs per cycle to subtract)
+PAIR_WORKLOADS: dict[str, tuple[Callable[[Callable[[], None]], tuple[Callable[[], None], Callable[[], None]]],
+                                 int]] = {
+    "plant_cycle": (lambda tg: _pair(tg, "plant"), 1),
+    "controller_cycle": (lambda tg: _pair(tg, "controller"), 2),
+}
 
 
 WORKLOADS: dict[str, Callable[[], Callable[[], None]]] = {
@@ -210,11 +264,19 @@ def _child(name: str, cycles: int, lib: str) -> None:
     """Run inside valgrind: set up, warm up, then `cycles` cycles inside the counted region."""
     import ctypes
 
-    cycle = (lambda: None) if name == "empty" else WORKLOADS[name]()
-    for _ in range(20):
-        cycle()
-    region = ctypes.CDLL(lib).hil_bench_region
+    dll = ctypes.CDLL(lib)
     fn_t = ctypes.CFUNCTYPE(None)
+    if name in PAIR_WORKLOADS or name == "toggle_pair":
+        toggle = dll.hil_bench_toggle
+        toggle.argtypes = ()
+        warm_up, cycle = _toggle_pair(toggle) if name == "toggle_pair" else PAIR_WORKLOADS[name][0](toggle)
+        region = dll.hil_bench_calls
+    else:
+        cycle = (lambda: None) if name == "empty" else WORKLOADS[name]()
+        warm_up = cycle
+        region = dll.hil_bench_region
+    for _ in range(20):
+        warm_up()
     region.argtypes = (fn_t, ctypes.c_long)
     cb = fn_t(cycle)
     region(cb, cycles)
@@ -251,6 +313,9 @@ def run(quick: bool = False) -> BenchReport:
         overhead = per_cycle("empty", cycles, lib)
         ipc = {name: per_cycle(name, cycles, lib, overhead) for name in WORKLOADS}
         again = per_cycle("zenoh_codec", cycles, lib, overhead)
+        toggles = per_cycle("toggle_pair", cycles, lib)
+        for name, (_, n_pairs) in PAIR_WORKLOADS.items():
+            ipc[name] = per_cycle(name, cycles, lib, n_pairs * toggles)
     base = ipc["bare_kinematics"]
     rows = (
         BenchRow("bare Pinocchio kinematics + solve", ipc["bare_kinematics"], "instructions/cycle"),
@@ -266,12 +331,27 @@ def run(quick: bool = False) -> BenchReport:
         BenchRow("in-process closed-loop cycle (sensors, IFTC, FMU)", ipc["closed_loop"], "instructions/cycle",
                  baseline=ipc["fmu_step"] + ipc["iftc_update"], baseline_name="FMU step + IFTC update"),
         BenchRow("Zenoh codec of a lock-step cycle (1 command + 8 feedback frames)", ipc["zenoh_codec"],
-                 "instructions/cycle"),
+                 "instructions/cycle", baseline=BEFORE_16["zenoh_codec"], baseline_name=BEFORE_16_NAME),
+        BenchRow("plant node, whole cycle (receive, latch, encode + send feedback, FMU step, record)",
+                 ipc["plant_cycle"], "instructions/cycle", baseline=BEFORE_16["plant_cycle"],
+                 baseline_name=BEFORE_16_NAME, goal="<= half of before",
+                 met=ipc["plant_cycle"] <= 0.5 * BEFORE_16["plant_cycle"]),
+        BenchRow("controller node, whole cycle (receive, decode, IFTC, safety, encode, send, record)",
+                 ipc["controller_cycle"], "instructions/cycle", baseline=BEFORE_16["controller_cycle"],
+                 baseline_name=BEFORE_16_NAME, goal="<= half of before",
+                 met=ipc["controller_cycle"] <= 0.5 * BEFORE_16["controller_cycle"]),
+        BenchRow("controller node cycle without the law (its overhead around IFTC update)",
+                 ipc["controller_cycle"] - ipc["iftc_update"], "instructions/cycle",
+                 baseline=BEFORE_16["controller_cycle"] - BEFORE_16["iftc_update"], baseline_name=BEFORE_16_NAME),
     )
     notes = (
         f"valgrind {subprocess.run(['valgrind', '--version'], capture_output=True, text=True).stdout.strip()}, "
         f"callgrind counting only inside the region: {cycles} cycles per workload after 20 warm-up "
         f"cycles, minus the region's own cost per call ({overhead:.0f} instructions, an empty callback)",
+        f"whole cycles: the real PlantNode and ControllerNode (IFTC, plane 4.1, canfd_1bus, both recording "
+        f"to MCAP) over an in-process loopback bus in one thread (bench/node_pair.py), each process's "
+        f"share counted apart (counting switched around the plant's share; {toggles:.0f} instructions per "
+        f"switch pair subtracted); the before column is this benchmark's count at {BEFORE_16_NAME}",
         f"repeatability: the codec workload run twice gave {ipc['zenoh_codec']:.0f} and {again:.0f} "
         f"instructions per cycle",
         "ratio column = baseline / value; counts repeat exactly within a run and within ~0.2 % between "

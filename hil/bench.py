@@ -35,6 +35,7 @@ BENCHMARKS: dict[str, str] = {
     "wake": "bench_wake.py",
     "instructions": "bench_instructions.py",  # valgrind counts: before/after on a noisy machine
     "sweep": "bench_sweep.py",  # hil sweep on Dask: 1 vs 2 workers, overhead vs a lone run
+    "responder": "bench_responder.py",  # the controller alone against an instant responder
 }
 
 

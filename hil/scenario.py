@@ -202,6 +202,9 @@ class TaskConfig:
             raise ConfigError("task.desired_force_n must be >= 0 (it is a magnitude along the normal)")
 
 
+PLANT_TIMINGS = ("at_sync", "after_step")
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Plant-side parameters (the truth); the controller's model is separate (model mismatch)."""
@@ -211,8 +214,17 @@ class PlantConfig:
     gravity_m_s2: float = 9.81
     h_internal_s: float = 1e-4
     integrator: int = 0  # 0 RK4, 1 semi-implicit Euler
+    # When the emulated drives answer a SYNC (hil.sim.closed_loop, "Plant timing"):
+    # "at_sync"    as a CiA 402 drive with synchronous PDOs: the state sampled at SYNC k goes out
+    #              at once, then the physics runs over [t_k, t_k+1] with the torque latched at
+    #              SYNC k (one period from measurement to applied torque);
+    # "after_step" the ideal zero-delay timing of the paper's Simulink study: the physics runs
+    #              first and the state after it answers the SYNC.
+    timing: Literal["at_sync", "after_step"] = "at_sync"
 
     def __post_init__(self) -> None:
+        if self.timing not in PLANT_TIMINGS:
+            raise ConfigError(f"plant.timing = {self.timing!r}: choose one of {list(PLANT_TIMINGS)}")
         if self.payload_mass_kg < 0.0 or self.friction_scale < 0.0:
             raise ConfigError("plant.payload_mass_kg and plant.friction_scale must be >= 0")
         if not self.h_internal_s > 0.0:

@@ -1,5 +1,6 @@
 """The canonical cycle (docs/contracts.md §3) with a scripted plant: order of calls, integer wire,
-torque actual = last command, clamping, bit-for-bit determinism."""
+torque actual = the torque applied over the last step, clamping, both plant timings
+(after_step: u_k acts over [t_k, t_k+1]; at_sync: one period later), bit-for-bit determinism."""
 
 from __future__ import annotations
 
@@ -75,7 +76,7 @@ def test_cycle_order_wire_and_torque_actual(arm: ArmModel) -> None:
     taus = [np.array([10.0, 500.0, -0.149, 0.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0, 0.0, 0.0, 99.0]),
             np.zeros(6)]
     plant, ctrl = _ToyPlant(), _Scripted(taus)
-    tr = run_closed_loop(plant, ctrl, sensors, _env(), 1e-3, 3, internals_keys=("X",))
+    tr = run_closed_loop(plant, ctrl, sensors, _env(), 1e-3, 3, internals_keys=("X",), timing="after_step")
     # env at t0 before outputs(), then per cycle env before step
     kinds = [k for k, _ in plant.log]
     assert kinds == ["env", "env", "step", "env", "step", "env", "step"]
@@ -95,12 +96,49 @@ def test_cycle_order_wire_and_torque_actual(arm: ArmModel) -> None:
     np.testing.assert_array_equal(ctrl.seen[2].q_rad, enc.decode_position(enc.encode_position(tr.q_rad[2])))
 
 
-def test_bit_for_bit_reproducible(arm: ArmModel) -> None:
+def test_at_sync_applies_each_command_one_period_later(arm: ArmModel) -> None:
+    """at_sync: the command computed from SYNC k's sample is latched at SYNC k+1 and acts over
+    [t_k+1, t_k+2]; the step over [t_0, t_1] runs with zero torque (the enable sequence's), and
+    the torque actual at SYNC k is the torque applied over the step that ended at t_k."""
+    sensors = SensorSuite.from_config(SensorConfig(torque=TorqueConfig(side="joint")), arm)
+    taus = [np.array([10.0, 500.0, -0.149, 0.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0, 0.0, 0.0, 99.0]),
+            np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(6)]
+    plant, ctrl = _ToyPlant(), _Scripted(taus)
+    tr = run_closed_loop(plant, ctrl, sensors, _env(), 1e-3, 4, internals_keys=(), timing="at_sync")
+    steps = [v for k, v in plant.log if k == "step"]
+    assert len(steps) == 4
+    np.testing.assert_array_equal(steps[0], np.zeros(6))
+    # the wire still carries u_k at cycle k, quantized and clamped as before
+    np.testing.assert_array_equal(tr.tau_cmd_wire[0], [33, 1000, -1, 0, 0, 0])
+    for k in range(1, 4):
+        np.testing.assert_array_equal(steps[k], sensors.decode_command(tr.tau_cmd_wire[k - 1]))
+        np.testing.assert_array_equal(tr.tau_applied_nm[k], steps[k])
+    np.testing.assert_array_equal(tr.tau_applied_nm[0], np.zeros(6))
+    # torque actual: zero at SYNC 0 and 1, then the command of two cycles before
+    np.testing.assert_array_equal(ctrl.seen[0].tau_prev_nm, np.zeros(6))
+    np.testing.assert_array_equal(ctrl.seen[1].tau_prev_nm, np.zeros(6))
+    np.testing.assert_allclose(ctrl.seen[2].tau_prev_nm, tr.tau_applied_nm[1])
+    np.testing.assert_allclose(ctrl.seen[3].tau_prev_nm, tr.tau_applied_nm[2])
+    # the plant state sampled at SYNC 1 is the zero-torque step's: the arm has not moved
+    np.testing.assert_array_equal(tr.q_rad[1], np.zeros(6))
+    assert np.any(tr.q_rad[2] != 0.0)
+
+
+def test_unknown_timing_is_refused(arm: ArmModel) -> None:
+    from hil.errors import ConfigError
+
+    sensors = SensorSuite.ideal_for(arm)
+    with pytest.raises(ConfigError, match="at_sync"):
+        run_closed_loop(_ToyPlant(), _Scripted([np.zeros(6)]), sensors, _env(), 1e-3, 1, timing="before")
+
+
+@pytest.mark.parametrize("timing", ["at_sync", "after_step"])
+def test_bit_for_bit_reproducible(arm: ArmModel, timing: str) -> None:
     sensors = SensorSuite.from_config(SensorConfig(), arm)
     rng = np.random.default_rng(0)
     taus = [rng.normal(0, 20, 6) for _ in range(50)]
-    a = run_closed_loop(_ToyPlant(), _Scripted(taus), sensors, _env(), 1e-3, 50, internals_keys=())
-    b = run_closed_loop(_ToyPlant(), _Scripted(taus), sensors, _env(), 1e-3, 50, internals_keys=())
+    a = run_closed_loop(_ToyPlant(), _Scripted(taus), sensors, _env(), 1e-3, 50, internals_keys=(), timing=timing)
+    b = run_closed_loop(_ToyPlant(), _Scripted(taus), sensors, _env(), 1e-3, 50, internals_keys=(), timing=timing)
     np.testing.assert_array_equal(a.wrench_S_meas, b.wrench_S_meas)
     np.testing.assert_array_equal(a.tau_cmd_wire, b.tau_cmd_wire)
     np.testing.assert_array_equal(a.q_rad, b.q_rad)

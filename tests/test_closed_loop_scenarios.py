@@ -1,6 +1,10 @@
 """Scenario tests on the FMU (the reference plant): IFTC stable in 4.1 / 4.2 / 4.3 with its
 steady force within 1 % of F_d; IC's steady force is the K_d K_e / (K_d + K_e) offset, not
-F_d; AVIC converges with sigma inside its bound and fails outside it; the 6-D task works."""
+F_d; AVIC converges with sigma inside its bound and fails outside it; the 6-D task works.
+
+These are the paper's claims, made for its Simulink study's ideal zero-delay timing, so they run
+with plant.timing = "after_step" (the shipped scenarios default to at_sync, one period of delay
+as on real drives; docs/results.md has both)."""
 
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ def _run(fmu: Path, arm: ArmModel, sc: Scenario, kind: str) -> tuple[Trace, np.n
                            sc.scenario.period_s)
     with ArmFmu(fmu, parameters=params, q0_rad=np.array(sc.start.q_rad)) as plant:
         tr = run_closed_loop(plant, ctrl, SensorSuite.from_config(sc.sensors, arm), sc.environment,
-                             sc.scenario.period_s, sc.n_steps)
+                             sc.scenario.period_s, sc.n_steps, timing="after_step")
     assert tr.diverged_at_s is None
     return tr, contact_force_n(tr, sc.environment.normal, sc.environment.material_side)
 

@@ -2,7 +2,8 @@
 
 `hil run` in lock-step mode must reproduce `hil.sim.closed_loop` exactly: the same torque
 commands (0x6071 per-mille) and the same joint positions (0x6064 counts) on the wire, cycle
-for cycle, read back from the controller's and the plant's MCAP recordings. The virtual
+for cycle, read back from the controller's and the plant's MCAP recordings, for both plant
+timings (plant.timing = at_sync, the default, and after_step). The virtual
 transport runs both nodes as threads of this process; Zenoh runs them as two processes on
 loopback. (socketcan/vcan: tests/test_vcan_hil.py, inside the VM.)
 """
@@ -33,10 +34,29 @@ DURATION_S = 0.3
 SCENARIO = "plane_4_1"
 
 
+TIMINGS = ("at_sync", "after_step")
+
+
+def _timing_set(timing: str) -> tuple[str, str]:
+    return ("plant.timing", f'"{timing}"')
+
+
 @pytest.fixture(scope="module")
-def reference(arm_fmu_path: Path) -> Trace:
-    sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S))])
-    return run_one(sc, "iftc")
+def references(arm_fmu_path: Path) -> dict[str, Trace]:
+    """The in-process closed loop's run for each plant timing."""
+    out: dict[str, Trace] = {}
+    for timing in TIMINGS:
+        sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S)), _timing_set(timing)])
+        assert sc.plant.timing == timing
+        out[timing] = run_one(sc, "iftc")
+    # One period of delay changes the run: the two references differ (a test of the switch).
+    assert np.any(out["at_sync"].tau_cmd_wire != out["after_step"].tau_cmd_wire)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(references: dict[str, Trace]) -> Trace:
+    return references["at_sync"]  # the default timing
 
 
 def _run(out: Path, *argv: str) -> run_app.RunOutcome:
@@ -58,23 +78,30 @@ def _assert_same_as_reference(out: Path, ref: Trace, layout: str = "canfd_1bus")
         assert np.any(cv.cmd_torque_permille != 0)  # a real run, not zeros on both sides
 
 
-def test_lockstep_virtual_is_bit_exact(reference: Trace, tmp_path: Path) -> None:
-    outcome = _run(tmp_path, "--transport", "virtual")
+@pytest.mark.parametrize("timing", TIMINGS)
+def test_lockstep_virtual_is_bit_exact(references: dict[str, Trace], timing: str, tmp_path: Path) -> None:
+    reference = references[timing]
+    key, value = _timing_set(timing)
+    argv = ("--transport", "virtual") + (("--set", f"{key}={value}") if timing != "at_sync" else ())
+    outcome = _run(tmp_path, *argv)
     assert outcome.returncode == 0, outcome.message
     assert outcome.summary["cycles"] == reference.tau_cmd_wire.shape[0]
     _assert_same_as_reference(tmp_path, reference)
 
 
 def test_joint_side_torque_runs_bit_exact_and_moves_the_arm_as_motor_side(
-        reference: Trace, tmp_path: Path) -> None:
+        references: dict[str, Trace], tmp_path: Path) -> None:
     """The default drives are geared (sensors.torque.side = "motor": 0x6071 per-mille of the
     motor's torque, joint torque = signed gear x motor torque). Joint-side drives instead:
     the HIL still matches the in-process loop bit for bit, and the arm moves as with the
     geared drives (within 1e-4 rad; the rated torques differ by the rounding to whole mN.m,
     and the sign of each command follows the gear: the motor turns the other way where the
-    gear is negative)."""
+    gear is negative). Plant timing after_step: the sign comparison is of the zero-delay loop
+    (with one period of delay the two runs drift apart where the TDE rings)."""
+    reference = references["after_step"]
+    timing = _timing_set("after_step")
     side = ("sensors.torque.side", '"joint"')
-    sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S)), side])
+    sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S)), side, timing])
     ref_joint = run_one(sc, "iftc")
     np.testing.assert_allclose(ref_joint.q_rad, reference.q_rad, atol=1e-4)
     gear_sign = np.sign([d.gear_ratio for d in load_arm().drives]).astype(np.int64)
@@ -82,12 +109,22 @@ def test_joint_side_torque_runs_bit_exact_and_moves_the_arm_as_motor_side(
     assert strong.sum() > 100
     same_sign = np.sign(reference.tau_cmd_wire[strong]) == (np.sign(ref_joint.tau_cmd_wire) * gear_sign)[strong]
     assert same_sign.all()
-    outcome = _run(tmp_path, "--transport", "virtual", "--set", f"{side[0]}={side[1]}")
+    outcome = _run(tmp_path, "--transport", "virtual", "--set", f"{side[0]}={side[1]}",
+                   "--set", f"{timing[0]}={timing[1]}")
     assert outcome.returncode == 0, outcome.message
     for process in ("controller", "plant"):
         cv = control_view(wire_cycles(open_recording(tmp_path / f"{process}.mcap"),
                                       load_layout("canfd_1bus"), process))
         np.testing.assert_array_equal(cv.cmd_torque_permille, ref_joint.tau_cmd_wire, err_msg=process)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_lockstep_zenoh_after_step_is_bit_exact(references: dict[str, Trace], tmp_path: Path) -> None:
+    key, value = _timing_set("after_step")
+    outcome = _run(tmp_path, "--transport", "zenoh", "--set", f"{key}={value}")
+    assert outcome.returncode == 0, outcome.message
+    _assert_same_as_reference(tmp_path, references["after_step"])
 
 
 @pytest.mark.zenoh

@@ -297,6 +297,27 @@ def reference() -> Iterator[tuple[Scenario, Trace]]:
         yield sc, run_one(sc, "iftc")
 
 
+AFTER_STEP = 'plant.timing="after_step"'  # the paper's zero-delay timing (default: at_sync)
+
+
+@pytest.fixture(scope="module")
+def fd_after_step_run() -> HilRun:
+    return run_hil("canfd_socketcan_after_step", "canfd_1bus", "socketcan", channels={"can0": "vcan0"},
+                   overrides=(*OVERRIDES, AFTER_STEP))
+
+
+@pytest.fixture(scope="module")
+def after_step_reference() -> Iterator[tuple[Scenario, Trace]]:
+    from hil.apps.sim import run_one
+    from hil.scenario import load_scenario, parse_overrides
+
+    sc = load_scenario(SCENARIO, parse_overrides([*OVERRIDES, AFTER_STEP]))
+    assert sc.plant.timing == "after_step"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("plant_fmu.build.ensure_built", lambda *a, **k: FMU)
+        yield sc, run_one(sc, "iftc")
+
+
 def _view(run: HilRun, process: str = "controller") -> ControlView:
     from hil.analysis.wirelog import control_view, wire_cycles
     from hil.fieldbus.layout import load_layout
@@ -334,6 +355,25 @@ def test_canfd_1bus_over_vcan_is_the_closed_loop_bit_for_bit(fd_run: HilRun,
     pview = _view(fd_run, "plant")
     np.testing.assert_array_equal(pview.cmd_torque_permille, tau_ref)
     np.testing.assert_array_equal(pview.position_counts, q_ref)
+
+
+def test_after_step_timing_over_vcan_is_the_closed_loop_bit_for_bit(
+        fd_after_step_run: HilRun, after_step_reference: tuple[Scenario, Trace],
+        reference: tuple[Scenario, Trace]) -> None:
+    """Both plant timings are bit-exact over vcan (the default at_sync: the test above)."""
+    from hil.model import load_arm
+    from hil.sensors import SensorSuite
+
+    sc, trace = after_step_reference
+    n = _n_cycles()
+    tau_ref = np.asarray(trace.tau_cmd_wire)
+    assert np.any(tau_ref != np.asarray(reference[1].tau_cmd_wire))  # the timings differ
+    q_ref = SensorSuite.from_config(sc.sensors, load_arm()).encoder.encode_position(trace.q_rad)
+    for process in ("controller", "plant"):
+        view = _view(fd_after_step_run, process)
+        assert view.n_cycles == n, (process, view.n_cycles)
+        np.testing.assert_array_equal(view.cmd_torque_permille, tau_ref, err_msg=process)
+        np.testing.assert_array_equal(view.position_counts, q_ref, err_msg=process)
 
 
 def test_canfd_frames_with_brs_on_vcan(fd_run: HilRun) -> None:

@@ -87,9 +87,10 @@ def run(args: argparse.Namespace) -> int:
     arm, ctrl_arm = load_arms(sc)
     sensors = sensors_of(sc, arm)
     controller = make_controller(args.controller, sc.controller, ctrl_arm, sc.scenario.period_s)
-    rt = RtConfig(period_ns=round(sc.scenario.period_s * 1e9),
-                  cpu_affinity=(opts.cpu,) if opts.cpu is not None else None,
-                  sched_fifo_priority=opts.fifo_priority, mlockall=opts.mlockall)
+    # for_rate_hz: the spin margin shrinks with short periods (200 us is refused at 0.2 ms).
+    rt = RtConfig.for_rate_hz(1.0 / sc.scenario.period_s,
+                              cpu_affinity=(opts.cpu,) if opts.cpu is not None else None,
+                              sched_fifo_priority=opts.fifo_priority, mlockall=opts.mlockall)
     rc = 0
     rec = None
     raw: dict[str, can.BusABC] = {}

@@ -62,7 +62,7 @@ def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel |
     bar = Progress(f"{sc.scenario.name} / {kind}", sc.n_steps, unit="steps") if progress else None
     try:
         return run_closed_loop(plant, controller, sensors, sc.environment, sc.scenario.period_s,  # type: ignore[arg-type]
-                               sc.n_steps, progress=bar)
+                               sc.n_steps, progress=bar, timing=sc.plant.timing)
     finally:
         if bar is not None:
             bar.close()

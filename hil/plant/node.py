@@ -2,17 +2,23 @@
 
 It holds no controller. It speaks only what the hardware speaks: NMT, SDO, SYNC, RPDOs in,
 TPDOs, heartbeats, EMCY and the sensor's frames out. Its one cycle, on SYNC k (a SYNC, or
-the CAN FD command frame that doubles as SYNC, seen on every bus of the layout):
+the CAN FD command frame that doubles as SYNC, seen on every bus of the layout), in the
+scenario's `plant.timing`:
 
-    torques = [drive.latch()]                 # per-mille latched from the last RPDO, clamped
-    if running: y = plant.step(torques in N.m, period)   # physics over [t_k-1, t_k]
-    plant.set_environment(env(t_k))
-    wire = sensors.encode_feedback(y, torques, rng)      # counts, counts/s, per-mille, F/T counts
-    send each drive's TPDOs (and the sensor's frames: on SYNC, or to its request)
+    torques = [drive.latch()]        # per-mille from the RPDO received before SYNC k, clamped
+    at_sync (default, as a CiA 402 drive with synchronous PDOs):
+        send TPDOs + F/T of y_k (torque actual: the torque latched at SYNC k-1)   # at once
+        plant.set_environment(env(t_k)); y_k+1 = plant.step(torques in N.m)      # [t_k, t_k+1]
+    after_step (the paper's ideal zero-delay timing):
+        y_k = plant.step(torques in N.m)                                          # [t_k-1, t_k]
+        plant.set_environment(env(t_k))
+        send TPDOs + F/T of y_k (torque actual: torques)
+    (the sensor's frames go out on SYNC, or to its request)
 
-which is the canonical cycle of `hil/sim/closed_loop.py` split at the bus, so a lock-step run
-reproduces the in-process closed loop bit for bit. "running" starts at the first SYNC at
-which every drive latched OPERATION ENABLED (control cycle 0); before it, and whenever a
+which is the cycle of `hil/sim/closed_loop.py` for the same timing split at the bus, so a
+lock-step run reproduces the in-process closed loop bit for bit. With at_sync the FMU step
+runs while the controller computes, so it is off the round trip. "running" starts at the first SYNC at
+which every drive latched OPERATION ENABLED (control cycle 0, torque actual zero); before it, and whenever a
 drive leaves OPERATION ENABLED afterwards, the joints' holding brakes hold the arm: the FMU
 is not stepped and velocity reads zero. The F/T noise generator is drawn only in control
 cycles, so the noise sequence matches the closed loop's. The node ends when the master
@@ -54,9 +60,7 @@ from hil.plant.environment import environment_at
 from hil.recording.recorder import Recorder
 from hil.recording.schemas import (
     FOXGLOVE_SCENE_UPDATE,
-    JointState,
     PlantCycle,
-    Wrench,
     surface_scene_update,
 )
 from hil.scenario import Scenario
@@ -131,6 +135,7 @@ def check_ft_scaling(layout: Layout, sensors: SensorSuite) -> None:
 class PlantNode:
     """Drives + sensor + FMU on a BusSet; `run()` serves SYNCs until the master stops it."""
 
+    # long function: the node's state, each field with why it is there; no logic to split out.
     def __init__(self, scenario: Scenario, layout: Layout, buses: BusSet, plant: PlantLike,
                  sensors: SensorSuite, *, recorder: Recorder | None = None,
                  rpdo_timeout_syncs: int = 0, sync_timeout_ms: int = 0,
@@ -186,44 +191,102 @@ class PlantNode:
         self.syncs = 0
         self._y: Any = None
         self._braked = True
+        self._max_syncs: int | None = None
+        self.at_sync = scenario.plant.timing == "at_sync"
+        self._ta_wire = sensors.zero_torque_wire()  # torque latched at the previous SYNC
+        # The cycle's records, packed into preallocated buffers (Recorder.vec_packed).
+        self._js_buf = np.zeros(18)
+        self._w_buf = np.zeros(6)
+        if recorder is not None:
+            self._js_topic = recorder.joint_state_topic("/plant/joint_state", JOINT_NAMES)
+            self._w_topic = recorder.wrench_topic("/plant/wrench_true", "world")
+        self._last_sync_s = 0.0  # monotonic s of the last valid SYNC (the idle timeout)
 
     def _on_sync_all(self) -> None:
-        """One SYNC on every bus: latch, step, sample, send (see the module docstring)."""
+        """One SYNC on every bus: latch, then (after_step) step, sample, send, or (at_sync)
+        sample, send, step. See the module docstring."""
         t0 = time.monotonic_ns()
         torques = np.array([d.latch() for d in self.drives], dtype=np.int64)
         enabled = all(d.state == State.OPERATION_ENABLED for d in self.drives)
-        step_ns = 0
-        tau_nm: np.ndarray | None = None
+        at_sync = self.at_sync
+        stepping = False  # this SYNC ends (after_step) or starts (at_sync) a control step
         if self.k < 0:
             if enabled:
                 self.k = 0
                 self._braked = False
+                stepping = at_sync
+                # Cycle 0's torque actual: the drives were idle over the step before it.
+                self._ta_wire = self.sensors.zero_torque_wire()
         elif enabled and not self._braked:
-            s0 = time.monotonic_ns()
-            tau_nm = self.sensors.decode_command(torques)
-            self._y = self.plant.step(tau_nm, self.period_s)
-            step_ns = time.monotonic_ns() - s0
             self.k += 1
+            stepping = True
         else:
             # A drive left OPERATION ENABLED (quick stop, fault, disable): brakes hold the arm.
             self._braked = True
+        step_ns = 0
+        tau_nm = self.sensors.decode_command(torques) if stepping else None
+        if tau_nm is not None and not at_sync:
+            # after_step: physics over [t_k-1, t_k] with the torque latched now, then answer.
+            s0 = time.monotonic_ns()
+            self._y = self.plant.step(tau_nm, self.period_s)
+            step_ns = time.monotonic_ns() - s0
         t_s = max(self.k, 0) * self.period_ns * 1e-9
         ek = environment_at(self.scenario.environment, t_s)
+        if self._y is None:
+            self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
+                                       ek.damping_n_s_m)
+            self._y = self.plant.outputs()
+        y: Any = self._y
+        # Torque actual (0x6077): the torque applied over the step that ended at t_k, which is
+        # the one latched now (after_step) or at the previous SYNC (at_sync).
+        ta_wire = self._ta_wire if at_sync else torques
+        self._send_sample(y, ta_wire)
         self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
                                    ek.damping_n_s_m)
-        y: Any = self._y if self._y is not None else self.plant.outputs()
-        self._y = y
+        if tau_nm is not None and at_sync:
+            # at_sync: the answer is out; physics over [t_k, t_k+1] with the torque latched now.
+            s0 = time.monotonic_ns()
+            self._y = self.plant.step(tau_nm, self.period_s)
+            step_ns = time.monotonic_ns() - s0
+        self._ta_wire = torques
+        if self.recorder is not None:
+            self._record(t0, step_ns, y, torques, tau_nm, ek)
+
+    def _record(self, t0: int, step_ns: int, y: Any, torques: np.ndarray,
+                tau_nm: np.ndarray | None, ek: Any) -> None:
+        """The cycle's plant records: timing, the true joint state and wrench (packed)."""
+        rec = self.recorder
+        assert rec is not None
+        now_wall = time.time_ns()
+        rec.plant_cycle(PlantCycle(self.k, t0, step_ns), wall_ns=now_wall)
+        if self.k >= 0:
+            mono = time.monotonic_ns()
+            js = self._js_buf  # positions, velocities, applied torques (N.m), one buffer
+            js[0:6] = y.q_rad
+            if self._braked:
+                js[6:12] = 0.0
+            else:
+                js[6:12] = y.dq_rad_s
+            js[12:18] = tau_nm if tau_nm is not None else self.sensors.decode_command(torques)
+            rec.vec_packed(self._js_topic, mono, now_wall, js)
+            self._w_buf[:] = y.wrench_W
+            rec.vec_packed(self._w_topic, mono, now_wall, self._w_buf)
+            self._record_scene(rec, y, ek, mono, now_wall)
+
+    def _send_sample(self, y: Any, ta_wire: np.ndarray) -> None:
+        """Encode the state `y` (brakes on: velocity zero) into TPDOs and F/T frames; send them."""
         q = np.asarray(y.q_rad)
         dq = np.asarray(y.dq_rad_s) if not self._braked else np.zeros(6)
         w_s = np.asarray(y.wrench_S)
         rng = self._rng if (self.k >= 0 and not self._braked) else self._idle_rng
-        wire = self.sensors.encode_feedback(q, dq, torques, w_s, rng)
+        wire = self.sensors.encode_feedback(q, dq, ta_wire, w_s, rng)
+        # Python ints once per vector (indexing numpy scalars per joint costs more).
+        pos, vel, ta = wire.position_counts.tolist(), wire.velocity_counts_s.tolist(), ta_wire.tolist()
         out: dict[str, list[can.Message]] = {name: [] for name in self.hosts}
+        joint_bus = self.joint_bus
         for j, d in enumerate(self.drives):
-            out[self.joint_bus[j]] += d.sample(JointSample(int(wire.position_counts[j]),
-                                                           int(wire.velocity_counts_s[j]), None))
-        out[self.ft_bus] += self.ft.sample([int(c) for c in wire.ft_counts],
-                                           anticipate_request=self.bus_timing)
+            out[joint_bus[j]] += d.sample(JointSample(pos[j], vel[j], ta[j]))
+        out[self.ft_bus] += self.ft.sample(wire.ft_counts.tolist(), anticipate_request=self.bus_timing)
         if self.bus_timing and self._ft_request_ns:
             # The polled sensor's request follows SYNC on the wire: the replies queue behind it.
             self._sync_cmd_ns[self.ft_bus] += self._ft_request_ns
@@ -232,19 +295,6 @@ class PlantNode:
         else:
             for name, frames in out.items():
                 self.buses.send_all(name, frames)
-        if self.recorder is not None:
-            now_wall = time.time_ns()
-            self.recorder.plant_cycle(PlantCycle(self.k, t0, step_ns), wall_ns=now_wall)
-            if self.k >= 0:
-                mono = time.monotonic_ns()
-                tau = self.sensors.decode_command(torques) if tau_nm is None else tau_nm
-                self.recorder.joint_state(JointState(mono, now_wall, JOINT_NAMES, tuple(q.tolist()),
-                                                     tuple(dq.tolist()), tuple(tau.tolist())),
-                                          topic="/plant/joint_state")
-                self.recorder.wrench(Wrench(mono, now_wall, "world",
-                                            tuple(np.asarray(y.wrench_W).tolist())),
-                                     topic="/plant/wrench_true")
-                self._record_scene(self.recorder, y, ek, mono, now_wall)
 
     def _record_scene(self, rec: Recorder, y: Any, ek: Any, mono: int, now_wall: int) -> None:
         """The tool pose (foxglove.FrameTransform world -> tool) every cycle and, ten times a
@@ -305,6 +355,59 @@ class PlantNode:
                                 f"plant bus {bus_name}: frame 0x{msg.arbitration_id:X} no drive or "
                                 f"sensor listens to: ignored (#{n})", level="warning", process="plant")
 
+    def handle_frame(self, bus_name: str, msg: can.Message) -> str | None:
+        """One received frame; a SYNC seen on every bus runs the cycle. Returns None to go on,
+        "" when the master NMT-stopped every drive, or the reason to stop otherwise."""
+        host = self.hosts.get(bus_name)
+        if host is None:
+            return None
+        if self.bus_timing and not (bus_name == self.ft_bus and self.ft.is_request(msg)):
+            self._cmd_bus_ns[bus_name] += self._time_models[bus_name].bus.message_time_ns(msg)
+        if host.is_sync(msg):
+            if self.bus_timing:
+                self._sync_rx_ns[bus_name] = time.monotonic_ns()
+                self._sync_cmd_ns[bus_name] = self._cmd_bus_ns[bus_name]
+                self._cmd_bus_ns[bus_name] = 0.0
+            valid, emcy = host.check_sync(msg)
+            if emcy:
+                self.buses.send_all(bus_name, emcy)
+            if not valid:
+                return None  # a SYNC of the wrong length is no SYNC (EMCY 0x8240)
+            if msg.arbitration_id != pdo.SYNC_ID:
+                # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
+                self.buses.send_all(bus_name, host.on_frame(msg))
+            if bus_name == self.ft_bus:
+                self.ft.on_sync()  # a polled sensor's request now waits for this sample
+            self._sync_seen.add(bus_name)
+            self._last_sync_s = time.monotonic()
+            if len(self._sync_seen) == len(self.hosts):
+                self._sync_seen.clear()
+                self.syncs += 1
+                self._on_sync_all()
+                self.gc.guard()
+                if self._max_syncs is not None and self.syncs >= self._max_syncs:
+                    return f"max_syncs={self._max_syncs} reached"
+            return None
+        if not self._expected(bus_name, msg):
+            self._note_unexpected(bus_name, msg)
+            return None
+        out = host.on_frame(msg)
+        if out:
+            self.buses.send_all(bus_name, out)
+        if bus_name == self.ft_bus:
+            ft_out = self.ft.on_frame(msg)
+            if ft_out:
+                self.buses.send_all(bus_name, ft_out)
+        if (msg.arbitration_id == pdo.NMT_ID and self.k >= 0
+                and all(d.nmt_state == pdo.HB_STOPPED for d in self.drives)):
+            return ""
+        return None
+
+    def start(self) -> None:
+        """Announce the drives (boot-up heartbeats), as `run` does first."""
+        for name, h in self.hosts.items():
+            self.buses.send_all(name, h.start())
+
     def run(self, *, idle_timeout_s: float = 10.0, max_syncs: int | None = None) -> PlantResult:
         """Serve the bus until every drive is NMT STOPPED after a run, or SYNCs stop."""
         with self.gc:
@@ -312,8 +415,8 @@ class PlantNode:
 
     # long function: the plant's per-SYNC hot path: locals instead of attributes, no calls split off.
     def _serve(self, idle_timeout_s: float, max_syncs: int | None) -> PlantResult:
-        for name, h in self.hosts.items():
-            self.buses.send_all(name, h.start())
+        self._max_syncs = max_syncs
+        self.start()
         last_sync = time.monotonic()
         tick_ns = 0  # the drives' clock never runs backwards
         reason = "stopped by the master (NMT stop)"
@@ -348,52 +451,12 @@ class PlantNode:
                     raise HilTimeoutError(f"plant: no SYNC within {idle_timeout_s:.1f} s of start; "
                                           "is the controller running on the same buses?")
                 continue
-            bus_name, msg = item
-            bus_host = self.hosts.get(bus_name)
-            if bus_host is None:
-                continue
-            host = bus_host
-            if self.bus_timing and not (bus_name == self.ft_bus and self.ft.is_request(msg)):
-                self._cmd_bus_ns[bus_name] += self._time_models[bus_name].bus.message_time_ns(msg)
-            if host.is_sync(msg):
-                if self.bus_timing:
-                    self._sync_rx_ns[bus_name] = time.monotonic_ns()
-                    self._sync_cmd_ns[bus_name] = self._cmd_bus_ns[bus_name]
-                    self._cmd_bus_ns[bus_name] = 0.0
-                valid, emcy = host.check_sync(msg)
-                if emcy:
-                    self.buses.send_all(bus_name, emcy)
-                if not valid:
-                    continue  # a SYNC of the wrong length is no SYNC (EMCY 0x8240)
-                if msg.arbitration_id != pdo.SYNC_ID:
-                    # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
-                    self.buses.send_all(bus_name, host.on_frame(msg))
-                if bus_name == self.ft_bus:
-                    self.ft.on_sync()  # a polled sensor's request now waits for this sample
-                self._sync_seen.add(bus_name)
-                last_sync = now
-                if len(self._sync_seen) == len(self.hosts):
-                    self._sync_seen.clear()
-                    self.syncs += 1
-                    self._on_sync_all()
-                    self.gc.guard()
-                    if max_syncs is not None and self.syncs >= max_syncs:
-                        reason = f"max_syncs={max_syncs} reached"
-                        break
-                continue
-            if not self._expected(bus_name, msg):
-                self._note_unexpected(bus_name, msg)
-                continue
-            out = host.on_frame(msg)
-            if out:
-                self.buses.send_all(bus_name, out)
-            if bus_name == self.ft_bus:
-                ft_out = self.ft.on_frame(msg)
-                if ft_out:
-                    self.buses.send_all(bus_name, ft_out)
-            if (msg.arbitration_id == pdo.NMT_ID and self.k >= 0
-                    and all(d.nmt_state == pdo.HB_STOPPED for d in self.drives)):
+            stop = self.handle_frame(*item)
+            if stop is not None:
+                if stop:
+                    reason = stop
                 break
+            last_sync = max(last_sync, self._last_sync_s)
         return PlantResult(cycles=max(self.k, 0), syncs=self.syncs, reason=reason,
                            t_s=max(self.k, 0) * self.period_s)
 

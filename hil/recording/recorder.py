@@ -230,6 +230,7 @@ class Recorder:
         self._lock_acquire = self._ring_lock.acquire
         self._lock_release = self._ring_lock.release
         self._topic_ids: dict[tuple[Any, ...], int] = {}
+        self._topic_kinds: dict[int, int] = {}
         self._task_bytes: dict[int, int] = {}  # packed task state topic id -> buffer bytes
         self._shipped_enq = 0  # `enqueued` when the last ship took its snapshot
         self._hot_n = cfg.hot_ship_records
@@ -372,6 +373,7 @@ class Recorder:
             if tid > 0xFFFF:
                 raise ConfigError(f"recorder {self.path}: more than 65536 record topics")
             self._topic_ids[key] = tid
+            self._topic_kinds[tid] = kind
             if kind == _TASK_PACKED:
                 self._task_bytes[tid] = 8 * sum(n for _, n in extra)
             self._opaque((W.TOPIC, tid, kind, topic, extra), count=False)
@@ -498,6 +500,22 @@ class Recorder:
                               f"rotation 4 (x, y, z, w)")
         tid = self._topic_id(W.POSE, topic, (parent, child))
         return self._vec(W.POSE, tid, mono_ns, wall_ns, 0, (*translation, *rotation_xyzw))
+
+    # Packed forms of joint_state / wrench for the cyclic path: the topic is declared once
+    # (`*_topic`, an id), each record is then one copy of a float64 buffer into the ring: no
+    # record object, no tuple of 18 floats, no topic lookup per cycle. Same MCAP messages.
+    def joint_state_topic(self, topic: str, names: Sequence[str]) -> int:
+        return self._topic_id(_JOINT, topic, tuple(names))
+
+    def wrench_topic(self, topic: str, frame_id: str) -> int:
+        return self._topic_id(_WRENCH, topic, frame_id)
+
+    def vec_packed(self, topic_id: int, mono_ns: int, wall_ns: int, values: Any) -> bool:
+        """A joint state (positions, velocities, efforts) or wrench of a `*_topic` id, as a
+        contiguous float64 buffer in that order (3 x joints or 6 values)."""
+        mv = memoryview(values).cast("B")
+        kind = _JOINT if self._topic_kinds[topic_id] == _JOINT else _WRENCH
+        return self._vec(kind, topic_id, mono_ns, wall_ns, 0, None, mv, mv.nbytes // 8)
 
     def task_state(self, t: S.TaskState, topic: str = "/controller/task_state") -> bool:
         return self._opaque((_TASK, topic, (t.mono_ns, t.wall_ns, t.cycle, t.X, t.X_c, t.X_d, t.F_d,

@@ -15,12 +15,20 @@ nor `plant_fmu/`. One cycle k, at t_k = k * period_ns:
     u = controller.update(meas)                # N.m
     cmd_wire = sensors.encode_command(u)       # 0x6071 per-mille, clamped at 0x6072
     tau = sensors.decode_command(cmd_wire)     # what the drive applies over [t_k, t_k+1]
-    y_{k+1} = plant.step(tau, period_s)
-    torque_actual_wire = cmd_wire              # 0x6077 reported at SYNC k+1
+    then the plant timing (`timing`, the scenario's `plant.timing`; hil.sim.plant_hw):
+    after_step (the paper's ideal, zero delay: u_k acts at once)
+        y_{k+1} = plant.step(tau, period_s)
+        torque_actual_wire = cmd_wire          # 0x6077 reported at SYNC k+1
+    at_sync (a CiA 402 drive with synchronous PDOs: u_k is latched at SYNC k+1, one period late)
+        y_{k+1} = plant.step(decode(latched_wire), period_s)   # latched at SYNC k
+        torque_actual_wire = latched_wire
+        latched_wire = cmd_wire                # the RPDO the drives latch at SYNC k+1
 
 Before the loop the environment at t_0 is set and y_0 = plant.outputs(); the torque actual
-of cycle 0 is zero per-mille (the drives were idle). The F/T noise generator is
-`sensors.new_rng()`, drawn once per cycle.
+of cycle 0 is zero per-mille (the drives were idle), and so (at_sync) is the torque latched
+at SYNC 0 (the controller sends zero torque during the enable sequence). The F/T noise
+generator is `sensors.new_rng()`, drawn once per cycle. `Trace.tau_applied_nm[k]` is the
+torque applied over [t_k, t_k+1] in either timing.
 """
 
 from __future__ import annotations
@@ -110,16 +118,18 @@ def run_closed_loop(
     progress: Callable[[int], None] | None = None,
     stop_on_divergence: bool = True,
     max_abs_q_rad: float = 2.0 * np.pi,
+    timing: str = "at_sync",
 ) -> Trace:
-    """Run `n_steps` cycles (module docstring). A run whose joints leave |q| < max_abs_q_rad
-    or go non-finite stops there (the rest of the trace is NaN, `diverged_at_s` says when)."""
+    """Run `n_steps` cycles (module docstring) with the plant `timing` ("at_sync" or
+    "after_step"). A run whose joints leave |q| < max_abs_q_rad or go non-finite stops
+    there (the rest of the trace is NaN, `diverged_at_s` says when)."""
     if n_steps <= 0:
         raise ConfigError(f"n_steps = {n_steps}: must be > 0")
     period_ns = round(period_s * 1e9)
     if period_ns <= 0:
         raise ConfigError(f"period_s = {period_s}: must be at least 1 ns")
     hw = InProcessPlant(plant, sensors, env, period_ns, stop_on_divergence=stop_on_divergence,
-                        max_abs_q_rad=max_abs_q_rad)
+                        max_abs_q_rad=max_abs_q_rad, timing=timing)
     recorder = TraceRecorder(n_steps, hw, controller, sensors, internals_keys)
     loop = ControlLoop(hw, ControlStep(controller, sensors, period_ns), LockStep(period_ns),
                        recorders=(recorder,), gc=GcPause(enabled=False),

@@ -7,7 +7,12 @@ wire integers (position and velocity counts, the torque actual latched at the pr
 SYNC, F/T counts with the seeded noise, one draw of `sensors.new_rng()` per cycle).
 `write(cmd)` is the drive side of the command: decode the per-mille to the torque the
 drive applies (quantized, clamped at 0x6072) and step the plant one period with it; the
-command becomes the next sample's torque actual (0x6077). The sample and the step are
+command becomes the next sample's torque actual (0x6077). That is plant timing
+"after_step" (the paper's zero delay); with "at_sync" (the default, as CiA 402 drives with
+synchronous PDOs) the command written after sample k is latched at SYNC k+1: `write`
+steps the plant with the command latched at SYNC k (zero at SYNC 0, the enable sequence's)
+and keeps the new one for the next step, and the torque actual is the latched one
+(hil.sim.closed_loop's docstring). The sample and the step are
 two methods (`_sample`, `_step`) so the order a plant node uses on SYNC can be chosen here
 as in the plant process. A state that leaves |q| < `max_abs_q_rad` or goes non-finite is
 noted in `diverged_at_s` and, with `stop_on_divergence`, ends the run (`PlantDiverged`).
@@ -17,8 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.errors import ConfigError
 from hil.plant.environment import EnvironmentSample, environment_at
-from hil.scenario import EnvironmentConfig
+from hil.scenario import PLANT_TIMINGS, EnvironmentConfig
 from hil.sensors import DriveFeedback, SensorSuite
 from hil.types import PlantLike
 
@@ -40,7 +46,10 @@ class InProcessPlant:
 
     def __init__(self, plant: PlantLike, sensors: SensorSuite, env: EnvironmentConfig,
                  period_ns: int, *, stop_on_divergence: bool = True,
-                 max_abs_q_rad: float = 2.0 * np.pi) -> None:
+                 max_abs_q_rad: float = 2.0 * np.pi, timing: str = "at_sync") -> None:
+        if timing not in PLANT_TIMINGS:
+            raise ConfigError(f"plant timing {timing!r}: choose one of {list(PLANT_TIMINGS)}")
+        self.at_sync = timing == "at_sync"
         self.plant = plant
         self.sensors = sensors
         self.env = env
@@ -53,6 +62,8 @@ class InProcessPlant:
         self._k = 0
         self._y: object = None
         self._torque_actual = sensors.zero_torque_wire()
+        self._latched = sensors.zero_torque_wire()  # at_sync: the command latched at this SYNC
+        self.applied_wire = sensors.zero_torque_wire()  # applied over the last step
         # The truth behind the last sample, for a trace (the plant's state moves on in write).
         self.sampled_y: object = None
         self.sampled_env = environment_at(env, 0.0)
@@ -66,6 +77,7 @@ class InProcessPlant:
         self._set_environment(environment_at(self.env, 0.0))
         self._y = self.plant.outputs()
         self._torque_actual = self.sensors.zero_torque_wire()  # the drives were idle
+        self._latched = self.sensors.zero_torque_wire()  # zero torque in the enable sequence
         self._k = 0
         self.diverged_at_s = None
         return self._sample()
@@ -97,7 +109,11 @@ class InProcessPlant:
         return self.sensors.encode_feedback(q, dq, self._torque_actual, w_s, self._rng)
 
     def _step(self, command_wire: np.ndarray) -> None:
-        tau = self.sensors.decode_command(command_wire)
+        # The plant timing's one switch (module docstring).
+        applied = self._latched if self.at_sync else command_wire
+        tau = self.sensors.decode_command(applied)
         self.applied_nm = tau  # what the drives applied over the last step, for a trace
         self._y = self.plant.step(tau, self.period_s)
-        self._torque_actual = command_wire  # 0x6077 reported at the next SYNC
+        self._torque_actual = applied  # 0x6077 reported at the next SYNC
+        if self.at_sync:
+            self._latched = np.array(command_wire, dtype=np.int64, copy=True)

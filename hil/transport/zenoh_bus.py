@@ -4,18 +4,11 @@ One Zenoh key expression per bus: `<key_prefix>/<channel>`, default `hil/can/<ch
 Every ZenohBus publishes its frames there and subscribes to it, so any number of buses on the
 same channel behave like nodes on one CAN bus: everyone sees every frame but its own.
 
-Wire format (little-endian), one Zenoh sample per CAN frame, 28-byte header + data:
-
-    u8  version (1)      u8 flags (bit0 extended, 1 RTR, 2 error frame, 3 FD, 4 BRS, 5 ESI)
-    u8  dlc (bytes)      u8 data length (0 for RTR)
-    u32 arbitration id   u64 sender id (random per ZenohBus instance)
-    u32 sequence number (per sender, wraps; gaps are counted as lost frames)
-    i64 sender timestamp, integer ns since the Unix epoch
-    data
-
+Wire format: `hil.transport.zenoh_codec` (a 28-byte header + data per frame).
 A sender may also put several frames in one sample (`send_batch`, used for the frames a
 node sends back to back in one control cycle): u8 version (2), u8 reserved, u16 count, then
-`count` version-1 frames as above, each self-delimiting by its data length. They arrive
+`count` version-1 frames, each self-delimiting by its data length, the whole sample packed
+and unpacked by one struct call (`zenoh_codec.SampleCodec`). They arrive
 as separate frames, in order; one sample instead of N saves N-1 puts and callback wake-ups.
 A batch larger than `MAX_SAMPLE_BYTES` goes out as several samples (see
 `zenoh_config`: the lowlatency transport loses bursts of large samples).
@@ -48,7 +41,6 @@ from __future__ import annotations
 import logging
 import os
 import queue
-import struct
 import threading
 import time
 import weakref
@@ -62,23 +54,37 @@ import can
 import zenoh
 from can.bus import CanProtocol
 
-from hil.errors import ConfigError, FrameError
+from hil.errors import ConfigError
 from hil.transport import zenoh_config as zc
 from hil.transport.batch import BatchBus
+from hil.transport.zenoh_codec import (  # noqa: F401  (the codec's names, re-exported)
+    _SENDER_OFFSET,
+    BATCH_HEADER,
+    BATCH_VERSION,
+    FD_LENGTHS,
+    FLAG_BRS,
+    FLAG_ERROR,
+    FLAG_ESI,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_RTR,
+    HEADER,
+    HEADER_SIZE,
+    MAX_SAMPLE_BYTES,
+    WIRE_VERSION,
+    SampleCodec,
+    ZenohMessage,
+    _chunks,
+    decode_frame,
+    encode_batch,
+    encode_frame,
+    frame_problem,
+    message_flags,
+    split_batch,
+)
 
 log = logging.getLogger(__name__)
 
-WIRE_VERSION = 1
-HEADER = struct.Struct("<BBBBIQIq")
-HEADER_SIZE = HEADER.size  # 28
-FLAG_EXTENDED = 0x01
-FLAG_RTR = 0x02
-FLAG_ERROR = 0x04
-FLAG_FD = 0x08
-FLAG_BRS = 0x10
-FLAG_ESI = 0x20
-_KNOWN_FLAGS = FLAG_EXTENDED | FLAG_RTR | FLAG_ERROR | FLAG_FD | FLAG_BRS | FLAG_ESI
-FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 DEFAULT_KEY_PREFIX = "hil/can"
 DEFAULT_RX_QUEUE_SIZE = 65536
 # Options python-can's config loading may hand every interface; they describe the physical
@@ -91,18 +97,6 @@ _PHYSICAL_OPTIONS = frozenset(("bitrate", "data_bitrate", "timing", "sjw", "tseg
 # must a publisher deliver locally (Locality.ANY); see ZenohBus._declare_publisher.
 _LOCAL_BUSES: dict[tuple[int, str], list[weakref.ref[ZenohBus]]] = {}
 _LOCAL_LOCK = threading.Lock()
-_SENDER_OFFSET = 8  # byte offset of the sender id in a version-1 frame header
-
-
-class ZenohMessage(can.Message):
-    """A received frame plus what travelled with it: sender id, its sequence number and
-    the sender's timestamp in integer ns (`msg.timestamp` is the receive time)."""
-
-    __slots__ = ("sender_id", "sender_timestamp_ns", "seq")
-
-    sender_id: int
-    sender_timestamp_ns: int
-    seq: int
 
 
 @dataclass(frozen=True)
@@ -116,95 +110,6 @@ class ZenohBusStats:
     rx_lost: int  # sequence-number gaps: frames another sender sent that never arrived
 
 
-def frame_problem(can_id: int, flags: int, dlc: int, data_len: int) -> str | None:
-    """Why a frame is not a valid CAN / CAN FD frame (python-can's `Message._check` rules,
-    same messages, plus the CAN FD lengths), or None. Plain integer tests: constructing a
-    checked `can.Message` to validate cost ~4 us per frame on the cyclic path."""
-    remote = flags & FLAG_RTR
-    fd = flags & FLAG_FD
-    if remote:
-        if flags & FLAG_ERROR:
-            return "a message cannot be a remote and an error frame at the same time"
-        if fd:
-            return "CAN FD does not support remote frames"
-    if can_id < 0:
-        return "arbitration IDs may not be negative"
-    if flags & FLAG_EXTENDED:
-        if can_id >= 0x20000000:
-            return "Extended arbitration IDs must be less than 2^29"
-    elif can_id >= 0x800:
-        return "Normal arbitration IDs must be less than 2^11"
-    if dlc < 0:
-        return "DLC may not be negative"
-    if fd:
-        if dlc > 64:
-            return f"DLC was {dlc} but it should be <= 64 for CAN FD frames"
-    elif dlc > 8:
-        return f"DLC was {dlc} but it should be <= 8 for normal CAN frames"
-    if remote:
-        if data_len:
-            return "remote frames may not carry any data"
-    elif dlc != data_len:
-        return "the DLC and the length of the data must match up for non remote frames"
-    if not fd:
-        if flags & FLAG_BRS:
-            return "bitrate switch is only allowed for CAN FD frames"
-        if flags & FLAG_ESI:
-            return "error state indicator is only allowed for CAN FD frames"
-    return None
-
-
-def message_flags(msg: can.Message) -> int:
-    return ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
-            | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
-            | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
-
-
-def encode_frame(msg: can.Message, sender_id: int, seq: int, timestamp_ns: int) -> bytes:
-    """Pack one frame (validates it first: an invalid frame raises `hil.errors.FrameError`)."""
-    flags = message_flags(msg)
-    data = b"" if flags & FLAG_RTR else bytes(msg.data)
-    can_id = msg.arbitration_id
-    dlc = msg.dlc
-    problem = frame_problem(can_id, flags, dlc, len(data))
-    if problem is None and flags & FLAG_FD and dlc not in FD_LENGTHS:
-        problem = f"length {dlc} is not one of {sorted(FD_LENGTHS)} (CAN FD)"
-    if problem is not None:
-        raise FrameError(f"cannot send CAN{' FD' if flags & FLAG_FD else ''} frame 0x{can_id:x}: {problem}")
-    return HEADER.pack(WIRE_VERSION, flags, dlc, len(data), can_id,
-                       sender_id, seq & 0xFFFFFFFF, timestamp_ns) + data
-
-
-BATCH_VERSION = 2
-BATCH_HEADER = struct.Struct("<BBH")
-# Largest sample send_batch builds: ~180 CAN FD frames, far below the 48 kB that Zenoh's
-# lowlatency transport still carried in a burst (56 kB broke the link).
-MAX_SAMPLE_BYTES = 16 * 1024
-
-
-def encode_batch(frames: list[bytes]) -> bytes:
-    """Several encoded version-1 frames as one batch sample."""
-    if not 0 < len(frames) <= 0xFFFF:
-        raise FrameError(f"a batch holds 1..65535 frames, got {len(frames)}")
-    return BATCH_HEADER.pack(BATCH_VERSION, 0, len(frames)) + b"".join(frames)
-
-
-def _chunks(parts: list[bytes]) -> list[list[bytes]]:
-    """Consecutive runs of encoded frames whose batch stays within MAX_SAMPLE_BYTES."""
-    total = BATCH_HEADER.size + sum(map(len, parts))
-    if total <= MAX_SAMPLE_BYTES and len(parts) <= 0xFFFF:
-        return [parts]
-    out: list[list[bytes]] = [[]]
-    size = BATCH_HEADER.size
-    for part in parts:
-        if out[-1] and (size + len(part) > MAX_SAMPLE_BYTES or len(out[-1]) == 0xFFFF):
-            out.append([])
-            size = BATCH_HEADER.size
-        out[-1].append(part)
-        size += len(part)
-    return out
-
-
 def _as_bool_option(value: object) -> bool | None:
     """A bus option from python-can's config (a string there, a bool in code)."""
     if value is None or isinstance(value, bool):
@@ -215,73 +120,6 @@ def _as_bool_option(value: object) -> bool | None:
     if text in ("0", "false", "no", "off"):
         return False
     raise ConfigError(f"ZenohBus lowlatency={value!r}: expected true or false")
-
-
-def split_batch(payload: bytes) -> list[bytes]:
-    """The version-1 frame payloads of a batch sample; raises `FrameError` when malformed."""
-    if len(payload) < BATCH_HEADER.size:
-        raise FrameError(f"zenoh CAN batch of {len(payload)} bytes is shorter than its header")
-    _v, _r, count = BATCH_HEADER.unpack_from(payload)
-    out = []
-    off = BATCH_HEADER.size
-    for i in range(count):
-        if off + HEADER_SIZE > len(payload):
-            raise FrameError(f"zenoh CAN batch: frame {i} of {count} cut at byte {off}")
-        data_len = payload[off + 3]
-        end = off + HEADER_SIZE + data_len
-        if end > len(payload):
-            raise FrameError(f"zenoh CAN batch: frame {i} of {count} runs past the end")
-        out.append(payload[off:end])
-        off = end
-    if off != len(payload):
-        raise FrameError(f"zenoh CAN batch: {len(payload) - off} bytes after the last frame")
-    return out
-
-
-def decode_frame(payload: bytes) -> ZenohMessage:
-    """Unpack and validate one frame; raises `FrameError` (a ValueError) when malformed.
-    `timestamp` is left at 0: the receiver sets it."""
-    if len(payload) < HEADER_SIZE:
-        raise FrameError(f"zenoh CAN frame of {len(payload)} bytes is shorter than the "
-                         f"{HEADER_SIZE}-byte header")
-    version, flags, dlc, data_len, can_id, sender_id, seq, ts_ns = HEADER.unpack_from(payload)
-    if version != WIRE_VERSION:
-        raise FrameError(f"zenoh CAN frame version {version}, this build speaks {WIRE_VERSION}")
-    if flags & ~_KNOWN_FLAGS:
-        raise FrameError(f"zenoh CAN frame has unknown flag bits 0x{flags & ~_KNOWN_FLAGS:02x}")
-    if len(payload) != HEADER_SIZE + data_len:
-        raise FrameError(f"zenoh CAN frame says {data_len} data bytes but carries "
-                         f"{len(payload) - HEADER_SIZE}")
-    is_fd = bool(flags & FLAG_FD)
-    if is_fd and dlc not in FD_LENGTHS:
-        raise FrameError(f"CAN FD frame length {dlc} is not a valid FD length")
-    remote = bool(flags & FLAG_RTR)
-    # The data of a remote frame is ignored (python-can's Message drops it too).
-    problem = frame_problem(can_id, flags, dlc, 0 if remote else data_len)
-    if problem is not None:
-        raise FrameError(f"zenoh CAN frame is not a valid CAN frame: {problem}")
-    msg = ZenohMessage(
-        arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
-        is_remote_frame=remote, is_error_frame=bool(flags & FLAG_ERROR),
-        is_fd=is_fd, bitrate_switch=bool(flags & FLAG_BRS),
-        error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc,
-        data=None if remote else bytearray(payload[HEADER_SIZE:]), is_rx=True)
-    msg.sender_id = sender_id
-    msg.sender_timestamp_ns = ts_ns
-    msg.seq = seq
-    return msg
-
-
-def validate_message(msg: can.Message) -> None:
-    """python-can's consistency rules plus CAN FD lengths; raises `FrameError`."""
-    flags = message_flags(msg)
-    problem = frame_problem(msg.arbitration_id, flags, msg.dlc,
-                            0 if flags & FLAG_RTR else len(msg.data))
-    if problem is not None:
-        raise FrameError(f"cannot send CAN frame 0x{msg.arbitration_id:x}: {problem}")
-    if msg.is_fd and msg.dlc not in FD_LENGTHS:
-        raise FrameError(f"cannot send CAN FD frame 0x{msg.arbitration_id:x}: length {msg.dlc} "
-                         f"is not one of {sorted(FD_LENGTHS)}")
 
 
 class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
@@ -363,6 +201,7 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
         self.sender_id = int.from_bytes(os.urandom(8), "little") or 1
         self._sender_bytes = self.sender_id.to_bytes(8, "little")
         self._seq = 0
+        self._codec = SampleCodec()  # one struct call per sample, shapes cached
         self._tx_lock = threading.Lock()
         self._last_seq: dict[int, int] = {}
         self._matching = threading.Event()
@@ -476,32 +315,25 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
         self._queue.put((payload, arrival_s))
 
     def _decode_sample(self, payload: bytes, arrival_s: float) -> None:
-        """Reader's thread: one sample's frames into `_pending` (validated, counted, filtered)."""
-        if payload[:1] == b"\x02":
-            try:
-                parts = split_batch(payload)
-            except FrameError as exc:
-                self._rx_malformed += 1
-                n = self._rx_malformed
-                if n <= 10 or n % 1000 == 0:  # rate-limited: a flood must not flood the log
-                    log.warning("ZenohBus %s: dropped malformed batch #%d (%d bytes): %s",
-                                self.key_expr, n, len(payload), exc)
-                return
-            for part in parts:
-                self._on_payload(part, arrival_s)
-            return
-        self._on_payload(payload, arrival_s)
-
-    def _on_payload(self, payload: bytes, arrival_s: float) -> None:
+        """Reader's thread: one sample's frames into `_pending` (validated, counted, filtered),
+        a batch unpacked by one struct call (`zenoh_codec.SampleCodec`)."""
         try:
-            msg = decode_frame(payload)
+            msgs = self._codec.decode(payload)
         except ValueError as exc:
             self._rx_malformed += 1
             n = self._rx_malformed
             if n <= 10 or n % 1000 == 0:
-                log.warning("ZenohBus %s: dropped malformed frame #%d (%d bytes): %s",
+                log.warning("ZenohBus %s: dropped malformed sample #%d (%d bytes): %s",
                             self.key_expr, n, len(payload), exc)
             return
+        for msg in msgs:
+            self._accept(msg, arrival_s)
+
+    def _on_payload(self, payload: bytes, arrival_s: float) -> None:
+        """One version-1 frame's payload (kept for callers that hand single frames)."""
+        self._decode_sample(payload, arrival_s)
+
+    def _accept(self, msg: ZenohMessage, arrival_s: float) -> None:
         if msg.sender_id == self.sender_id:
             self._rx_own += 1
             return
@@ -592,32 +424,43 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
         if self._closed:
             raise can.CanOperationError(f"ZenohBus {self.key_expr} is shut down")
         now_ns = time.time_ns()
-        with self._tx_lock:
-            parts = []
-            seq = self._seq
+        if not self.fd:
             for msg in msgs:
-                if msg.is_fd and not self.fd:
+                if msg.is_fd:
                     raise can.CanOperationError(
                         f"ZenohBus {self.key_expr} was opened with fd=False; cannot send CAN FD "
                         f"frame 0x{msg.arbitration_id:x}")
-                ts_ns = int(msg.timestamp * 1e9) if msg.timestamp > 0 else now_ns
-                parts.append(encode_frame(msg, self.sender_id, seq, ts_ns))
-                seq = (seq + 1) & 0xFFFFFFFF
+        # One sample, packed by one struct call, unless it would be too large for Zenoh's
+        # lowlatency transport (then frame by frame into several batches, as before).
+        one = BATCH_HEADER.size + sum(HEADER_SIZE + (0 if m.is_remote_frame else len(m.data)) for m in msgs) \
+            <= MAX_SAMPLE_BYTES
+        with self._tx_lock:
+            seq = self._seq
             try:
-                for chunk in _chunks(parts):
-                    self._publisher.put(encode_batch(chunk) if len(chunk) > 1 else chunk[0])
-                    self._tx_frames += len(chunk)
+                if one:
+                    payload = self._codec.encode(msgs, self.sender_id, seq, now_ns)
+                    samples = [(payload, len(msgs))]
+                else:
+                    parts: list[bytes] = []
+                    for msg in msgs:
+                        ts_ns = int(msg.timestamp * 1e9) if msg.timestamp > 0 else now_ns
+                        parts.append(encode_frame(msg, self.sender_id, (seq + len(parts)) & 0xFFFFFFFF, ts_ns))
+                    samples = [(encode_batch(c) if len(c) > 1 else c[0], len(c)) for c in _chunks(parts)]
+                for payload, n in samples:
+                    self._publisher.put(payload)
+                    self._tx_frames += n
+                    seq = (seq + n) & 0xFFFFFFFF
             except zenoh.ZError as exc:
                 raise can.CanOperationError(f"ZenohBus {self.key_expr}: put failed: {exc}") from exc
             finally:
                 self._seq = seq
         if self.receive_own_messages:
-            for part in parts:
-                own = decode_frame(part)
-                own.is_rx = False
-                own.timestamp = now_ns / 1e9
-                own.channel = self.channel_name
-                self._enqueue(own)
+            for payload, _ in samples:
+                for own in self._codec.decode(payload):
+                    own.is_rx = False
+                    own.timestamp = now_ns / 1e9
+                    own.channel = self.channel_name
+                    self._enqueue(own)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._closed:
