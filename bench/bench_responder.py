@@ -94,6 +94,8 @@ class InstantResponder(PlantNode):
         self._ft_b_id = self.ft.config.base_id + 6
         self._ft_counter = 0
         self._table_frames: dict[str, list[list[can.Message]]] = {}
+        self._ft_ids = set(self.ft.config.frame_ids)
+        self._ft_pending: list[can.Message] = []  # a polled sensor's answer, until its request
         self._build_answers()
 
     def _build_answers(self) -> None:
@@ -121,7 +123,9 @@ class InstantResponder(PlantNode):
             for j, d in enumerate(drives):
                 per_bus[self.joint_bus[j]] += d.sample(JointSample(
                     int(t["position"][i, j]), int(t["velocity"][i, j]), int(t["torque"][i, j])))
-            per_bus[self.ft_bus] += ft.sample([int(c) for c in t["ft"][i]])
+            # Both F/T frames of the row, for either model: a polled sensor's are held
+            # back until the controller's request (handle_frame), a streaming one's go with SYNC.
+            per_bus[self.ft_bus] += ft.sample([int(c) for c in t["ft"][i]], anticipate_request=True)
             for name, frames in per_bus.items():
                 answers[name].append(frames)
         self._table_frames = answers
@@ -136,6 +140,12 @@ class InstantResponder(PlantNode):
 
     def handle_frame(self, bus_name: str, msg: can.Message) -> str | None:
         answers = self.answers
+        if self._ft_pending and bus_name == self.ft_bus and self.ft.is_request(msg):
+            # The polled sensor's answer to this cycle's request: the table's F/T frames
+            # (cycle 0's request, before the table takes over, the emulated sensor answers).
+            self.buses.send_all(bus_name, self._ft_pending)
+            self._ft_pending = []
+            return None
         if answers is not None and not msg.is_extended_id and self.hosts[bus_name].is_sync(msg):
             table = answers[bus_name]
             i = self._next[bus_name]
@@ -146,6 +156,9 @@ class InstantResponder(PlantNode):
                 for m in frames:
                     if m.arbitration_id == self._ft_b_id:
                         m.data[6:8] = self._ft_counter.to_bytes(2, "big")
+            if bus_name == self.ft_bus and self.ft.config.polled:
+                self._ft_pending = [m for m in frames if m.arbitration_id in self._ft_ids]
+                frames = [m for m in frames if m.arbitration_id not in self._ft_ids]
             self.buses.send_all(bus_name, frames)
             self._next[bus_name] = (i + 1) % len(table)
             self.answered += 1

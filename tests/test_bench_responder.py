@@ -25,6 +25,7 @@ def test_instant_responder_answers_every_sync_with_its_table(arm_fmu_path: Path)
     from hil.control.node import ControllerNode
     from hil.fieldbus.layout import load_layout
     from hil.model import load_arm
+    from hil.options import RunOptions
     from hil.scenario import load_scenario
     from hil.sensors import SensorSuite
     from hil.transport.buses import TransportConfig, open_layout_buses
@@ -52,8 +53,11 @@ def test_instant_responder_answers_every_sync_with_its_table(arm_fmu_path: Path)
     th.start()
     sc = load_scenario(br.SCENARIO, [("scenario.period_s", repr(period_s))])
     arm = load_arm()
+    # In-process threads share the GIL with the test: generous watchdogs, this test checks
+    # answers, not timing (the shipped 90 ms defaults are for two processes).
+    opts = RunOptions(feedback_timeout_s=5.0, heartbeat_ms=50, consumer_heartbeat_ms=5000)
     ctrl = ControllerNode(sc, layout, cbuses, make_controller("iftc", sc.controller, arm, period_s),
-                          SensorSuite.from_config(sc.sensors, arm), keep_wire_log=True)
+                          SensorSuite.from_config(sc.sensors, arm), options=opts, keep_wire_log=True)
     n = 200  # longer than the table: it repeats (backward half first)
     try:
         result = ctrl.run(n)
