@@ -11,6 +11,7 @@ loop's torque, then the outer loop integrates X_c to the next sample.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from itertools import chain
 
 import numpy as np
 
@@ -51,8 +52,8 @@ class ImpedanceController:
         o, i = self.outer, self.inner
         m = i.m
         # The laws keep their state in lists: one array of all of them, cut into views.
-        flat = np.array([*o._x_c, *o._xd_c, *o._xdd_c, *o._x_d, *o._f_d, *i._z, *i._u, *i._h_hat,
-                         *i._qdd_est, *i._mbar, *o._phi, *i._tau])
+        flat = np.fromiter(chain(o._x_c, o._xd_c, o._xdd_c, o._x_d, o._f_d, i._z, i._u, i._h_hat,
+                                 i._qdd_est, i._mbar, o._phi, i._tau), np.float64, 60 + 3 * m)
         x_c, xd_c, xdd_c, x_d, f_d = flat[0:6], flat[6:12], flat[12:18], flat[18:24], flat[24:30]
         z = 30 + 2 * m
         e, e_dot, u = flat[30:30 + m], flat[30 + m:z], flat[z:z + m]

@@ -152,7 +152,7 @@ class FiniteTimeTdeInnerLoop:
 
     @q_hist.setter
     def q_hist(self, hist: Sequence[np.ndarray]) -> None:
-        self._q_hist = [_floats(h) for h in hist]
+        self._q_hist = [np.asarray(h, dtype=np.float64).tolist() for h in hist]
 
     @property
     def dq_prev(self) -> np.ndarray:
@@ -160,7 +160,7 @@ class FiniteTimeTdeInnerLoop:
 
     @dq_prev.setter
     def dq_prev(self, v: np.ndarray) -> None:
-        self._dq_prev = _floats(v)
+        self._dq_prev = np.asarray(v, dtype=np.float64).tolist()
 
     @property
     def jtf_prev(self) -> np.ndarray:
@@ -168,7 +168,7 @@ class FiniteTimeTdeInnerLoop:
 
     @jtf_prev.setter
     def jtf_prev(self, v: np.ndarray) -> None:
-        self._jtf_prev = _floats(v)
+        self._jtf_prev = np.asarray(v, dtype=np.float64).tolist()
 
     def x_task(self) -> np.ndarray:
         """X in outer-loop coordinates: tool point and log3(R R_d^T) (for recording)."""

@@ -7,6 +7,9 @@ period L with semi-implicit Euler (velocity first, then position):
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') + K_d (Xc - Xd) = -F_e
 - IFTC force axes (docs/design.md, control correction 3: the force error, and K_d = 0 along force axes):
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') = -(F_e - F_d)
+  With `k_d_on_force_axes` the force-tracking laws keep k_d_n_m there too,
+  M_d (Xc'' - Xd'') + B_d (Xc' - Xd') + K_d (Xc - Xd) = -(F_e - F_d), whose steady force
+  error against a wall of stiffness K_e is F_d K_d / (K_e + K_d).
 - AVIC force axes (adaptive variable impedance, Jung, Hsia and Bonitz 2004 / Duan et al.
   2018 in the working form of docs/design.md, Control): zero stiffness and an adaptive term,
   M_d (Xc'' - Xd'') + B_d (Xc' - Xd') = (F_d - F_e) + B_d Phi,
@@ -51,7 +54,7 @@ class ImpedanceOuterLoop:
         self._m_d = [float(v) for v in cfg.m_d_kg]
         self._b_d = [float(v) for v in cfg.b_d_ns_m]
         k_d = [float(v) for v in cfg.k_d_n_m]
-        if self.use_force_error:
+        if self.use_force_error and not cfg.k_d_on_force_axes:
             for i in self.force_idx:
                 k_d[i] = 0.0
         self._k_d = k_d
@@ -80,7 +83,7 @@ class ImpedanceOuterLoop:
     xdd_d = property(lambda self: np.array(self._xdd_d))
     force_error = property(lambda self: np.array(self._fe))
 
-    def reset(self, x0: Sequence[float]) -> None:
+    def reset(self, x0: Sequence[float] | np.ndarray) -> None:
         """Start at X(0) at rest; non-force axes of X_d hold X(0)."""
         x = [float(v) for v in x0]
         self._x_c = list(x)

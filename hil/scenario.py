@@ -73,6 +73,13 @@ class ControllerConfig:
     nullspace_damping_1_s: float = 20.0
     # World task axes (x y z rx ry rz) under force control: K_d = 0 and the force error drives X_c.
     force_axes: tuple[bool, ...] = (False, True, False, False, False, False)
+    # K_d along force axes for the force-tracking laws (IFTC, AVIC). False: they take K_d = 0
+    # there whatever k_d_n_m says (the force error alone drives X_c: zero steady force error);
+    # IC always uses k_d_n_m on every axis. True: IFTC and AVIC use k_d_n_m there too, which
+    # leaves the steady force error F_d K_d / (K_e + K_d) against a wall of stiffness K_e.
+    # A per-axis list k_d_n_m with a non-zero entry on a force axis must say which (the loader
+    # refuses it otherwise); a scalar k_d_n_m (the paper's "K_d per axis") needs nothing.
+    k_d_on_force_axes: bool = False
     # AVIC adaptation rate [1]: stable iff sigma / L < B_d / M_d (with an ideal inner loop).
     sigma: float = 0.01
     # Derived by the scenario loader from [task] and [environment] (not settable in [controller]):
@@ -369,7 +376,33 @@ def _check_len(name: str, value: Sequence[Any], n: int) -> None:
 
 
 def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:
-    return build(cls, data, path)
+    obj = build(cls, data, path)
+    if cls is Scenario:
+        ctrl = data.get("controller", {})
+        _check_k_d_on_force_axes(obj.controller, ctrl if isinstance(ctrl, Mapping) else {}, "controller")
+    return obj
+
+
+_AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
+def _check_k_d_on_force_axes(cfg: ControllerConfig, data: Mapping[str, Any], path: str) -> None:
+    """Refuse a per-axis K_d on a force axis unless `k_d_on_force_axes` says what it means.
+
+    IFTC and AVIC drop K_d along force axes by default (see ControllerConfig); a list that
+    sets one there would otherwise be silently ignored by them (issue 20)."""
+    if "k_d_on_force_axes" in data or not isinstance(data.get("k_d_n_m"), list | tuple):
+        return
+    hit = [i for i in range(6) if cfg.force_axes[i] and cfg.k_d_n_m[i] != 0.0]
+    if hit:
+        i = hit[0]
+        pre = f"{path}." if path else ""
+        raise ConfigError(
+            f"{pre}k_d_n_m[{i}] = {cfg.k_d_n_m[i]} is along force axis {_AXES[i]}: IC uses it, but IFTC "
+            f"and AVIC take K_d = 0 there by default (the force error alone drives X_c). Set "
+            f"{pre}k_d_on_force_axes = true to make them use it too (steady force error "
+            f"F_d K_d / (K_e + K_d)), or = false to keep it for IC only, or write 0 there."
+        )
 
 
 def _set_dotted(data: dict[str, Any], dotted: str, raw: str) -> None:

@@ -232,3 +232,43 @@ def test_make_controller_kinds_and_purity(arm: ArmModel) -> None:
     assert np.isfinite(list(outs.values())).all() and abs(g[1]) > 100
     with pytest.raises(ConfigError, match="choose from"):
         make_controller("pid", cfg, arm, 1e-3)
+
+
+def _iftc_against_wall(k_e: float, L: float = 1e-3, t_end: float = 4.0, **kw: object) -> float:
+    """IFTC outer loop with an ideal inner loop (X = X_c) against a spring wall at y = 0 (X_d at
+    the wall): the mean force magnitude over the last 0.5 s."""
+    o = _outer("iftc", L, f_d_w=(0.0, -10.0, 0.0, 0.0, 0.0, 0.0), **kw)
+    fs = []
+    for k in range(round(t_end / L)):
+        f = k_e * max(0.0, -o.x_c[1])
+        o.step(np.array([0.0, -f, 0.0, 0.0, 0.0, 0.0]), k * L)
+        o.advance()
+        fs.append(f)
+    return float(np.mean(fs[-500:]))
+
+
+def test_iftc_k_d_on_force_axes_honoured_with_its_steady_error() -> None:
+    """Default: K_d = 0 along the force axis, F_e -> F_d. With k_d_on_force_axes the K_d of
+    k_d_n_m acts there and the steady force is F_d K_e / (K_e + K_d) (X_d at the wall)."""
+    k_e, f_d = 1000.0, 10.0
+    assert _iftc_against_wall(k_e, k_d_n_m=(10.0, 500.0, 10.0, 10.0, 10.0, 10.0)) == pytest.approx(f_d, abs=1e-6)
+    k_d = 500.0
+    got = _iftc_against_wall(k_e, k_d_n_m=(10.0, k_d, 10.0, 10.0, 10.0, 10.0), k_d_on_force_axes=True)
+    assert got == pytest.approx(f_d * k_e / (k_e + k_d), abs=1e-4)
+    o = _outer("iftc", 1e-3, k_d_on_force_axes=True)
+    assert o.k_d[1] == 10.0 and _outer("iftc", 1e-3).k_d[1] == 0.0 and _outer("ic", 1e-3).k_d[1] == 10.0
+
+
+def test_per_axis_k_d_on_a_force_axis_must_be_declared() -> None:
+    from hil.scenario import load_scenario, parse_overrides
+
+    per_axis = "controller.k_d_n_m=[10.0, 25.0, 10.0, 10.0, 10.0, 10.0]"
+    assert load_scenario("plane_4_1").controller.k_d_n_m == (10.0,) * 6  # the scalar form loads
+    with pytest.raises(ConfigError, match=r"controller\.k_d_n_m\[1\] = 25.0 is along force axis y.*"
+                                          r"controller\.k_d_on_force_axes = true"):
+        load_scenario("plane_4_1", parse_overrides([per_axis]))
+    for flag in ("true", "false"):
+        sc = load_scenario("plane_4_1", parse_overrides([per_axis, f"controller.k_d_on_force_axes={flag}"]))
+        assert sc.controller.k_d_n_m[1] == 25.0 and sc.controller.k_d_on_force_axes is (flag == "true")
+    # Zero along the force axis needs no declaration.
+    load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=[10.0, 0.0, 10.0, 10.0, 10.0, 10.0]"]))
