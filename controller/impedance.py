@@ -11,7 +11,6 @@ loop's torque, then the outer loop integrates X_c to the next sample.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from itertools import chain
 
 import numpy as np
 
@@ -34,6 +33,11 @@ class ImpedanceController:
         self.period_s = float(period_s)
         self.outer = ImpedanceOuterLoop(kind, cfg, period_s)
         self.inner = FiniteTimeTdeInnerLoop(cfg, arm, period_s, cfg.alpha1)
+        m = self.inner.m
+        sizes = (6, 6, 6, 6, 6, m, m, m, 6, 6, 6, 6, 6)
+        self._flat = np.zeros(sum(sizes))
+        ends = np.cumsum(sizes).tolist()
+        self._views = [self._flat[e - n:e] for n, e in zip(sizes, ends, strict=True)]
 
     def update(self, m: Measurement) -> np.ndarray:
         inner, outer = self.inner, self.outer
@@ -50,21 +54,18 @@ class ImpedanceController:
         """Views of the current internals, valid until the next `update` (copy to keep them):
         the HIL records every cycle and packs them into one buffer itself."""
         o, i = self.outer, self.inner
-        m = i.m
-        # The laws keep their state in lists: one array of all of them, cut into views.
-        flat = np.fromiter(chain(o._x_c, o._xd_c, o._xdd_c, o._x_d, o._f_d, i._z, i._u, i._h_hat,
-                                 i._qdd_est, i._mbar, o._phi, i._tau), np.float64, 60 + 3 * m)
-        x_c, xd_c, xdd_c, x_d, f_d = flat[0:6], flat[6:12], flat[12:18], flat[18:24], flat[24:30]
-        z = 30 + 2 * m
-        e, e_dot, u = flat[30:30 + m], flat[30 + m:z], flat[z:z + m]
-        h_hat, qdd_est, mbar, phi, tau = (flat[z + m + 6 * j:z + m + 6 * j + 6] for j in range(5))
+        # The laws keep their state in lists: copied into one preallocated array whose views
+        # (made once, in __init__) are the entries.
+        self._flat[:] = [*o._x_c, *o._xd_c, *o._xdd_c, *o._x_d, *o._f_d, *i._z, *i._u, *i._h_hat,
+                         *i._qdd_est, *i._mbar, *o._phi, *i._tau]
+        v = self._views
         return {
             "X": i.x_task(), "Xdot": i.xd,
-            "X_c": x_c, "X_c_dot": xd_c, "X_c_dd": xdd_c,
-            "X_d": x_d, "F_d": f_d, "F_e_W": i.f_w,
-            "e": e, "e_dot": e_dot, "u": u,
-            "H_hat": h_hat, "qdd_est": qdd_est, "Mbar": mbar,
-            "phi": phi, "tau": tau,
+            "X_c": v[0], "X_c_dot": v[1], "X_c_dd": v[2],
+            "X_d": v[3], "F_d": v[4], "F_e_W": i.f_w,
+            "e": v[5], "e_dot": v[6], "u": v[7],
+            "H_hat": v[8], "qdd_est": v[9], "Mbar": v[10],
+            "phi": v[11], "tau": v[12],
         }
 
 
