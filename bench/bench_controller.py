@@ -5,7 +5,10 @@ Each law runs `update()` on a stream of measurements near the start pose (in con
 at a time with perf_counter_ns after a warm-up. Baseline measured in the same run: the
 bare Pinocchio part of a cycle (forwardKinematics + joint Jacobians + frame Jacobian +
 classical acceleration + one 3x3 solve), i.e. what no Python controller can beat.
-Goal (issue 3): IFTC < 40 us median, so 1 kHz spends < 5 % of its period computing.
+Goals: IFTC < 40 us median, so 1 kHz spends < 5 % of its period computing (issue 3); IFTC
+update at most 2x the bare kinematics baseline, same run (issue 16; the table's last column).
+Wall time here is noisy (a shared 2-vCPU VM): bench_instructions counts the same laws'
+instructions exactly.
 """
 
 from __future__ import annotations
@@ -91,18 +94,23 @@ def run(quick: bool) -> BenchReport:
     n = 2000 if quick else 20000
     base = _time_baseline(n)
     rows = []
-    lines = ["| law | task | median [us] | p99 [us] | p99.9 [us] | max [us] | share of 1 ms at median |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| law | task | median [us] | p99 [us] | p99.9 [us] | max [us] | share of 1 ms at median "
+             "| median / bare kinematics median |",
+             "|---|---|---|---|---|---|---|---|"]
     for task in ("3d", "6d"):
         for kind in ("ic", "avic", "iftc"):
             st = _time_controller(kind, task, n)
             lines.append(f"| {kind} | {task} | {st.median_us:.1f} | {st.p99_us:.1f} | {st.p999_us:.1f} | "
-                         f"{st.max_us:.0f} | {st.median_us / 10:.1f} % |")
+                         f"{st.max_us:.0f} | {st.median_us / 10:.1f} % | {st.median_us / base.median_us:.2f}x |")
             goal = kind == "iftc"
             rows.append(BenchRow(name=f"{kind.upper()} update, {task} task, median", value=st.median_us, unit="us",
                                  baseline=base.median_us, baseline_name="Pinocchio FK+J+Jdot qdot+solve",
                                  goal="< 40 us" if goal else "", met=(st.median_us < 40.0) if goal else None))
             rows.append(BenchRow(name=f"{kind.upper()} update, {task} task, p99", value=st.p99_us, unit="us"))
+            if goal:
+                rows.append(BenchRow(name=f"IFTC update / bare kinematics, {task} task, medians", unit="x",
+                                     value=st.median_us / base.median_us, goal="<= 2x (issue 16)",
+                                     met=st.median_us <= 2.0 * base.median_us))
     return BenchReport(
         title="Controller compute time per cycle",
         rows=tuple(rows),

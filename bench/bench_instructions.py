@@ -14,7 +14,8 @@ callback gives the ctypes call overhead, subtracted.
 Workloads (all deterministic, seeded):
 - `bare_kinematics`: the bare Pinocchio part of a controller cycle (bench_controller's
   baseline), the floor of the control law;
-- `iftc_update`: the IFTC controller's `update()` (3-D task, plane 4.1 gains);
+- `iftc_update`: the IFTC controller's `update()` (3-D task, plane 4.1 gains); `ic_update`,
+  `avic_update` the same for IC and AVIC, `iftc_update_6d` IFTC on the 6-D task (from q5 = 45 deg);
 - `fmu_step`: one 1 ms doStep of the arm FMU through `ArmFmu`;
 - `closed_loop`: one cycle of the in-process closed loop (sensor encode / decode, IFTC,
   command encode / decode, FMU step): what the HIL adds on top of it is transport and
@@ -320,7 +321,8 @@ def run(quick: bool = False) -> BenchReport:
     rows = (
         BenchRow("bare Pinocchio kinematics + solve", ipc["bare_kinematics"], "instructions/cycle"),
         BenchRow("IFTC update (3-D task)", ipc["iftc_update"], "instructions/cycle",
-                 baseline=base, baseline_name="bare kinematics"),
+                 baseline=base, baseline_name="bare kinematics", goal="<= 2x bare kinematics (issue 16)",
+                 met=ipc["iftc_update"] <= 2.0 * base),
         BenchRow("IC update (3-D task)", ipc["ic_update"], "instructions/cycle",
                  baseline=base, baseline_name="bare kinematics"),
         BenchRow("AVIC update (3-D task)", ipc["avic_update"], "instructions/cycle",
