@@ -11,6 +11,9 @@ before the speed-up of issue 16 (commit 75744fd), with
 
 The optimised laws must reproduce them bit for bit: the same floating-point operations in
 the same order. Regenerate only for an intended change of the laws' arithmetic, and say so.
+The bits also depend on the numeric platform (OpenBLAS picks its kernels by CPU, and numpy
+takes `power` from a vector math library on AVX-512 CPUs), so the file records `platform()`
+of the machine that wrote it; on another platform the test compares to 1e-9 instead.
 """
 
 from __future__ import annotations
@@ -50,6 +53,15 @@ VARIANTS: dict[str, tuple[str, str, dict[str, object]]] = {
     "iftc_6d_eq24_a05": ("iftc", "6d", {"accel_estimate": "eq24", "alpha1": 0.5}),
     "avic_6d_pure_tde": ("avic", "6d", {"contact_terms": False, "sigma": 0.02}),
 }
+
+
+def platform() -> str:
+    """numpy / Pinocchio versions and the CPU features numpy dispatches on."""
+    import pinocchio as pin
+
+    feats = getattr(np._core._multiarray_umath, "__cpu_features__", {})  # type: ignore[attr-defined]
+    return (f"numpy {np.__version__}, pinocchio {pin.__version__}, cpu "
+            + " ".join(sorted(k for k, v in feats.items() if v)))
 
 
 def scenario_config(stream: str) -> object:
@@ -112,6 +124,11 @@ def replay(variant: str, streams: dict[str, dict[str, np.ndarray]], arm: ArmMode
     return taus, {k: d.hexdigest() for k, d in sorted(digests.items())}
 
 
+def golden_platform() -> str:
+    with np.load(GOLDEN) as z:
+        return str(z["platform"])
+
+
 def load_golden() -> tuple[dict[str, dict[str, np.ndarray]], dict[str, np.ndarray], dict[str, dict[str, str]]]:
     with np.load(GOLDEN) as z:
         streams = {st: {f: z[f"stream_{st}_{f}"] for f in ("t_ns", "q", "dq", "w", "tau_prev")} for st in STREAMS}
@@ -137,6 +154,7 @@ def write() -> None:
         out[f"tau_{v}"] = taus
         out[f"intkeys_{v}"] = np.array(list(dig))
         out[f"intsha_{v}"] = np.array(list(dig.values()))
+    out["platform"] = np.array(platform())
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(GOLDEN, **out)  # type: ignore[arg-type]
 
