@@ -56,13 +56,17 @@ def references(arm_fmu_path: Path) -> dict[str, Trace]:
 
 @pytest.fixture(scope="module")
 def reference(references: dict[str, Trace]) -> Trace:
-    return references["at_sync"]  # the default timing
+    return references["at_sync"]  # the drives' timing (what `_run` passes unless told)
 
 
 def _run(out: Path, *argv: str) -> run_app.RunOutcome:
+    """`hil run` of the scenario; at_sync unless argv names a plant timing (plane_4_1 ships
+    with after_step, its paper result's timing; these tests cover the drives' timing)."""
     p = argparse.ArgumentParser()
     run_app.add_arguments(p)
-    args = p.parse_args([SCENARIO, "--set", f"scenario.duration_s={DURATION_S}", "--out", str(out), *argv])
+    timing = () if any(a.startswith("plant.timing=") for a in argv) else ("--set", 'plant.timing="at_sync"')
+    args = p.parse_args([SCENARIO, "--set", f"scenario.duration_s={DURATION_S}", "--out", str(out),
+                         *timing, *argv])
     return run_app.execute(args)
 
 
@@ -82,7 +86,7 @@ def _assert_same_as_reference(out: Path, ref: Trace, layout: str = "canfd_1bus")
 def test_lockstep_virtual_is_bit_exact(references: dict[str, Trace], timing: str, tmp_path: Path) -> None:
     reference = references[timing]
     key, value = _timing_set(timing)
-    argv = ("--transport", "virtual") + (("--set", f"{key}={value}") if timing != "at_sync" else ())
+    argv = ("--transport", "virtual", "--set", f"{key}={value}")
     outcome = _run(tmp_path, *argv)
     assert outcome.returncode == 0, outcome.message
     assert outcome.summary["cycles"] == reference.tau_cmd_wire.shape[0]

@@ -52,7 +52,9 @@ SCENARIO = "plane_4_1"
 # Simulated time per run: the guest CPU is emulated (tens of cycles per wall second);
 # 0.2 s = 200 control cycles after the enable sequence.
 DURATION_S = 0.2
-OVERRIDES = (f"scenario.duration_s={DURATION_S}",)
+# at_sync named here: plane_4_1 ships with after_step (its paper result needs zero delay),
+# and the vcan runs cover the real drives' timing; AFTER_STEP (later, so it wins) the other.
+OVERRIDES = (f"scenario.duration_s={DURATION_S}", 'plant.timing="at_sync"')
 RUN_TIMEOUT_S = 420.0  # one two-process run, both processes' start-up included
 TOOL_TIMEOUT_S = 60.0
 MARK_ID = 0x7FF  # sentinel proving candump listens; no project frame uses it
@@ -297,7 +299,7 @@ def reference() -> Iterator[tuple[Scenario, Trace]]:
         yield sc, run_one(sc, "iftc")
 
 
-AFTER_STEP = 'plant.timing="after_step"'  # the paper's zero-delay timing (default: at_sync)
+AFTER_STEP = 'plant.timing="after_step"'  # the paper's zero-delay timing
 
 
 @pytest.fixture(scope="module")
