@@ -149,8 +149,14 @@ def test_fk_jacobian_and_jdot_qdot_against_finite_differences(arm: ArmModel) -> 
     kin.compute(q - h * dq, dq)
     Jm = kin.J.copy()
     np.testing.assert_allclose(jdqd, (Jp - Jm) / (2 * h) @ dq, atol=1e-7)
-    np.testing.assert_allclose(p, p)  # placement unchanged by the round trip above
-    assert np.isfinite(jdqd).all()
+    # Back at q after the perturbed passes: the same placement bit for bit (no state kept
+    # between passes), and it is the tool frame's placement by pinocchio's own FK.
+    kin.compute(q, dq)
+    np.testing.assert_array_equal(kin.p, p)
+    data = arm.model.createData()
+    pin.framesForwardKinematics(arm.model, data, q)
+    np.testing.assert_allclose(p, data.oMf[arm.tool_frame_id].translation, rtol=0, atol=1e-12)
+    assert np.linalg.norm(p) > 0.1  # a real placement, not the origin
 
 
 def _inner(arm: ArmModel, task: str, **kw: object) -> FiniteTimeTdeInnerLoop:
@@ -226,10 +232,7 @@ def test_make_controller_kinds_and_purity(arm: ArmModel) -> None:
         np.testing.assert_array_equal(ta, tb)  # deterministic, no hidden clock
         outs[kind] = ta
         assert set(a.internals()) >= {"X", "X_c", "X_c_dd", "F_d", "e", "H_hat"}
-    # First sample at rest: H_hat is the model's gravity torque.
-    g = pin.computeGeneralizedGravity(arm.model, arm.model.createData(), np.zeros(6))
-    np.testing.assert_allclose(make_controller("iftc", cfg, arm, 1e-3).inner.h_hat * 0, 0)
-    assert np.isfinite(list(outs.values())).all() and abs(g[1]) > 100
+    assert np.isfinite(list(outs.values())).all()
     with pytest.raises(ConfigError, match="choose from"):
         make_controller("pid", cfg, arm, 1e-3)
 
@@ -272,3 +275,17 @@ def test_per_axis_k_d_on_a_force_axis_must_be_declared() -> None:
         assert sc.controller.k_d_n_m[1] == 25.0 and sc.controller.k_d_on_force_axes is (flag == "true")
     # Zero along the force axis needs no declaration.
     load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=[10.0, 0.0, 10.0, 10.0, 10.0, 10.0]"]))
+
+
+@pytest.mark.parametrize("kind", ["ic", "avic", "iftc"])
+@pytest.mark.parametrize("q", [np.zeros(6), Q45])
+def test_first_sample_at_rest_h_hat_is_the_model_gravity_torque(arm: ArmModel, kind: str,
+                                                                q: np.ndarray) -> None:
+    """No history yet (cycle 0, at rest, no contact): the TDE estimate H_hat is g(q), the
+    model's gravity torque, here by pinocchio's RNEA with zero velocity and acceleration."""
+    c = make_controller(kind, ControllerConfig(), arm, 1e-3)
+    c.update(Measurement(0, q.copy(), np.zeros(6), np.zeros(6), np.zeros(6)))
+    zero = np.zeros(6)
+    g = pin.rnea(arm.model, arm.model.createData(), q, zero, zero)
+    assert np.max(np.abs(g)) > 10  # gravity loads the arm: the comparison is not of zeros
+    np.testing.assert_allclose(c.internals()["H_hat"], g, rtol=1e-12, atol=1e-9)

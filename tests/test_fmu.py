@@ -284,12 +284,41 @@ def test_resting_on_surface_in_equilibrium(arm_fmu_path: Path, arm: ArmModel) ->
             y = f.step(tau, 1e-3)
         assert np.abs(y.q_rad).max() < 1e-9
         np.testing.assert_allclose(y.wrench_W, f_e, atol=1e-6)
-        # Pushing harder (+5 N along -y at the tool) presses the tool into the surface and
-        # settles at the new spring balance: 25.5 N, 5 mm deeper... after the damped transient.
+        # Pushing harder (+5 N along -y at the tool) starts to press the tool in.
         tau_more = g0 + J.T @ np.array([0.0, -25.5, 0.0, 0.0, 0.0, 0.0])
         for _ in range(50):
             y = f.step(tau_more, 1e-3)
         assert y.v_WE[1] < 0.0 and y.penetration_m > 0.0205
+
+
+def test_pushing_harder_settles_at_the_eq34_spring_balance(arm_fmu_path: Path, arm: ArmModel) -> None:
+    """Holding tau = g(q) + J(q)^T F - D dq with F = 25.5 N into the surface: at rest, eq. 34
+    gives K_e dx = 25.5 N, so dx = 25.5 mm, 5 mm deeper than the 20.5 mm start. (The joint
+    damping D and B_e = 150 N.s/m only end the transient: both vanish at rest. With the
+    paper's B_e = 2 the surface rings for tens of seconds.)"""
+    data = arm.new_data()
+    k_e, b_e, x_e = 1000.0, 150.0, -0.130
+    push = np.array([0.0, -25.5, 0.0, 0.0, 0.0, 0.0])
+    with ArmFmu(arm_fmu_path, parameters={"env_material_side": -1}) as f:
+        f.set_environment(x_e, 0.0, k_e, b_e)
+        y = f.outputs()
+        y0_m = float(y.p_WE[1])
+        np.testing.assert_allclose(y.penetration_m, 0.0205, atol=1e-12)
+        for _ in range(2500):
+            q = y.q_rad
+            g = pin.computeGeneralizedGravity(arm.model, data, q)
+            J = pin.computeFrameJacobian(arm.model, data, q, arm.tool_frame_id,
+                                         pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            y = f.step(g + J.T @ push - 2.0 * y.dq_rad_s, 1e-3)
+        assert abs(y.v_WE[1]) < 1e-5  # at rest along the normal
+        # Eq. 34 from the tool pose (material below x_e, normal +y): dx = -(p_y - x_e).
+        dx = -(float(y.p_WE[1]) - x_e)
+        assert dx == pytest.approx(25.5 / k_e, abs=1e-6)
+        assert y.penetration_m == pytest.approx(dx, abs=1e-12)
+        assert float(y.p_WE[1]) - y0_m == pytest.approx(-0.005, abs=1e-6)  # 5 mm deeper
+        f_y = -(k_e * dx + b_e * -float(y.v_WE[1]))  # the spring-damper force, world y
+        np.testing.assert_allclose(y.wrench_W, [0.0, f_y, 0.0, 0.0, 0.0, 0.0], atol=1e-9)
+        assert f_y == pytest.approx(-25.5, abs=2e-3)
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -355,12 +384,22 @@ def test_diverging_state_is_refused_not_nan(arm_fmu_path: Path) -> None:
     """A contact far too stiff for h_internal blows up: the step fails and the state is restored."""
     with ArmFmu(arm_fmu_path, parameters={"env_material_side": -1, "h_internal": 1e-3}) as f:
         f.set_environment(-0.130, 0.0, 1e12, 0.0)
-        q = f.outputs().q_rad
+        last = f.outputs()  # the state before the step that fails
+        n_ok = 0
         with pytest.raises(FmuError, match=r"NaN/inf|state restored"):
             for _ in range(200):
-                f.step(np.zeros(N), 1e-3)
-        assert np.isfinite(f.outputs().q_rad).all()
-        assert np.isfinite(q).all()
+                last = f.step(np.zeros(N), 1e-3)
+                n_ok += 1
+        after = f.outputs()
+        assert np.isfinite(after.q_rad).all()
+        # Restored: exactly the state the failing step started from (not the initial one).
+        assert after.t_s == last.t_s == pytest.approx(n_ok * 1e-3)
+        for name in ("q_rad", "dq_rad_s", "p_WE", "wrench_W"):
+            np.testing.assert_array_equal(getattr(after, name), getattr(last, name), err_msg=name)
+        # ...and the FMU's own state agrees: stepping on from it repeats the failure the same way.
+        with pytest.raises(FmuError, match=r"NaN/inf|state restored"):
+            f.step(np.zeros(N), 1e-3)
+        np.testing.assert_array_equal(f.outputs().q_rad, last.q_rad)
 
 
 def test_outputs_and_fixed_parameters_cannot_be_set(raw: RawFmu) -> None:

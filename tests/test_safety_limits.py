@@ -82,6 +82,37 @@ def test_nothing_violated_is_no_stop_and_off_limits_check_nothing() -> None:
     assert SafetyLimits()._explain(5, huge, np.full(6, 1e9), np.zeros(6), P, np.zeros(6)) is None
 
 
+def test_a_clean_cycle_never_formats_a_message(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The per-cycle fast path: only a cycle that violates a limit goes through `_explain`
+    (it is numpy and builds strings). Limits switched off do not count as violated."""
+    def boom(*_a: object, **_k: object) -> str:
+        raise AssertionError("_explain called on a clean cycle")
+
+    monkeypatch.setattr(SafetyLimits, "_explain", boom)
+    u_prev = np.zeros(6)
+    big = _meas(q=0.5, dq=0.5, f=(500.0, 0.0, 0.0))
+    assert _all(max_contact_force_n=0.0).check(1, big, np.zeros(6), u_prev, P, np.full(6, 0.5)) is None
+    fast = np.full(6, 100.0)  # a torque step of 400 N.m/s, rate limit off
+    assert _all(max_torque_rate_nm_s=0.0).check(1, _meas(), fast, u_prev, P, np.zeros(6)) is None
+    assert _all(q_lower_rad=(), q_upper_rad=()).check(1, _meas(q=9.0), np.zeros(6), u_prev, P) is None
+    assert _all(max_dq_rad_s=()).check(1, _meas(dq=9.0, q=0.4), np.zeros(6), u_prev, P, np.zeros(6)) is None
+    # Every limit exactly reached, none exceeded: a clean cycle too.
+    lim = _all(q_lower_rad=LO, q_upper_rad=(*HI[:2], 2.0 * P * DQ[2] + 1e-6, *HI[3:]))
+    at = _meas(q=_vec(2, 2.0 * P * DQ[2] + 1e-6), dq=_vec(4, -DQ[4]), f=(6.0, 0.0, 8.0))
+    assert lim.check(1, at, _vec(1, 8.0 * P), u_prev, P, np.zeros(6)) is None
+    assert lim.check(1, _meas(q=LO), np.zeros(6), None, P) is None
+
+
+def test_a_limit_switched_off_never_claims_the_stop() -> None:
+    """Another limit's stop is not reported as the (off) force or rate limit."""
+    u_prev = np.zeros(6)
+    fast = np.full(6, 100.0)
+    msg = _all(max_contact_force_n=0.0).check(1, _meas(q=_vec(0, 1.5), f=(500.0, 0, 0)), fast, u_prev, P)
+    assert msg is not None and "joint 1 at 1.5000 rad" in msg
+    msg = _all(max_torque_rate_nm_s=0.0).check(1, _meas(dq=_vec(5, 1.5)), fast, u_prev, P)
+    assert msg is not None and "joint 6 velocity" in msg
+
+
 @pytest.mark.parametrize("f", [(10.0, 0.0, 0.0), (0.0, -10.0, 0.0), (6.0, 0.0, 8.0)])
 def test_contact_force_exactly_at_the_limit_is_allowed(f: tuple[float, float, float]) -> None:
     assert math.sqrt(sum(x * x for x in f)) == 10.0
