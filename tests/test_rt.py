@@ -295,7 +295,7 @@ def test_stats_need_a_cycle_and_config_is_validated() -> None:
 
 
 def test_real_clock_smoke_run() -> None:
-    # Loose sanity bounds only: this VM stalls for milliseconds at times.
+    # Behaviour only (timing belongs in bench/): slots on the period grid, never early.
     loop = FixedPeriodLoop(RtConfig(period_ns=P), stats_capacity=1024)
     ts = list(loop.cycles(200))
     s = loop.summary()
@@ -303,8 +303,8 @@ def test_real_clock_smoke_run() -> None:
     t0 = ts[0].scheduled_ns
     assert all((t.scheduled_ns - t0) % P == 0 and t.jitter_ns >= 0 for t in ts)
     assert ts[-1].slot == 199 + s.missed
-    assert 0.15e9 < s.duration_ns < 5e9
-    assert s.jitter.median_us < 5_000
+    # 200 absolute deadlines one period apart cannot all pass in less than 199 periods.
+    assert s.duration_ns >= 199 * P
 
 
 def test_sleep_until_methods_do_not_wake_early() -> None:
@@ -382,9 +382,8 @@ def test_not_permitted_is_reported_with_what_to_do_and_raises_only_if_required()
 def test_privileged_setup_applies_every_step_as_root() -> None:
     out = _child("keep")
     if out["euid"] != 0:
-        # without root the same steps must fail cleanly, never crash
-        assert out["SCHED_FIFO"][0] in ("applied", "not permitted")
-        return
+        # (without root the same steps fail cleanly: the test above checks that)
+        pytest.skip(f"needs root (euid {out['euid']}): SCHED_FIFO and mlockall are privileged")
     for name in ("timer slack", "cpu affinity", "mlockall", "SCHED_FIFO"):
         assert out[name][0] == "applied", out[name]
     # slack 1 ns was set; Linux >= 6.7 then zeroes the timer slack of RT tasks
