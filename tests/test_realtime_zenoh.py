@@ -1,0 +1,93 @@
+"""Real-time mode over Zenoh (two processes): a quiet run ends clean, a frozen plant trips the watchdog.
+
+`hil run --mode realtime --transport zenoh` paces the controller on absolute deadlines and
+stops the arm when the feedback is missing for `safety.watchdog_cycles` cycles
+(`hil.control.node`). Both runs use a 4 ms period and 50 cycles (200 ms): at 1 kHz with
+50 ms a quiet run on the shared 2-core machine tripped falsely (measured once at cycle 334,
+with other jobs running); 200 ms is still short against the 0.5 s freeze. No repeats: a
+false trip fails the test.
+
+The frozen plant is SIGSTOPped for 0.5 s at 40 % of the run by the reliability harness
+(tools/reliability.py, imported); the controller must stop with the watchdog's reason, not
+before (W - 1) periods after the freeze (the cycle in flight may have started up to one
+period earlier) and within W + 3 periods (docs/reliability.md's goal), and the plant must be
+torque-off within 3 SYNC groups once it runs again.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from hil.recording.reader import open_recording
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.fmu]
+
+ROOT = Path(__file__).resolve().parents[1]
+WATCHDOG_CYCLES = 50
+PERIOD_MS = 4.0  # generous: a 1 kHz Python loop on a shared 2-core machine trips 50 ms watchdogs
+
+
+def _tool() -> ModuleType:
+    if "reliability" in sys.modules:
+        return sys.modules["reliability"]
+    spec = importlib.util.spec_from_file_location("reliability", ROOT / "tools" / "reliability.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["reliability"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+R = _tool()
+# The plant's idle timeout (the harness's 1 s) covers the controller's start-up too, which
+# takes longer in real-time mode on a loaded machine: 5 s.
+RT_ARGV = ("--mode", "realtime", "--set", f"safety.watchdog_cycles={WATCHDOG_CYCLES}",
+           "--set", f"scenario.period_s={PERIOD_MS / 1000}",
+           "--idle-timeout", "5.0")
+
+
+def test_quiet_realtime_run_ends_clean(tmp_path: Path, arm_fmu_path: Path) -> None:
+    del arm_fmu_path
+    n = 300  # 1.2 s at 250 Hz
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "plane_4_1", "--transport", "zenoh",
+                        "--set", f"scenario.duration_s={n * PERIOD_MS / 1000}", "--out", str(tmp_path),
+                        "--timeout", "60", *RT_ARGV],
+                       cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["mode"] == "realtime" and summary["cycles"] == n
+    rec = open_recording(tmp_path / "controller.mcap")
+    kinds = [e.kind for e in rec.events()]
+    assert "safe_stop" not in kinds, kinds
+    cycles = list(rec.controller_cycles())
+    assert len(cycles) == n  # every cycle computed and recorded, none skipped by a stop
+
+
+def test_frozen_plant_ends_in_the_watchdog_stop(tmp_path: Path, arm_fmu_path: Path) -> None:
+    del arm_fmu_path
+    limit_ms = WATCHDOG_CYCLES * PERIOD_MS
+    case = R.FaultCase("stop_plant", "SIGSTOP plant 0.5 s, real time", process_fault="stop_plant",
+                       transport="zenoh", extra_argv=RT_ARGV, limit=limit_ms, limit_unit="ms",
+                       limit_text=f"watchdog {WATCHDOG_CYCLES} cycles")
+    rc, msg, t_sig = R.run_process_fault(case, tmp_path, duration_s=2.0)
+    row = R.analyse(case, tmp_path, rc, msg, t_sig)
+    assert rc == 3, msg
+    reason = f"feedback incomplete after {WATCHDOG_CYCLES} cycles (watchdog)"
+    stops = [e for e in open_recording(tmp_path / "controller.mcap").events() if e.kind == "safe_stop"]
+    assert len(stops) == 1 and reason in stops[0].message, (msg, stops)
+    assert reason in (tmp_path / "controller.log").read_text()
+    assert row.by.startswith("controller"), row.by
+    assert row.detect_ms is not None
+    assert (WATCHDOG_CYCLES - 1) * PERIOD_MS <= row.detect_ms <= limit_ms + R.GRACE_PERIODS * PERIOD_MS, \
+        row.detect_ms
+    # After SIGCONT the plant applies the quick stop within 3 SYNC groups; nothing was lost.
+    assert row.off_cycles is not None and row.off_cycles <= R.GRACE_PERIODS, row.off_cycles
+    assert row.frames_lost == 0 and row.in_order, row.why_not
+    assert row.recordings_ok, row.recordings_note
