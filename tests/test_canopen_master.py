@@ -121,6 +121,44 @@ def test_hil_master_configure_enable_and_cycle(channel: str, server: DriveServer
         bus.shutdown()
 
 
+def test_configure_times_out_when_no_drive_answers(channel: str) -> None:
+    """A drive that never answers its SDO: one request, one timeout, then the clear error
+    (canopen's MAX_RETRIES counts tries: 0 used to mean retry forever, a hung controller)."""
+    import threading
+
+    from hil.errors import HilTimeoutError
+
+    bus = can.Bus(interface="virtual", channel=channel)
+    sdo_requests: list[can.Message] = []
+    spy = can.Bus(interface="virtual", channel=channel)
+    result: dict[str, BaseException | None] = {}
+
+    def configure() -> None:
+        try:
+            configure_drives(bus, [5], sdo_timeout_s=0.2)
+            result["exc"] = None
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            result["exc"] = exc
+
+    th = threading.Thread(target=configure, daemon=True)
+    try:
+        th.start()
+        th.join(timeout=20.0)  # a bound on a hang, not a timing claim
+        assert not th.is_alive(), "configure_drives kept retrying a drive that never answers"
+        exc = result["exc"]
+        assert isinstance(exc, HilTimeoutError), exc
+        assert "node 5: no SDO answer within 0.2 s" in str(exc)
+        while (m := spy.recv(0.05)) is not None:
+            if m.arbitration_id == 0x600 + 5:
+                sdo_requests.append(m)
+        # One upload request of 0x1000 (and the abort canopen sends after the timeout).
+        assert [bytes(m.data[:4]) for m in sdo_requests][:1] == [bytes([0x40, 0x00, 0x10, 0x00])]
+        assert len(sdo_requests) <= 2, [bytes(m.data).hex() for m in sdo_requests]
+    finally:
+        spy.shutdown()
+        bus.shutdown()
+
+
 def test_configure_rejects_non_cia402(channel: str) -> None:
     bus = can.Bus(interface="virtual", channel=channel)
     peer = can.Bus(interface="virtual", channel=channel)

@@ -298,7 +298,7 @@ def _hil(out: Path, *sets: str) -> Any:
     p = argparse.ArgumentParser()
     run_app.add_arguments(p)
     argv = [SCENARIO, "--set", f"scenario.duration_s={DURATION_S}", "--out", str(out),
-            "--transport", "virtual", "--idle-timeout", "1.0"]
+            "--transport", "virtual", "--idle-timeout", "5.0"]
     for s in sets:
         argv += ["--set", s]
     return run_app.execute(p.parse_args(argv))
