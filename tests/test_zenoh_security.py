@@ -76,12 +76,25 @@ def _cfg(pki: Path, *, listen: tuple[str, ...] = (), connect: tuple[str, ...] = 
         access_control=acl_allow_keys(["hil-controller"]) if acl else None)
 
 
+def _plant(pki: Path, acl: bool) -> tuple[str, zenoh.Session, ZenohBus]:
+    """The listening side (the plant): mTLS; with `acl`, only CN=hil-controller may put."""
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    session = zenoh.open(_cfg(pki, listen=(ep,), ident="hil-plant", acl=acl))
+    return ep, session, ZenohBus("arm", session=session)
+
+
 @pytest.fixture()
 def plant_side(pki: Path) -> Iterator[tuple[str, ZenohBus]]:
-    """The listening side (the plant): mTLS, ACL allowing only CN=hil-controller."""
-    ep = f"tls/127.0.0.1:{free_tcp_port()}"
-    session = zenoh.open(_cfg(pki, listen=(ep,), ident="hil-plant", acl=True))
-    bus = ZenohBus("arm", session=session)
+    ep, session, bus = _plant(pki, acl=True)
+    yield ep, bus
+    bus.shutdown()
+    session.close()
+
+
+@pytest.fixture()
+def plant_no_acl(pki: Path) -> Iterator[tuple[str, ZenohBus]]:
+    """The control case: the same mTLS listener with the ACL off."""
+    ep, session, bus = _plant(pki, acl=False)
     yield ep, bus
     bus.shutdown()
     session.close()
@@ -98,6 +111,16 @@ def _frames_arrive(listener: ZenohBus, sender: ZenohBus) -> int:
     return got
 
 
+def _connected(session: zenoh.Session, timeout_s: float = 3.0) -> bool:
+    """Whether the session has a peer (the TLS handshake succeeded), waiting up to timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if list(session.info.peers_zid()):
+            return True
+        time.sleep(0.02)
+    return bool(list(session.info.peers_zid()))
+
+
 def _client(pki: Path, ep: str, ident: str | None, ca: str = "hil-ca") -> tuple[zenoh.Session, ZenohBus]:
     session = zenoh.open(_cfg(pki, connect=(ep,), ident=ident, ca=ca))
     return session, ZenohBus("arm", session=session)
@@ -107,29 +130,60 @@ def test_mtls_with_acl_delivers_frames(pki: Path, plant_side: tuple[str, ZenohBu
     ep, plant = plant_side
     session, ctrl = _client(pki, ep, "hil-controller")
     try:
+        assert _connected(session)
         assert _frames_arrive(plant, ctrl) == 5
-        assert list(session.info.peers_zid())
     finally:
         ctrl.shutdown()
         session.close()
 
 
-@pytest.mark.parametrize(("ident", "ca", "why"), [
-    (None, "hil-ca", "no client certificate (mTLS required)"),
-    ("rogue", "other-ca", "certificate from another CA"),
-    ("hil-intruder", "hil-ca", "valid certificate, common name not in the ACL"),
-])
-def test_refused_clients_deliver_nothing(pki: Path, plant_side: tuple[str, ZenohBus],
-                                         ident: str | None, ca: str, why: str) -> None:
+def test_acl_refuses_a_connected_intruder(pki: Path, plant_side: tuple[str, ZenohBus]) -> None:
+    """A valid certificate whose common name the ACL does not list: the TLS session is up
+    (a peer is seen), and its frames are denied."""
     ep, plant = plant_side
-    session, bad = _client(pki, ep, ident, ca)
+    session, bad = _client(pki, ep, "hil-intruder")
     try:
-        assert _frames_arrive(plant, bad) == 0, why
-        if ident != "hil-intruder":  # the ACL case connects, its puts are denied
-            assert not list(session.info.peers_zid()), why
+        assert _connected(session), "the intruder did not connect: this would be a TLS refusal"
+        assert _frames_arrive(plant, bad) == 0
     finally:
         bad.shutdown()
         session.close()
+
+
+def test_control_tls_on_acl_off_lets_the_same_intruder_through(
+        pki: Path, plant_no_acl: tuple[str, ZenohBus]) -> None:
+    """The same certificate with the ACL off delivers every frame: the refusal above is the
+    ACL's, not TLS's."""
+    ep, plant = plant_no_acl
+    session, intruder = _client(pki, ep, "hil-intruder")
+    try:
+        assert _connected(session)
+        assert _frames_arrive(plant, intruder) == 5
+    finally:
+        intruder.shutdown()
+        session.close()
+
+
+@pytest.mark.parametrize("acl", [True, False], ids=["acl_on", "acl_off"])
+@pytest.mark.parametrize(("ident", "ca", "why"), [
+    (None, "hil-ca", "no client certificate (mTLS required)"),
+    ("rogue", "other-ca", "certificate from another CA"),
+])
+def test_tls_refuses_the_connection_whatever_the_acl(pki: Path, acl: bool, ident: str | None,
+                                                     ca: str, why: str) -> None:
+    """TLS refusals happen at the handshake: no peer is ever seen, with the ACL on or off
+    (the other way round: here the ACL plays no part), and nothing is delivered."""
+    ep, psession, plant = _plant(pki, acl=acl)
+    session, bad = _client(pki, ep, ident, ca)
+    try:
+        assert not _connected(session, timeout_s=1.0), why
+        assert not list(psession.info.peers_zid()), why
+        assert _frames_arrive(plant, bad) == 0, why
+    finally:
+        bad.shutdown()
+        session.close()
+        plant.shutdown()
+        psession.close()
 
 
 def test_tls_config_keeps_scouting_off(pki: Path) -> None:
