@@ -221,3 +221,99 @@ def test_drive_never_raises_and_torque_invariants(items: list[Any], sample_pos: 
         assert state_from_statusword(d.statusword) == d.state
     if d.fault_log:
         event(f"fault 0x{d.fault_log[0][1]:04X}")
+
+
+def _enable_like_a_master(d: EmulatedDrive, host: DriveHost) -> int:
+    """Boot -> OPERATION ENABLED over the wire (SDO 0x6060 = 10, NMT start, controlwords 6,
+    7, 15 at successive SYNCs, the master's heartbeat each cycle); returns the time, ns."""
+    now = 0
+    sdo_mode = can.Message(arbitration_id=0x603, is_extended_id=False,
+                           data=struct.pack("<BHBb3x", 0x2F, 0x6060, 0, 10))
+    host.on_frame(sdo_mode, now)
+    host.on_frame(pdo.encode_nmt(pdo.NMT_START, 0), now)
+    for cw in (0x06, 0x07, 0x0F):
+        now += 1_000_000
+        host.on_frame(pdo.encode_heartbeat(0x7F, pdo.HB_OPERATIONAL), now)
+        host.on_frame(pdo.encode_rpdo1(3, cw, 0), now)
+        host.tick(now)
+        d.latch(now)
+    return now
+
+
+@st.composite
+def enabled_drive_inputs(draw: st.DrawFn) -> list[Any]:
+    """Fuzz that starts from OPERATION ENABLED: well-formed master cycles with any torque
+    (drawn 5 times as often) mixed with arbitrary frames, SDO requests, RPDOs, ticks."""
+    node = 3
+    cycle = st.tuples(st.just("cycle"), st.integers(-32768, 32767))
+    item = st.one_of(
+        cycle, cycle, cycle, cycle, cycle,
+        frames(),
+        _sdo_frames(node),
+        st.builds(lambda cw, tq: pdo.encode_rpdo1(node, cw, tq),
+                  st.sampled_from([0x06, 0x07, 0x0F, 0x02, 0x00, 0x80, 0x8F]) | st.integers(0, 0xFFFF),
+                  st.integers(-32768, 32767)),
+        st.sampled_from(["sync", "tick", "heartbeat"]),
+    )
+    return draw(st.lists(item, min_size=5, max_size=60))
+
+
+def test_drive_torque_invariants_from_operation_enabled() -> None:
+    """Every example first reaches OPERATION ENABLED (asserted), so the torque invariants
+    are checked under torque: applied torque only when enabled in CST and NMT operational,
+    never above 0x6072, and exactly the commanded (clamped) value in a healthy cycle. The
+    counts of examples and SYNCs with torque are asserted, not just reported."""
+    counts = {"examples": 0, "with_torque": 0, "torque_syncs": 0, "exact": 0}
+
+    @settings(max_examples=300, deadline=None, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(enabled_drive_inputs(), st.integers(0, 0xFFFF))
+    def run(items: list[Any], sample_pos: int) -> None:
+        d = _DRIVE
+        d.start()
+        host = DriveHost([d])
+        now = _enable_like_a_master(d, host)
+        assert d.state == State.OPERATION_ENABLED and d.mode == 10
+        assert d.nmt_state == pdo.HB_OPERATIONAL
+        counts["examples"] += 1
+        torque_seen = False
+        lim = d.max_torque_permille
+        for it in items:
+            now += 1_000_000
+            torque: int | None = None
+            if isinstance(it, tuple):  # one well-formed master cycle commanding it[1]
+                host.on_frame(pdo.encode_heartbeat(0x7F, pdo.HB_OPERATIONAL), now)
+                host.on_frame(pdo.encode_rpdo1(3, 0x0F, it[1]), now)
+                host.tick(now)
+                torque = d.latch(now)
+                if d.sm.torque_enabled and d.mode == 10 and d.nmt_state == pdo.HB_OPERATIONAL:
+                    assert torque == max(-lim, min(lim, it[1]))
+                    counts["exact"] += 1
+            elif it == "heartbeat":
+                host.on_frame(pdo.encode_heartbeat(0x7F, pdo.HB_OPERATIONAL), now)
+            elif it == "tick":
+                host.tick(now)
+            elif it == "sync":
+                host.tick(now)
+                torque = d.latch()
+            else:
+                out = host.on_frame(it, now)
+                assert all(isinstance(m, can.Message) for m in out)
+            if torque is not None:
+                assert abs(torque) <= lim
+                if torque:
+                    torque_seen = True
+                    counts["torque_syncs"] += 1
+                    assert d.state == State.OPERATION_ENABLED and d.mode == 10
+                    assert d.nmt_state == pdo.HB_OPERATIONAL
+                for m in d.sample(JointSample(sample_pos, -sample_pos)):
+                    assert not m.is_error_frame
+            assert state_from_statusword(d.statusword) == d.state
+        counts["with_torque"] += torque_seen
+
+    run()
+    # Most examples put torque on (the old strategy: 1.6 % of 1000, ~16 checks); measured
+    # (derandomized): 199 of 300 examples, 531 SYNCs with torque, 537 exact-value checks.
+    assert counts["examples"] >= 300
+    assert counts["with_torque"] >= 0.6 * counts["examples"], counts
+    assert counts["torque_syncs"] >= 400 and counts["exact"] >= 400, counts
