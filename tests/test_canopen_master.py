@@ -137,7 +137,7 @@ def test_configure_times_out_when_no_drive_answers(channel: str) -> None:
         try:
             configure_drives(bus, [5], sdo_timeout_s=0.2)
             result["exc"] = None
-        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+        except BaseException as exc:
             result["exc"] = exc
 
     th = threading.Thread(target=configure, daemon=True)

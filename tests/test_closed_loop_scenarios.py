@@ -87,3 +87,29 @@ def test_iftc_6d_task_from_q5_45deg(arm_fmu_path: Path, arm: ArmModel) -> None:
     assert _mean_before(tr, f, 1.5) == pytest.approx(10.0, rel=0.01)
     # attitude held: the 6-D error's rotational part stays small
     assert np.max(np.abs(tr.internals["e"][-300:, 3:])) < 1e-3
+
+
+def test_results_md_settling_ordering_and_steady_errors(arm_fmu_path: Path) -> None:
+    """docs/results.md, 4.2 slope (`hil sim` settings): IFTC settles in 0.25 s, AVIC in 0.40 s,
+    IC's penetration in 1.55 s and IC's force never (IFTC < AVIC < IC); IFTC's steady force
+    error is below 0.002 N; IC's steady force is the impedance offset K_d K_e / (K_d + K_e)
+    x 10 mm, so its error is that minus F_d. Tolerances: +-0.03 s / +-0.04 s / +-0.1 s on the
+    settling times (a change of the loop moves them by ms), the stated 0.002 N for IFTC."""
+    from hil.apps.sim import metrics_of, run_one
+
+    sc = load_scenario("slope_4_2")
+    m = {kind: metrics_of(sc, kind, run_one(sc, kind)) for kind in ("iftc", "avic", "ic")}
+    (iftc,), (avic,), (ic,) = m["iftc"].segments, m["avic"].segments, m["ic"].segments
+    assert iftc.settle_force_s == pytest.approx(0.25, abs=0.03)
+    assert avic.settle_force_s == pytest.approx(0.40, abs=0.04)
+    assert ic.settle_force_s is None  # "never": IC does not track force
+    assert ic.settle_pen_s == pytest.approx(1.55, abs=0.1)
+    assert iftc.settle_force_s < avic.settle_force_s < ic.settle_pen_s
+    assert iftc.settle_pen_s is not None and iftc.settle_pen_s < avic.settle_pen_s  # type: ignore[operator]
+    assert abs(m["iftc"].steady_force_error_n) < 0.002
+    assert abs(m["avic"].steady_force_error_n) < 0.005
+    k_d, k_e, depth = sc.controller.k_d_n_m[1], sc.environment.stiffness(5.0), 0.010
+    offset = k_d * k_e / (k_d + k_e) * depth  # 0.099 N
+    assert m["ic"].steady_force_error_n == pytest.approx(offset - sc.task.desired_force_n, abs=0.005)
+    # "least force oscillation": RMS force error IFTC < AVIC << IC.
+    assert m["iftc"].force_rms_error_n < m["avic"].force_rms_error_n < 0.5 * m["ic"].force_rms_error_n
