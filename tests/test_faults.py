@@ -285,3 +285,79 @@ def test_plan_errors_name_the_field(toml: str, field: str) -> None:
 def test_event_message_is_readable() -> None:
     e = FaultEvent(3, 0, "can0", "tx", "drop", 0, 0x201, "dropped (burst of 1)")
     assert e.message() == "can0 tx cycle 3: drop 0x201 dropped (burst of 1)"
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"kind": "nope"}, "kind 'nope'"),
+    ({"kind": "drop", "direction": "up"}, "direction 'up'"),
+    ({"kind": "drop", "rate": 1.5}, "rate 1.5"),
+    ({"kind": "drop", "burst": 0}, "burst = 0"),
+    ({"kind": "drop", "start_cycle": -1}, "start_cycle"),
+    ({"kind": "drop", "duration_cycles": -1}, "duration_cycles"),
+    ({"kind": "drop", "start_s": -1.0}, "start_s"),
+    ({"kind": "drop", "duration_s": -0.5}, "duration_s"),
+    ({"kind": "wrong_dlc", "dlc": 9}, "dlc 9"),
+    ({"kind": "stray"}, "stray_ids is empty"),
+    ({"kind": "error_frame", "error": "fire"}, "error 'fire'"),
+    ({"kind": "drop", "ids": (0x2000_0000,)}, "0x20000000 outside"),
+    ({"kind": "drop", "match": ((-1, 0x7FF),)}, "outside"),
+])
+def test_rule_refuses_bad_values_naming_them(kw: dict[str, object], words: str) -> None:
+    with pytest.raises(ConfigError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        FaultRule(**kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("toml", "words"), [
+    ("[faults]\nspeed = 1\n", "faults.speed: unknown key"),
+    ("[faults]\nrule = 3\n", "array of tables"),
+    ("[faults]\nseed = 'x'\n", "seed must be an integer"),
+    ("[faults]\nseed = true\n", "seed must be an integer"),
+    ("[faults]\nsync_ids = ['a']\n", "sync_ids must be a list of integers"),
+    ("[faults]\nrule = [1]\n", r"rule\[0\] must be a table"),
+    ("[[faults.rule]]\nkind = 'zap'\n", r"rule\[0\].kind = 'zap'"),
+    ("[[faults.rule]]\nkind = 'drop'\ncopies = 2\n", "copies: not a field of a 'drop' rule"),
+    ("[[faults.rule]]\nkind = 'drop'\nids = 'x'\n", "ids must be a list of integers"),
+    ("[[faults.rule]]\nkind = 'drop'\nmatch = [[1]]\n", r"match must be a list of \[can_id, mask\]"),
+    ("[[faults.rule]]\nkind = 'drop'\nrate = 'often'\n", "rate must be a number"),
+    ("[[faults.rule]]\nkind = 'drop'\nrate = true\n", "rate must be a number"),
+    ("[[faults.rule]]\nkind = 'drop'\ndirection = 3\n", "direction must be a string"),
+    ("[[faults.rule]]\nkind = 'stray'\nstray_ids = [1]\nextended = 1\n", "extended must be true or false"),
+    ("[[faults.rule]]\nkind = 'drop'\nburst = 1.5\n", "burst must be an integer"),
+    ("[[faults.rule]]\nkind = 'drop'\nburst = 0\n", r"faults.rule\[0\]: fault rule 'drop': burst = 0"),
+    ("[faults\n", "not valid TOML"),
+    ("[other]\nseed = 1\n", r"no \[faults\] table"),
+])
+def test_plan_refuses_bad_toml_naming_the_key(toml: str, words: str) -> None:
+    with pytest.raises(ConfigError, match=words):
+        FaultPlan.from_toml(toml)
+
+
+def test_plan_from_a_file_and_a_dotted_table(tmp_path: object) -> None:
+    from pathlib import Path
+
+    p = Path(str(tmp_path)) / "plan.toml"
+    p.write_text("[run.plant]\nseed = 5\nsync_ids = 128\n[[run.plant.rule]]\nkind = 'drop'\nids = 0x201\n")
+    plan = FaultPlan.from_toml(p, table="run.plant")
+    assert plan.seed == 5 and plan.sync_ids == (0x80,) and plan.rules[0].ids == (0x201,)
+
+
+def test_time_windows_in_seconds() -> None:
+    r = FaultRule("drop", start_s=1.0, duration_s=0.5)
+    assert [r.active(0, t) for t in (0, 999_999_999, 1_000_000_000, 1_499_999_999, 1_500_000_000)] == \
+        [False, False, True, True, False]
+    only_for = FaultRule("drop", duration_s=0.25)  # from the start, for 0.25 s
+    assert only_for.active(0, 249_999_999) and not only_for.active(0, 250_000_000)
+    window = FaultRule("drop", start_cycle=2, duration_cycles=3)
+    assert [window.active(c, 0) for c in range(6)] == [False, False, True, True, True, False]
+
+
+def test_corrupt_of_an_empty_frame_and_wrong_dlc_of_classic_frames() -> None:
+    bus, inner, events = faulty(FaultRule("corrupt", ids=(0x201,)))
+    empty = can.Message(arbitration_id=0x201, is_extended_id=False, data=b"")
+    bus.send(empty)
+    assert inner.sent == [empty] and not events  # nothing to corrupt: passed unchanged
+    # A length above 8 on a classical frame becomes 8 (or 0 if it already was 8).
+    bus, inner, _ = faulty(FaultRule("wrong_dlc", ids=(0x201,), dlc=12))
+    bus.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=bytes(4)))
+    bus.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=bytes(8)))
+    assert [len(m.data) for m in inner.sent] == [8, 0]
