@@ -80,6 +80,12 @@ def test_nothing_violated_is_no_stop_and_off_limits_check_nothing() -> None:
     # The "is None" of check must agree with _explain on a clean cycle (it formats the stop).
     assert lim._explain(5, _meas(), u, np.ones(6) * 0.5, P, np.zeros(6)) is None
     assert SafetyLimits()._explain(5, huge, np.full(6, 1e9), np.zeros(6), P, np.zeros(6)) is None
+    # Every limit exactly reached, none exceeded: no message either (check and _explain agree
+    # on "exceeds" at the boundary).
+    at_lim = _all(q_lower_rad=LO, q_upper_rad=(*HI[:2], 2.0 * P * DQ[2] + 1e-6, *HI[3:]))
+    at = _meas(q=_vec(2, 2.0 * P * DQ[2] + 1e-6), dq=_vec(4, -DQ[4]), f=(6.0, 0.0, 8.0))
+    assert at_lim._explain(1, at, _vec(1, 8.0 * P), np.zeros(6), P, np.zeros(6)) is None
+    assert at_lim._explain(1, _meas(q=LO), np.zeros(6), None, P, None) is None
 
 
 def test_a_clean_cycle_never_formats_a_message(monkeypatch: pytest.MonkeyPatch) -> None:
