@@ -304,7 +304,7 @@ def test_malformed_batches_and_frames_are_refused_naming_the_fault() -> None:
         zb.split_batch(batch[:-1])
     with pytest.raises(FrameError, match="1 bytes after the last frame"):
         zb.split_batch(batch + b"\x00")
-    with pytest.raises(FrameError, match="1..65535 frames"):
+    with pytest.raises(FrameError, match=r"1\.\.65535 frames"):
         zb.encode_batch([])
     with pytest.raises(FrameError, match="shorter than the"):
         zb.decode_frame(good[:5])
