@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -150,9 +151,15 @@ def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
     msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01")
     rec = Recorder(path, queue_max=10)
     ch = rec.frame_channel("can0", "rx", "controller")
-    # Hold the writer off by holding the GIL-free part: enqueue far faster than it drains.
-    accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(5000))
+    # The writer process is stopped while 5000 records go in: at most queue_max are in
+    # flight, so most must be refused (whatever the machine's speed).
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    try:
+        accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(5000))
+    finally:
+        os.kill(rec._proc.pid, signal.SIGCONT)
     rec.close()
+    assert accepted <= 10 + 1
     assert rec.dropped == 5000 - accepted > 0
     r = open_recording(path, strict=True)
     assert len(list(r.iter_frames())) == accepted
@@ -162,8 +169,8 @@ def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
 
 
 def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
-    """A writer that keeps up: the recorded in-flight high-water mark stays near one
-    cycle's records, far below what was enqueued in all (it used to track the total)."""
+    """The recorded in-flight high-water mark is the largest backlog, not what was enqueued
+    in all (it used to track the total)."""
     path = tmp_path / "hw.mcap"
     msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
     with Recorder(path, ship_interval_ms=5) as rec:
@@ -172,13 +179,18 @@ def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
         deadline = time.monotonic() + 30
         while rec.written < 1 and time.monotonic() < deadline:  # the writer process is up
             time.sleep(0.01)
-        for k in range(200):
-            for j in range(10):
-                rec.frame(ch, msg, 10 * k + j, T0_WALL + 10 * k + j)
-            time.sleep(0.002)  # a 2 ms "cycle": the writer has time to keep up
+        # Two bursts of 1000 with the writer drained in between: the backlog never
+        # exceeds one burst (+ the first record), though 2001 were enqueued in all.
+        for burst in range(2):
+            for j in range(1000):
+                i = 1 + 1000 * burst + j
+                rec.frame(ch, msg, i, T0_WALL + i)
+            while rec.written < 1 + 1000 * (burst + 1) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert rec.written == 1 + 1000 * (burst + 1)
     stats = open_recording(path, strict=True).recorder_stats()
     assert stats[-1].enqueued == 2001 and stats[-1].written == 2001
-    assert stats[-1].queue_high_water < 1000
+    assert 1 <= stats[-1].queue_high_water <= 1001
 
 
 def test_ring_wraps_many_times_and_every_record_comes_back_exact(tmp_path: Path) -> None:

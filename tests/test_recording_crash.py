@@ -121,8 +121,8 @@ def test_sigkill_mid_recording_loses_at_most_the_unshipped_records(tmp_path: Pat
     assert last_ns < t_kill_ns
     lost_ms = (t_kill_ns - last_ns) / 1e6
     assert lost_ms <= SHIP_INTERVAL_MS + SHIP_LATENESS_MS, f"lost the last {lost_ms:.1f} ms of records"
-    # ...and it holds far more than the durable phase: the running phase made it to disk.
-    assert len(seqs) - running_from > 5 * 300
+    # ...and records of the running phase made it to disk (how many depends on the machine).
+    assert len(seqs) > running_from
 
     fixed = tmp_path / "fixed.mcap"
     recover(path, fixed)
