@@ -172,7 +172,21 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     assert bl.cycles == n - 1  # SYNCs of cycles 1..n-1 start inside the control window
     assert rep.metrics is not None and len(rep.metrics.segments) == 1
     assert rep.metrics.desired_force_n == 10.0
-    assert np.isfinite(rep.metrics.force_rms_error_n)
+    # The metrics against the in-process closed loop (bit-exact with this HIL run), computed
+    # here with numpy from its controller internals: F = side n . F_e_W, error F - F_d.
+    from hil.apps.sim import run_one
+    from hil.scenario import load_scenario
+
+    sc = load_scenario("plane_4_1", [("scenario.duration_s", str(DURATION_S)),
+                                     ("sensors.ft.counts_per_n", "50")])
+    ref = run_one(sc, "iftc")
+    f = sc.environment.material_side * ref.internals["F_e_W"][:, :3] @ np.asarray(sc.environment.normal)
+    err = f - sc.task.desired_force_n
+    assert err.size == n
+    assert rep.metrics.force_rms_error_n == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-12)
+    assert rep.metrics.force_peak_error_n == pytest.approx(float(np.max(np.abs(err))), rel=1e-12)
+    assert rep.metrics.steady_force_error_n == pytest.approx(float(np.mean(err[-(n // 10):])), rel=1e-9)
+    assert rep.metrics.force_peak_error_n > 5.0  # the 20.5 N start against F_d = 10 N: not zeros
     text = text_summary(rep)
     assert "812.2" in text and "81.2 %" in text
     # From hardware there is no truth: one column, labelled measured, definition stated.

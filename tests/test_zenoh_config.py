@@ -155,3 +155,49 @@ def test_unix_endpoint_string() -> None:
     assert unix_endpoint("/tmp/a.sock") == "unixsock-stream//tmp/a.sock"
     assert free_tcp_port() > 0
     assert json.dumps(tcp_endpoint(1, "::1")) == '"tcp/[::1]:1"'
+
+
+def test_endpoint_helpers_edge_cases() -> None:
+    import socket
+
+    from hil.transport import zenoh_config as zc
+
+    with pytest.raises(ConfigError, match="out of range 1..65535"):
+        tcp_endpoint(0)
+    assert tcp_endpoint(7447, "::1") == "tcp/[::1]:7447"
+    assert zc._as_tuple(None) == () and zc._as_tuple(" tcp/127.0.0.1:1, ,tcp/127.0.0.1:2") == \
+        ("tcp/127.0.0.1:1", "tcp/127.0.0.1:2")
+    assert not is_loopback_endpoint("unixsock-stream/") and is_loopback_endpoint("unixsock-stream/x")
+    assert not is_loopback_endpoint("serial//dev/ttyS0")
+    assert is_loopback_endpoint("tcp/[::1]:7447") and not is_loopback_endpoint("tcp/[2001:db8::1]:7447")
+    with pytest.raises(ConfigError, match="must look like tcp/127.0.0.1:<port>"):
+        zenoh_config(listen=["127.0.0.1:7447"])
+    # A port held by a socket is not free; default_endpoints then connects instead of listening.
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert not zc.tcp_port_is_free(port)
+        assert zc.default_endpoints(port) == zc.ZenohEndpoints(connect=(tcp_endpoint(port),))
+    assert zc.tcp_port_is_free(port)  # released
+    assert zc.default_endpoints(port) == zc.ZenohEndpoints(listen=(tcp_endpoint(port),))
+
+
+def test_tls_settings_that_cannot_work_are_refused(tmp_path: Path) -> None:
+    ca = tmp_path / "ca.pem"
+    ca.write_text("not checked here")
+    with pytest.raises(ConfigError, match="tls_root_ca is required"):
+        zenoh_config(tls_cert=ca, tls_key=ca)
+    import zenoh
+
+    from hil.transport import zenoh_config as zc
+
+    with pytest.raises(ConfigError, match="zenoh config scouting/multicast/enabled = 'x' rejected by Zenoh"):
+        zc._insert(zenoh.Config(), "scouting/multicast/enabled", "x")
+
+
+def test_mode_is_applied_over_a_config_file(tmp_path: Path) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text("{ mode: 'peer', scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }")
+    s = config_summary(zenoh_config(config_file=f, mode="client", connect=["tcp/127.0.0.1:7005"]))
+    assert s["mode"] == "client" and s["connect"] == ["tcp/127.0.0.1:7005"]
