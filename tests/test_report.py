@@ -174,12 +174,23 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     assert rep.metrics.desired_force_n == 10.0
     # The metrics against the in-process closed loop (bit-exact with this HIL run), computed
     # here with numpy from its controller internals: F = side n . F_e_W, error F - F_d.
-    from hil.apps.sim import run_one
+    from controller import make_controller
+    from hil.apps.sim import make_plant
+    from hil.model import load_arm
     from hil.scenario import load_scenario
+    from hil.sensors import SensorSuite
+    from hil.sim.closed_loop import run_closed_loop
 
     sc = load_scenario("plane_4_1", [("scenario.duration_s", str(DURATION_S)),
                                      ("sensors.ft.counts_per_n", "50")])
-    ref = run_one(sc, "iftc")
+    arm = load_arm()
+    plant = make_plant(sc, arm, "fmu")
+    try:
+        ref = run_closed_loop(plant, make_controller("iftc", sc.controller, arm, sc.scenario.period_s),  # type: ignore[arg-type]
+                              SensorSuite.from_config(sc.sensors, arm), sc.environment, sc.scenario.period_s,
+                              sc.n_steps, internals_keys=("F_e_W",))
+    finally:
+        plant.close()  # type: ignore[attr-defined]
     f = sc.environment.material_side * ref.internals["F_e_W"][:, :3] @ np.asarray(sc.environment.normal)
     err = f - sc.task.desired_force_n
     assert err.size == n

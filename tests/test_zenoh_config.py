@@ -162,7 +162,7 @@ def test_endpoint_helpers_edge_cases() -> None:
 
     from hil.transport import zenoh_config as zc
 
-    with pytest.raises(ConfigError, match="out of range 1..65535"):
+    with pytest.raises(ConfigError, match=r"out of range 1\.\.65535"):
         tcp_endpoint(0)
     assert tcp_endpoint(7447, "::1") == "tcp/[::1]:7447"
     assert zc._as_tuple(None) == () and zc._as_tuple(" tcp/127.0.0.1:1, ,tcp/127.0.0.1:2") == \
@@ -170,7 +170,7 @@ def test_endpoint_helpers_edge_cases() -> None:
     assert not is_loopback_endpoint("unixsock-stream/") and is_loopback_endpoint("unixsock-stream/x")
     assert not is_loopback_endpoint("serial//dev/ttyS0")
     assert is_loopback_endpoint("tcp/[::1]:7447") and not is_loopback_endpoint("tcp/[2001:db8::1]:7447")
-    with pytest.raises(ConfigError, match="must look like tcp/127.0.0.1:<port>"):
+    with pytest.raises(ConfigError, match=r"must look like tcp/127\.0\.0\.1:<port>"):
         zenoh_config(listen=["127.0.0.1:7447"])
     # A port held by a socket is not free; default_endpoints then connects instead of listening.
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
