@@ -104,8 +104,10 @@ def test_results_md_settling_ordering_and_steady_errors(arm_fmu_path: Path) -> N
     assert avic.settle_force_s == pytest.approx(0.40, abs=0.04)
     assert ic.settle_force_s is None  # "never": IC does not track force
     assert ic.settle_pen_s == pytest.approx(1.55, abs=0.1)
+    assert iftc.settle_force_s is not None and avic.settle_force_s is not None
+    assert ic.settle_pen_s is not None and iftc.settle_pen_s is not None and avic.settle_pen_s is not None
     assert iftc.settle_force_s < avic.settle_force_s < ic.settle_pen_s
-    assert iftc.settle_pen_s is not None and iftc.settle_pen_s < avic.settle_pen_s  # type: ignore[operator]
+    assert iftc.settle_pen_s < avic.settle_pen_s
     assert abs(m["iftc"].steady_force_error_n) < 0.002
     assert abs(m["avic"].steady_force_error_n) < 0.005
     k_d, k_e, depth = sc.controller.k_d_n_m[1], sc.environment.stiffness(5.0), 0.010

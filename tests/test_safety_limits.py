@@ -310,7 +310,7 @@ def _hil(out: Path, *sets: str) -> Any:
     return run_app.execute(p.parse_args(argv))
 
 
-def _first(mask: np.ndarray) -> int:
+def _first(mask: Any) -> int:
     idx = np.nonzero(mask)[0]
     assert idx.size, "the run never crosses the limit: the test would prove nothing"
     return int(idx[0])

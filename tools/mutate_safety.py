@@ -68,7 +68,7 @@ def _op_span(lines: Sequence[str], left: ast.expr, right: ast.expr, op: ast.cmpo
     if left.end_lineno != right.lineno:
         raise ValueError("comparison split over lines")
     line = right.lineno
-    seg = lines[line - 1][left.end_col_offset:right.col_offset]  # type: ignore[misc]
+    seg = lines[line - 1][left.end_col_offset:right.col_offset]
     text = _TEXT[type(op)]
     # The segment holds the operator with spaces (and maybe a closing bracket).
     i = seg.find(f" {text} ")
