@@ -222,6 +222,22 @@ def test_several_joints_over_the_limit_name_the_first() -> None:
     assert "joint 5 torque rate 36" in str(lim.check(0, _meas(), u, np.zeros(6), P))
 
 
+def test_a_joint_exactly_at_its_limit_is_not_the_one_named() -> None:
+    """An earlier joint at its limit, a later one over it: the message names the later one."""
+    lim = _all(q_lower_rad=(), q_upper_rad=())
+    q_prev = np.zeros(6)
+    at0 = 2.0 * P * DQ[0] + 1e-6
+    msg = lim.check(1, _meas(q=(at0, 0, 0, 2.5, 0, 0)), np.zeros(6), None, P, q_prev)
+    assert msg is not None and "joint 4 position jumped" in msg, msg
+    msg = _all().check(1, _meas(dq=(DQ[0], -DQ[1], 0, 0, 1.5, 0)), np.zeros(6), None, P)
+    assert msg is not None and "joint 5 velocity" in msg, msg
+    msg = _all().check(1, _meas(q=(HI[0], LO[1], 0, 0, 0, 1.5)), np.zeros(6), None, P)
+    assert msg is not None and "joint 6 at" in msg, msg
+    u_prev = np.zeros(6)
+    msg = _all().check(1, _meas(), np.array([8.0 * P, 0, 4.0, 0, 0, 0]), u_prev, P)
+    assert msg is not None and "joint 3 torque rate" in msg, msg
+
+
 def _spec_violated(lim: SafetyLimits, meas: Measurement, u: np.ndarray, u_prev: np.ndarray | None,
                    period_s: float, q_prev: np.ndarray | None) -> str | None:
     """The limits as docs state them, written out per element (not the node's code)."""
