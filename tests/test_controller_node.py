@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from hil.control.node import ControlResult, ControllerNode, result_summary
+from hil.control.node import ControllerNode, ControlResult, result_summary
 from hil.errors import ConfigError
 from hil.fieldbus import pdo
 from hil.fieldbus.layout import load_layout
