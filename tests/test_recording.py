@@ -446,3 +446,45 @@ def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
     # strict refuses it at once: the damage is looked for when the file is opened.
     with pytest.raises(TruncatedRecordingError, match="damaged record at byte"):
         open_recording(bad, strict=True)
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"chunk_size": 1000}, "chunk_size=1000: must be >= 1024 bytes"),
+    ({"queue_max": 0}, "queue_max=0: must be >= 1"),
+    ({"compression": "gzip"}, "compression='gzip': choose from"),
+    ({"slice_records": 0}, "slice_records=0"),
+    ({"writer_nice": 20}, "writer_nice=20: must be 0..19"),
+    ({"batch_records": 0}, "batch_records=0"),
+    ({"hot_ship_records": 10, "batch_records": 64}, "hot_ship_records=10: must be >= batch_records=64"),
+    ({"ship_interval_ms": 0}, "ship_interval_ms=0: must be >= 1"),
+    ({"ring_bytes": 1024}, "ring_bytes=1024: must be >= 65536 bytes"),
+])
+def test_recorder_config_refuses_bad_values(kw: dict[str, object], words: str) -> None:
+    from hil.errors import ConfigError
+    from hil.recording.recorder import RecorderConfig
+
+    with pytest.raises(ConfigError, match=words):
+        RecorderConfig(**kw)  # type: ignore[arg-type]
+
+
+def test_provenance_records_versions_git_host_and_the_fmu_hash(tmp_path: Path) -> None:
+    import hashlib
+
+    from hil.recording.provenance import attachment_from_file, collect_provenance, git_info, package_versions
+
+    fmu = tmp_path / "x.fmu"
+    fmu.write_bytes(b"\x00fmu" * 1000)
+    md = collect_provenance(packages=("numpy", "no-such-package-xyz"), repo_dir=tmp_path, fmu_path=fmu)
+    assert md["versions"]["numpy"] == np.__version__
+    assert md["versions"]["no-such-package-xyz"] == "not installed"
+    assert md["git"] == {"revision": "unknown", "dirty": "unknown"}  # not a checkout
+    assert md["fmu"] == {"path": str(fmu), "sha256": hashlib.sha256(fmu.read_bytes()).hexdigest()}
+    assert md["host"]["cpus"] == str(os.cpu_count())
+    here = git_info(Path(__file__).resolve().parents[1])
+    assert len(here["revision"]) == 40 and here["dirty"] in ("yes", "no")
+    assert "python" in package_versions(())
+    name, media, data = attachment_from_file(fmu)
+    assert (name, media, data) == ("x.fmu", "application/zip", fmu.read_bytes())  # an FMU is a zip
+    (tmp_path / "blob.xyz").write_bytes(b"1")
+    assert attachment_from_file(tmp_path / "blob.xyz")[1] == "application/octet-stream"
+    assert attachment_from_file(fmu, "text/plain")[1] == "text/plain"
