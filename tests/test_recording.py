@@ -470,7 +470,12 @@ def test_recorder_config_refuses_bad_values(kw: dict[str, object], words: str) -
 def test_provenance_records_versions_git_host_and_the_fmu_hash(tmp_path: Path) -> None:
     import hashlib
 
-    from hil.recording.provenance import attachment_from_file, collect_provenance, git_info, package_versions
+    from hil.recording.provenance import (
+        attachment_from_file,
+        collect_provenance,
+        git_info,
+        package_versions,
+    )
 
     fmu = tmp_path / "x.fmu"
     fmu.write_bytes(b"\x00fmu" * 1000)
