@@ -107,3 +107,45 @@ def test_receive_own_messages_would_loop() -> None:
         CanBridge(a, b)
     a.shutdown()
     b.shutdown()
+
+
+class _FailingBus(can.BusABC):
+    """recv raises after `good` frames (a bus that went away); send always fails."""
+
+    def __init__(self, good: int = 0) -> None:
+        self.good = good
+        super().__init__(channel="failing")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanError("tx: bus off")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.good > 0:
+            self.good -= 1
+            return can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01"), False
+        raise can.CanError("rx: device gone")
+
+
+def test_a_failing_source_ends_its_direction_and_send_errors_are_counted() -> None:
+    src = _FailingBus(good=3)
+    dst = _FailingBus()
+    br = CanBridge(src, dst, one_way=True, name="fail").start()
+    assert br.start() is br  # starting twice is a no-op
+    deadline = time.monotonic() + 10.0  # a bound on a hang, not a timing claim
+    while br._dirs[0].error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    br.stop()
+    d = br._dirs[0]
+    assert isinstance(d.error, can.CanError) and "device gone" in str(d.error)
+    s = br.stats()["a->b"]
+    assert (s.forwarded, s.send_errors, s.dropped_queue_full) == (0, 3, 0)
+    assert br.errors == [d.error]
+
+
+def test_queue_size_must_be_positive() -> None:
+    a = can.Bus(interface="virtual", channel=f"q-{uuid.uuid4().hex}")
+    try:
+        with pytest.raises(ConfigError, match="queue_size must be > 0, got 0"):
+            CanBridge(a, a, queue_size=0)
+    finally:
+        a.shutdown()
