@@ -493,3 +493,29 @@ def test_provenance_records_versions_git_host_and_the_fmu_hash(tmp_path: Path) -
     (tmp_path / "blob.xyz").write_bytes(b"1")
     assert attachment_from_file(tmp_path / "blob.xyz")[1] == "application/octet-stream"
     assert attachment_from_file(fmu, "text/plain")[1] == "text/plain"
+
+
+def test_recorder_counters_channel_checks_and_rare_records(tmp_path: Path) -> None:
+    from hil.errors import ConfigError
+
+    path = tmp_path / "c.mcap"
+    with Recorder(path, ship_interval_ms=5) as rec:
+        with pytest.raises(ConfigError, match="direction='up': must be 'rx' or 'tx'"):
+            rec.frame_channel("can0", "up", "controller")
+        for bad in ("", "a/b", "a b"):
+            with pytest.raises(ConfigError, match="must be non-empty, without '/' or spaces"):
+                rec.frame_channel(bad, "rx", "controller")
+        ch = rec.frame_channel("can0", "rx", "controller")
+        assert rec.frame_channel("can0", "rx", "controller") is ch  # idempotent
+        msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01")
+        for i in range(50):
+            assert rec.frame(ch, msg, i, T0_WALL + i)
+        rec.event("note", "a rare record among the frames", level="info", process="controller")
+        deadline = time.monotonic() + 30  # the writer drains it (a bound on a hang)
+        while rec.written < 51 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rec.written >= 51 and rec.queue_len == rec.enqueued - rec.written
+        assert rec.error is None and rec.flushes >= 0 and 0 <= rec.durable <= rec.written
+    r = open_recording(path, strict=True)
+    assert len(list(r.iter_frames())) == 50
+    assert [e.message for e in r.events() if e.kind == "note"] == ["a rare record among the frames"]
