@@ -42,7 +42,7 @@ def test_alpha2_relation() -> None:
 def _outer(kind: str, period_s: float, **kw: object) -> ImpedanceOuterLoop:
     cfg = dataclasses.replace(ControllerConfig(), ref_offset_m=0.0, **kw)  # type: ignore[arg-type]
     o = ImpedanceOuterLoop(kind, cfg, period_s)  # type: ignore[arg-type]
-    o.reset(np.zeros(6))
+    o.reset([0.0] * 6)
     return o
 
 

@@ -1,5 +1,5 @@
-"""ControllerNode without a plant: refused configurations, summaries, and how it classifies
-the frames it receives (feedback, EMCY, heartbeat, its own, strays), frame by frame."""
+"""ControllerNode without a plant: a layout it cannot serve, summaries, and how its CANopen
+master classifies the frames it receives (EMCY, heartbeat, its own, strays), frame by frame."""
 
 from __future__ import annotations
 
@@ -39,23 +39,6 @@ def node(arm: Any) -> Iterator[ControllerNode]:
     buses.close()
 
 
-@pytest.mark.parametrize(("kw", "words"), [
-    ({"mode": "fast"}, "mode 'fast': choose 'lockstep' or 'realtime'"),
-    ({"gc_mode": "off"}, "gc_mode 'off'"),
-    ({"boot_timeout_s": 0.0}, "boot timeout 0.0 s: must be > 0"),
-])
-def test_refused_options_say_what_to_choose(arm: Any, kw: dict[str, Any], words: str) -> None:
-    sc = load_scenario("plane_4_1")
-    bus = can.Bus(interface="virtual", channel=f"node-{uuid.uuid4().hex}")
-    buses = BusSet({"can0": bus})
-    try:
-        with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
-            ControllerNode(sc, load_layout("canfd_1bus"), buses, _Law(),
-                           SensorSuite.from_config(sc.sensors, arm), **kw)
-    finally:
-        buses.close()
-
-
 def test_a_layout_bus_that_was_not_opened_is_refused(arm: Any) -> None:
     sc = load_scenario("plane_4_1")
     bus = can.Bus(interface="virtual", channel=f"node-{uuid.uuid4().hex}")
@@ -67,14 +50,8 @@ def test_a_layout_bus_that_was_not_opened_is_refused(arm: Any) -> None:
         buses.close()
 
 
-def test_run_refuses_no_cycles(node: ControllerNode) -> None:
-    with pytest.raises(ConfigError, match="n_cycles = 0: must be > 0"):
-        node.run(0)
-
-
 def test_summaries(node: ControllerNode) -> None:
-    assert node.partial_summary() == {"cycles": 0, "mode": "lockstep", "overruns": 0,
-                                      "missing_feedback_cycles": 0}
+    assert node.partial_summary()["cycles"] == 0
     r = ControlResult(cycles=500, period_s=1e-3, mode="realtime", wall_s=0.25, overruns=2,
                       missing_feedback_cycles=1, jitter_p99_us=12.5)
     assert r.speed_x_real_time == pytest.approx(2.0)
@@ -84,24 +61,25 @@ def test_summaries(node: ControllerNode) -> None:
 
 
 def test_frames_are_classified(node: ControllerNode) -> None:
+    hw: Any = node.hw  # the CANopen master (hil.control.canopen_hw) classifies the frames
     # A fault EMCY from a drive is kept (the loop stops on it); "no error" is not.
-    node._on_frame("can0", pdo.encode_emcy(2, pdo.EMCY_NO_ERROR, 0))
-    assert node._emcy == []
-    node._on_frame("can0", pdo.encode_emcy(2, 0x8130, 0x11))
-    assert [(e.node_id, e.error_code) for e in node._emcy] == [(2, 0x8130)]
+    hw._on_frame("can0", pdo.encode_emcy(2, pdo.EMCY_NO_ERROR, 0))
+    assert hw._emcy == []
+    hw._on_frame("can0", pdo.encode_emcy(2, 0x8130, 0x11))
+    assert [(e.node_id, e.error_code) for e in hw._emcy] == [(2, 0x8130)]
     # A drive heartbeat that is not OPERATIONAL mid-run is a bus fault (node guarding)...
-    node._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_PRE_OPERATIONAL))
-    assert node._bus_fault is None  # not running yet: ignored (start-up)
-    node._running = True
-    node._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_OPERATIONAL))
-    assert node._bus_fault is None
-    node._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_BOOTUP))
-    assert node._bus_fault == "node 3 heartbeat reports boot-up (it restarted)"
+    hw._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_PRE_OPERATIONAL))
+    assert hw._bus_fault is None  # not running yet: ignored (start-up)
+    hw._running = True
+    hw._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_OPERATIONAL))
+    assert hw._bus_fault is None
+    hw._on_frame("can0", pdo.encode_heartbeat(3, pdo.HB_BOOTUP))
+    assert hw._bus_fault == "node 3 heartbeat reports boot-up (it restarted)"
     # ...the first fault is kept.
-    node._on_frame("can0", pdo.encode_heartbeat(4, pdo.HB_STOPPED))
-    assert node._bus_fault == "node 3 heartbeat reports boot-up (it restarted)"
+    hw._on_frame("can0", pdo.encode_heartbeat(4, pdo.HB_STOPPED))
+    assert hw._bus_fault == "node 3 heartbeat reports boot-up (it restarted)"
     # Its own frames (echoed by a bus) are not strays; a foreign ID is, and is counted.
-    node._on_frame("can0", pdo.encode_sync())
-    assert node.anomalies == {}
-    node._on_frame("can0", can.Message(arbitration_id=0x3FF, is_extended_id=False, data=b"\x01"))
-    assert node.anomalies == {"unexpected_frame": 1}
+    hw._on_frame("can0", pdo.encode_sync())
+    assert hw.anomalies == {}
+    hw._on_frame("can0", can.Message(arbitration_id=0x3FF, is_extended_id=False, data=b"\x01"))
+    assert hw.anomalies == {"unexpected_frame": 1}

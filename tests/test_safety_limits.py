@@ -456,8 +456,9 @@ def test_non_finite_command_stops_the_hil(reference: tuple[Trace, SensorSuite], 
     real = controller.make_controller
     monkeypatch.setattr(controller, "make_controller", lambda *a, **kw: _NanAfter(real(*a, **kw), k))
     outcome = _hil(tmp_path)
-    stop = re.escape(f"SafetyStop: cycle {k}: controller returned [")
-    assert re.search(stop + r".*nan", outcome.message), outcome.message
+    stop = re.escape(f"SafetyStop: cycle {k} (t = {k * PERIOD_S:.4f} s): the controller returned a "
+                     "non-finite or misshaped torque: [")
+    assert re.search(stop + r".*nan", outcome.message, re.S), outcome.message
     # The rest as for the limits (the reason includes numpy's print of the vector).
     reason = outcome.message.split("SafetyStop: ", 1)[1].strip()
     _assert_stopped_at(tmp_path, outcome, k, reason, ref)
@@ -473,7 +474,8 @@ def test_closed_loop_stops_on_a_non_finite_command(arm: Any) -> None:
     sc = load_scenario(SCENARIO, [("scenario.duration_s", "0.02")])
     ctrl = _NanAfter(make_controller("iftc", sc.controller, arm, sc.scenario.period_s), 5)
     plant = make_plant(sc, arm, "python")
-    with pytest.raises(SafetyStop, match=r"non-finite or misshaped torque at t = 0\.0050 s"):
+    with pytest.raises(SafetyStop, match=r"^cycle 5 \(t = 0\.0050 s\): the controller returned a "
+                                         r"non-finite or misshaped torque: \[.*nan"):
         run_closed_loop(plant, ctrl, SensorSuite.from_config(sc.sensors, arm), sc.environment,  # type: ignore[arg-type]
                         sc.scenario.period_s, sc.n_steps)
     assert ctrl.n == 6  # stopped at the cycle the NaN came, not later
