@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from hil.analysis.wirelog import control_view, wire_cycles
-from hil.control.node import SafetyLimits
+from hil.control.safety import SafetyLimits
 from hil.fieldbus.cia402 import CW_QUICK_STOP, State, state_from_statusword
 from hil.fieldbus.layout import load_layout
 from hil.recording.reader import open_recording
@@ -410,8 +410,8 @@ def test_joint_position_limit_stops_the_hil(reference: tuple[Trace, SensorSuite]
     assert k > 10
     orig: Callable[..., SafetyLimits] = SafetyLimits.from_config.__func__  # type: ignore[attr-defined]
 
-    def narrowed(cls: type[SafetyLimits], cfg: SafetyConfig, arm: Any) -> SafetyLimits:
-        lim = orig(cls, cfg, arm)
+    def narrowed(cls: type[SafetyLimits], cfg: SafetyConfig, arm: Any, **kw: Any) -> SafetyLimits:
+        lim = orig(cls, cfg, arm, **kw)
         assert lim.q_upper_rad, "joint limits are on by default"
         return replace(lim, q_upper_rad=(upper1, *lim.q_upper_rad[1:]))
 
