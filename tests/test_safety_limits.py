@@ -479,3 +479,61 @@ def test_closed_loop_stops_on_a_non_finite_command(arm: Any) -> None:
         run_closed_loop(plant, ctrl, SensorSuite.from_config(sc.sensors, arm), sc.environment,  # type: ignore[arg-type]
                         sc.scenario.period_s, sc.n_steps)
     assert ctrl.n == 6  # stopped at the cycle the NaN came, not later
+
+
+# --- the shared control step (hil.control.step.ControlStep, used by the node) -------------
+
+class _Scripted:
+    """A law whose output is the given row per cycle."""
+
+    def __init__(self, rows: np.ndarray) -> None:
+        self.rows, self.k = rows, 0
+
+    def update(self, m: Measurement) -> np.ndarray:
+        u = self.rows[self.k]
+        self.k += 1
+        return u
+
+    def internals(self) -> dict[str, np.ndarray]:
+        return {}
+
+
+def _fb(sensors: SensorSuite, q: np.ndarray) -> Any:
+    from hil.sensors import DriveFeedback
+
+    return DriveFeedback(sensors.encoder.encode_position(q), np.zeros(6, np.int64), np.zeros(6, np.int64),
+                         np.zeros(6, np.int64))
+
+
+def test_control_step_checks_the_limits_with_the_previous_cycle(arm: Any) -> None:
+    """ControlStep hands the limits the previous command and position: a torque ramp stops
+    at the cycle its rate first exceeds the limit, a position jump at the cycle it happens;
+    `reset` forgets the previous cycle (a new run starts without a rate reference)."""
+    from hil.control.step import ControlStep
+    from hil.errors import SafetyStop
+
+    sc = load_scenario(SCENARIO)
+    sensors = SensorSuite.from_config(sc.sensors, arm)
+    period_ns = 1_000_000
+    lim = SafetyLimits(max_dq_rad_s=(3.0,) * 6, max_torque_rate_nm_s=10_000.0)
+    # 5 N.m steps (5000 N.m/s) for 6 cycles, then a 20 N.m step (20000 N.m/s) at cycle 6.
+    rows = np.zeros((10, 6))
+    rows[:, 1] = np.concatenate([np.arange(6) * 5.0, [45.0, 50.0, 55.0, 60.0]])
+    step = ControlStep(_Scripted(rows), sensors, period_ns, safety=lim)
+    q = np.zeros(6)
+    for k in range(6):
+        out = step(k, _fb(sensors, q))
+        np.testing.assert_array_equal(out.u_nm, rows[k])
+    with pytest.raises(SafetyStop, match=r"^cycle 6: joint 2 torque rate 20000 N\.m/s exceeds"):
+        step(6, _fb(sensors, q))
+    step.reset()  # a new run: no previous command, so no rate to check in its first cycle
+    step.controller = _Scripted(np.full((3, 6), 500.0))
+    step(0, _fb(sensors, q))
+    jump = np.zeros(6)
+    jump[3] = 0.01  # 10 mrad in 1 ms > 2 x 3 rad/s x 1 ms
+    with pytest.raises(SafetyStop, match=r"^cycle 1: joint 4 position jumped"):
+        step(1, _fb(sensors, jump))
+    # Without limits (the simulator's and the replay's step) nothing is checked.
+    free = ControlStep(_Scripted(rows), sensors, period_ns)
+    for k in range(10):
+        free(k, _fb(sensors, q))
