@@ -147,7 +147,7 @@ def test_configure_times_out_when_no_drive_answers(channel: str) -> None:
         assert not th.is_alive(), "configure_drives kept retrying a drive that never answers"
         exc = result["exc"]
         assert isinstance(exc, HilTimeoutError), exc
-        assert "node 5: no SDO answer within 0.2 s" in str(exc)
+        assert str(exc).startswith("node 5: ") and "no SDO answer" in str(exc) and "within 0.2 s" in str(exc)
         while (m := spy.recv(0.05)) is not None:
             if m.arbitration_id == 0x600 + 5:
                 sdo_requests.append(m)

@@ -2,12 +2,12 @@
 
 `hil run --mode realtime --transport zenoh` paces the controller on absolute deadlines and
 stops the arm when the feedback is missing for `safety.watchdog_cycles` cycles
-(`hil.control.node`). Both runs use a 4 ms period and 50 cycles (200 ms): at 1 kHz with
-50 ms a quiet run on the shared 2-core machine tripped falsely (measured once at cycle 334,
-with other jobs running); 200 ms is still short against the 0.5 s freeze. No repeats: a
-false trip fails the test.
+(`hil.control`). Both runs use a 5 ms period and 100 cycles (500 ms): on the shared 2-core
+machine a quiet run tripped falsely at 1 kHz with 50 ms (cycle 334) and at 4 ms x 50 cycles
+(200 ms, cycle 242), each time with other jobs running; the freeze lasts 1.5 s, three times
+the watchdog. No repeats: a false trip fails the test.
 
-The frozen plant is SIGSTOPped for 0.5 s at 40 % of the run by the reliability harness
+The frozen plant is SIGSTOPped for 1.5 s at 40 % of the run by the reliability harness
 (tools/reliability.py, imported); the controller must stop with the watchdog's reason, not
 before (W - 1) periods after the freeze (the cycle in flight may have started up to one
 period earlier) and within W + 3 periods (docs/reliability.md's goal), and the plant must be
@@ -30,8 +30,9 @@ from hil.recording.reader import open_recording
 pytestmark = [pytest.mark.zenoh, pytest.mark.fmu]
 
 ROOT = Path(__file__).resolve().parents[1]
-WATCHDOG_CYCLES = 50
-PERIOD_MS = 4.0  # generous: a 1 kHz Python loop on a shared 2-core machine trips 50 ms watchdogs
+WATCHDOG_CYCLES = 100
+PERIOD_MS = 5.0  # generous: a 1 kHz Python loop on a shared 2-core machine trips 50 ms watchdogs
+FREEZE_S = 1.5  # longer than the watchdog's 0.5 s
 
 
 def _tool() -> ModuleType:
@@ -55,7 +56,7 @@ RT_ARGV = ("--mode", "realtime", "--set", f"safety.watchdog_cycles={WATCHDOG_CYC
 
 def test_quiet_realtime_run_ends_clean(tmp_path: Path, arm_fmu_path: Path) -> None:
     del arm_fmu_path
-    n = 300  # 1.2 s at 250 Hz
+    n = 300  # 1.5 s at 200 Hz
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "plane_4_1", "--transport", "zenoh",
                         "--set", f"scenario.duration_s={n * PERIOD_MS / 1000}", "--out", str(tmp_path),
                         "--timeout", "60", *RT_ARGV],
@@ -73,10 +74,10 @@ def test_quiet_realtime_run_ends_clean(tmp_path: Path, arm_fmu_path: Path) -> No
 def test_frozen_plant_ends_in_the_watchdog_stop(tmp_path: Path, arm_fmu_path: Path) -> None:
     del arm_fmu_path
     limit_ms = WATCHDOG_CYCLES * PERIOD_MS
-    case = R.FaultCase("stop_plant", "SIGSTOP plant 0.5 s, real time", process_fault="stop_plant",
+    case = R.FaultCase("stop_plant", f"SIGSTOP plant {FREEZE_S} s, real time", process_fault="stop_plant",
                        transport="zenoh", extra_argv=RT_ARGV, limit=limit_ms, limit_unit="ms",
                        limit_text=f"watchdog {WATCHDOG_CYCLES} cycles")
-    rc, msg, t_sig = R.run_process_fault(case, tmp_path, duration_s=2.0)
+    rc, msg, t_sig = R.run_process_fault(case, tmp_path, duration_s=3.0, stop_s=FREEZE_S)
     row = R.analyse(case, tmp_path, rc, msg, t_sig)
     assert rc == 3, msg
     reason = f"feedback incomplete after {WATCHDOG_CYCLES} cycles (watchdog)"

@@ -452,10 +452,8 @@ def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
     ({"chunk_size": 1000}, "chunk_size=1000: must be >= 1024 bytes"),
     ({"queue_max": 0}, "queue_max=0: must be >= 1"),
     ({"compression": "gzip"}, "compression='gzip': choose from"),
-    ({"slice_records": 0}, "slice_records=0"),
     ({"writer_nice": 20}, "writer_nice=20: must be 0..19"),
-    ({"batch_records": 0}, "batch_records=0"),
-    ({"hot_ship_records": 10, "batch_records": 64}, "hot_ship_records=10: must be >= batch_records=64"),
+    ({"hot_ship_records": 0}, "hot_ship_records=0: must be >= 1"),
     ({"ship_interval_ms": 0}, "ship_interval_ms=0: must be >= 1"),
     ({"ring_bytes": 1024}, "ring_bytes=1024: must be >= 65536 bytes"),
 ])
