@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from hil.errors import ConfigError, FrameError
 from hil.transport import zenoh_bus as zb
+from hil.transport import zenoh_codec as zc
 from hil.transport.zenoh_config import free_tcp_port, tcp_endpoint, zenoh_config
 
 FD_LEN = sorted(zb.FD_LENGTHS)
@@ -270,66 +271,64 @@ def test_frame_problem_says_what_python_can_says(fields: dict[str, object]) -> N
     data_len = 0 if msg.is_remote_frame and "data" not in fields else len(msg.data)
     if "dlc" in fields:
         msg.dlc = int(fields["dlc"])  # type: ignore[call-overload]
-    problem = zb.frame_problem(msg.arbitration_id, zb.message_flags(msg), msg.dlc, data_len)
+    problem = zc.frame_problem(msg.arbitration_id, zc.message_flags(msg), msg.dlc, data_len)
     assert problem is not None and problem in str(exc.value), (problem, str(exc.value))
     with pytest.raises(FrameError):
-        zb.validate_message(msg)
+        zc.encode_frame(msg, 1, 0, 0)
 
 
 def test_a_valid_frame_has_no_problem_and_fd_lengths_are_checked() -> None:
     ok = can.Message(arbitration_id=0x1FFF_FFFF, is_extended_id=True, is_fd=True, bitrate_switch=True,
                      data=bytes(12))
-    assert zb.frame_problem(ok.arbitration_id, zb.message_flags(ok), ok.dlc, 12) is None
-    zb.validate_message(ok)
+    assert zc.frame_problem(ok.arbitration_id, zc.message_flags(ok), ok.dlc, 12) is None
+    zc.encode_frame(ok, 1, 0, 0)
     # (python-can drops a remote frame's data; a wire frame can still carry some.)
-    assert zb.frame_problem(1, zb.FLAG_RTR, 2, 2) == "remote frames may not carry any data"
+    assert zc.frame_problem(1, zc.FLAG_RTR, 2, 2) == "remote frames may not carry any data"
     odd = can.Message(arbitration_id=1, is_extended_id=False, is_fd=True, data=bytes(12))
     odd.dlc = 11
     odd.data = bytearray(11)
     with pytest.raises(FrameError, match="length 11 is not one of"):
-        zb.validate_message(odd)
-    with pytest.raises(FrameError, match="length 11 is not one of"):
-        zb.encode_frame(odd, 1, 0, 0)
+        zc.encode_frame(odd, 1, 0, 0)
 
 
 def test_malformed_batches_and_frames_are_refused_naming_the_fault() -> None:
-    good = zb.encode_frame(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01\x02"), 7, 1, 5)
-    batch = zb.encode_batch([good, good])
-    assert zb.split_batch(batch) == [good, good]
+    good = zc.encode_frame(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01\x02"), 7, 1, 5)
+    batch = zc.encode_batch([good, good])
+    assert zc.split_batch(batch) == [good, good]
     with pytest.raises(FrameError, match="shorter than its header"):
-        zb.split_batch(b"\x02")
+        zc.split_batch(b"\x02")
     with pytest.raises(FrameError, match="frame 1 of 2 cut at byte"):
-        zb.split_batch(batch[: zb.BATCH_HEADER.size + len(good) + 3])
+        zc.split_batch(batch[: zc.BATCH_HEADER.size + len(good) + 3])
     with pytest.raises(FrameError, match="frame 1 of 2 runs past the end"):
-        zb.split_batch(batch[:-1])
+        zc.split_batch(batch[:-1])
     with pytest.raises(FrameError, match="1 bytes after the last frame"):
-        zb.split_batch(batch + b"\x00")
+        zc.split_batch(batch + b"\x00")
     with pytest.raises(FrameError, match=r"1\.\.65535 frames"):
-        zb.encode_batch([])
+        zc.encode_batch([])
     with pytest.raises(FrameError, match="shorter than the"):
-        zb.decode_frame(good[:5])
+        zc.decode_frame(good[:5])
     with pytest.raises(FrameError, match="version 9"):
-        zb.decode_frame(bytes([9]) + good[1:])
+        zc.decode_frame(bytes([9]) + good[1:])
     with pytest.raises(FrameError, match="unknown flag bits 0x80"):
-        zb.decode_frame(good[:1] + bytes([0x80]) + good[2:])
+        zc.decode_frame(good[:1] + bytes([0x80]) + good[2:])
     with pytest.raises(FrameError, match="says 2 data bytes but carries 1"):
-        zb.decode_frame(good[:-1])
-    fd = bytearray(zb.encode_frame(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True,
+        zc.decode_frame(good[:-1])
+    fd = bytearray(zc.encode_frame(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True,
                                                data=bytes(12)), 1, 0, 0))
     fd[2] = 11  # dlc 11: not an FD length
     with pytest.raises(FrameError, match="FD frame length 11"):
-        zb.decode_frame(bytes(fd))
+        zc.decode_frame(bytes(fd))
     big_id = bytearray(good)
     struct.pack_into("<I", big_id, 4, 0x900)  # an 11-bit frame with a 12-bit ID
     with pytest.raises(FrameError, match="not a valid CAN frame: Normal arbitration IDs"):
-        zb.decode_frame(bytes(big_id))
-    back = zb.decode_frame(good)
+        zc.decode_frame(bytes(big_id))
+    back = zc.decode_frame(good)
     assert (back.arbitration_id, bytes(back.data), back.sender_id, back.seq) == (0x181, b"\x01\x02", 7, 1)
 
 
 def test_large_batches_are_split_into_samples_below_the_limit() -> None:
-    part = bytes(zb.HEADER_SIZE + 64)
-    n = zb.MAX_SAMPLE_BYTES // len(part) * 3
-    chunks = zb._chunks([part] * n)
+    part = bytes(zc.HEADER_SIZE + 64)
+    n = zc.MAX_SAMPLE_BYTES // len(part) * 3
+    chunks = zc._chunks([part] * n)
     assert len(chunks) >= 3 and sum(map(len, chunks)) == n
-    assert all(zb.BATCH_HEADER.size + sum(map(len, c)) <= zb.MAX_SAMPLE_BYTES for c in chunks)
+    assert all(zc.BATCH_HEADER.size + sum(map(len, c)) <= zc.MAX_SAMPLE_BYTES for c in chunks)
