@@ -2,10 +2,11 @@
 
 `hil run --mode realtime --transport zenoh` paces the controller on absolute deadlines and
 stops the arm when the feedback is missing for `safety.watchdog_cycles` cycles
-(`hil.control`). Both runs use a 5 ms period and 100 cycles (500 ms): on the shared 2-core
-machine a quiet run tripped falsely at 1 kHz with 50 ms (cycle 334) and at 4 ms x 50 cycles
-(200 ms, cycle 242), each time with other jobs running; the freeze lasts 1.5 s, three times
-the watchdog. No repeats: a false trip fails the test.
+(`hil.control`). Both runs use the scenario's 1 ms period and 300 cycles (300 ms): on the
+shared 2-core machine a quiet run tripped falsely with 50 cycles (cycle 334) and with 4 ms x
+50 cycles (cycle 242), each time with other jobs running; a longer period is no way out (at
+4-5 ms IFTC leaves its joint velocity limits). The freeze lasts 1.5 s. The master heartbeat
+is off: the watchdog under test is the controller's. No repeats: a false trip fails the test.
 
 The frozen plant is SIGSTOPped for 1.5 s at 40 % of the run by the reliability harness
 (tools/reliability.py, imported); the controller must stop with the watchdog's reason, not
@@ -30,9 +31,9 @@ from hil.recording.reader import open_recording
 pytestmark = [pytest.mark.zenoh, pytest.mark.fmu]
 
 ROOT = Path(__file__).resolve().parents[1]
-WATCHDOG_CYCLES = 100
-PERIOD_MS = 5.0  # generous: a 1 kHz Python loop on a shared 2-core machine trips 50 ms watchdogs
-FREEZE_S = 1.5  # longer than the watchdog's 0.5 s
+WATCHDOG_CYCLES = 300  # 300 ms at the scenario's 1 ms: 50 ms tripped falsely on a loaded machine
+PERIOD_MS = 1.0  # the law's design period (at 4-5 ms IFTC leaves its velocity limits)
+FREEZE_S = 1.5  # five times the watchdog
 
 
 def _tool() -> ModuleType:
@@ -50,13 +51,12 @@ R = _tool()
 # The plant's idle timeout (the harness's 1 s) covers the controller's start-up too, which
 # takes longer in real-time mode on a loaded machine: 5 s.
 RT_ARGV = ("--mode", "realtime", "--set", f"safety.watchdog_cycles={WATCHDOG_CYCLES}",
-           "--set", f"scenario.period_s={PERIOD_MS / 1000}",
-           "--idle-timeout", "5.0")
+           "--idle-timeout", "5.0", "--heartbeat-ms", "0")
 
 
 def test_quiet_realtime_run_ends_clean(tmp_path: Path, arm_fmu_path: Path) -> None:
     del arm_fmu_path
-    n = 300  # 1.5 s at 200 Hz
+    n = 1000  # 1 s at 1 kHz
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "plane_4_1", "--transport", "zenoh",
                         "--set", f"scenario.duration_s={n * PERIOD_MS / 1000}", "--out", str(tmp_path),
                         "--timeout", "60", *RT_ARGV],
@@ -77,7 +77,7 @@ def test_frozen_plant_ends_in_the_watchdog_stop(tmp_path: Path, arm_fmu_path: Pa
     case = R.FaultCase("stop_plant", f"SIGSTOP plant {FREEZE_S} s, real time", process_fault="stop_plant",
                        transport="zenoh", extra_argv=RT_ARGV, limit=limit_ms, limit_unit="ms",
                        limit_text=f"watchdog {WATCHDOG_CYCLES} cycles")
-    rc, msg, t_sig = R.run_process_fault(case, tmp_path, duration_s=3.0, stop_s=FREEZE_S)
+    rc, msg, t_sig, *_ = R.run_process_fault(case, tmp_path, duration_s=1.5, stop_s=FREEZE_S)
     row = R.analyse(case, tmp_path, rc, msg, t_sig)
     assert rc == 3, msg
     reason = f"feedback incomplete after {WATCHDOG_CYCLES} cycles (watchdog)"
