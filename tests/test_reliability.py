@@ -11,11 +11,14 @@ soak are marked slow.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.fmu
@@ -150,3 +153,159 @@ def test_short_soak_reports_memory_overruns_and_frame_loss(tmp_path: Path, arm_f
     assert res.ok, res.verdict
     if res.returncode == 0:
         assert res.faults_injected.get("drop", 0) > 0, res.faults_injected  # the plan ran
+
+
+# --- every other documented row (docs/reliability.md), one run each, no repeats ------------
+
+# The plant's idle timeout (the harness's 1 s, no SYNC yet) also covers the controller's
+# set-up, which took longer on a loaded machine (or under coverage): 5 s. It is not the
+# watchdog of any row.
+IDLE = ("--idle-timeout", "5.0")
+# How long after the controller's wait began a dropped TPDO can be seen (a round trip).
+DROP_AFTER_WAIT_MS = 20.0
+
+# The rows run once each, so their watchdogs are set where a loaded 2-core CI machine does
+# not trip them falsely (measured: 20 ms SYNC, 50 ms feedback and even 100 ms heartbeat
+# timeouts tripped before the fault while other jobs ran, and 100 ms SYNC under coverage):
+# feedback timeout 0.2 s, SYNC
+# timeout 250 ms, the master heartbeat off (no bus row is about it). Each row's own
+# watchdog is still the one that must catch its fault, and the bounds scale with it.
+RELAXED_FEEDBACK_S = 0.2
+RELAXED_SYNC_MS = 250
+RELAXED = {c.name: dataclasses.replace(c, extra_argv=(*c.extra_argv, *IDLE, "--heartbeat-ms", "0"))
+           for c in R.fault_cases(feedback_timeout_s=RELAXED_FEEDBACK_S)}
+# The drives' SYNC timeout must stay below the controller's feedback timeout (0.5 s here),
+# or the controller would see the lost SYNC's missing feedback first.
+RELAXED["sync_loss"] = dataclasses.replace(
+    RELAXED["sync_loss"], limit=RELAXED_SYNC_MS,
+    extra_argv=(*RELAXED["sync_loss"].extra_argv, "--sync-timeout-ms", str(RELAXED_SYNC_MS),
+                "--feedback-timeout", "0.5"))
+# Tolerated faults must complete: no watchdog is under test there (feedback timeout 5 s).
+for _name, _c in list(RELAXED.items()):
+    if _c.expect == "tolerated":
+        RELAXED[_name] = dataclasses.replace(_c, extra_argv=(*_c.extra_argv, "--feedback-timeout", "5.0"))
+
+
+
+# fault -> words the outcome must contain (it names the fault).
+NAMES = {
+    "corrupt_position": "position jumped",
+    "bus_off": "error frame",
+    "rpdo_drop_x3": "EMCY 0x8250",
+    "tpdo_drop": "feedback incomplete",
+}
+
+
+def _bus_row(name: str, out_root: Path) -> Any:
+    return _run_once(RELAXED[name], out_root)
+
+
+def _run_once(case: Any, out_root: Path, suffix: str = "_once") -> Any:
+    """One run of a bus-fault row through the harness's own functions, without its repeat:
+    a false trip fails the test. Tolerated faults are compared with a clean run."""
+    name = case.name
+    out = out_root / f"{name}{suffix}"
+    out.mkdir(parents=True, exist_ok=True)
+    rc, msg = R.run_bus_fault(case, out)
+    row = R.analyse(case, out, rc, msg)
+    assert not row.spurious, row.why_not
+    if case.expect == "tolerated":
+        ref, got = _clean_relaxed(out_root, case.layout), R._commands(out, case.layout)
+        row.bit_exact = ref.shape == got.shape and bool(np.array_equal(ref, got))
+    return row
+
+
+def _clean_relaxed(out_root: Path, layout: str) -> np.ndarray:
+    """The fault-free run's commands with the same settings (cached per module)."""
+    out = out_root / f"clean_relaxed_{layout}"
+    if not (out / "done").exists():
+        out.mkdir(parents=True, exist_ok=True)
+        clean = R.FaultCase("clean", "no fault", layout=layout,
+                            extra_argv=("--feedback-timeout", "5.0", "--heartbeat-ms", "0", *IDLE))
+        rc, msg = R.run_bus_fault(clean, out)
+        assert rc == 0, f"the clean reference run failed: {msg}"
+        (out / "done").touch()
+    return R._commands(out, layout)
+
+
+# fault -> (who detects first, words of the reason, SYNC groups to torque off at most)
+STOPS = {
+    "sync_loss": ("drive", "EMCY 0x8100 from 6 drive(s)", R.GRACE_PERIODS),
+    "wrong_dlc": ("controller", "malformed frame 0x182", R.GRACE_PERIODS),
+    "delay_2": ("controller", "feedback incomplete after 0.2 s (drives [False], F/T True)", R.GRACE_PERIODS),
+    "silence": ("controller", "feedback incomplete after 0.2 s (drives [False], F/T False)", R.GRACE_PERIODS),
+}
+
+
+@pytest.mark.parametrize("name", sorted(STOPS))
+def test_documented_stop_rows(name: str, out_root: Path) -> None:
+    row = _bus_row(name, out_root)
+    _common(row)
+    who, words, max_groups = STOPS[name]
+    assert row.detected and row.by.startswith(who), (row.by, row.reason)
+    assert words in row.reason, row.reason
+    assert row.returncode == 3 and "SafetyStop" in row.message, row.message  # 3: a safe stop
+    assert row.fault_cycle == R.FAULT_CYCLE
+    assert row.off_cycles is not None and row.off_cycles <= max_groups, row.off_cycles
+    case = RELAXED[name]
+    if name in ("delay_2", "silence"):
+        # The stop waits for the feedback timeout: not before it (from the fault's wait).
+        assert row.off_ms is not None and row.off_ms >= case.limit - DROP_AFTER_WAIT_MS, row.off_ms
+    if name == "sync_loss":
+        # The drives time out on the missing SYNC, not earlier, and fault at once.
+        assert row.off_source == "EMCY" and row.off_ms is not None and row.off_ms >= 0.9 * case.limit
+
+
+# fault -> (counter the controller keeps, or None for a fault nobody needs to see)
+TOLERATED = {"stray_plant": None, "duplicate": "duplicate_frame", "reorder": None}
+
+
+@pytest.mark.parametrize("name", sorted(TOLERATED))
+def test_documented_tolerated_rows(name: str, out_root: Path) -> None:
+    row = _bus_row(name, out_root)
+    _common(row)
+    assert row.returncode == 0, row.message
+    assert row.bit_exact is True  # the commands of a clean run, bit for bit
+    assert row.injected >= 5  # the fault really happened (5 cycles of it)
+    counter = TOLERATED[name]
+    if counter is None:
+        assert not row.counted, row.counted
+    else:
+        assert row.counted.get(counter) == 5, row.counted
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.parametrize("name", ["kill_plant", "stop_plant", "stop_controller"])
+def test_documented_process_fault_rows(name: str, out_root: Path) -> None:
+    # The plant's idle timeout (the harness's 1 s) also covers the controller's start-up,
+    # which took longer on a loaded machine: 5 s. The heartbeat is off where it is not
+    # the watchdog under test.
+    # The feedback timeout is 0.2 s as for the bus rows (50 ms tripped falsely over Zenoh
+    # before the signal while other jobs ran), except for the killed plant: there the
+    # supervisor SIGTERMs the controller within its 0.1 s poll, so a timeout above that
+    # would no longer be what detects the fault (the documented 50 ms is kept).
+    extra = ("--idle-timeout", "5.0") + (("--heartbeat-ms", "0") if name.endswith("plant") else ())
+    fb_s = R.FEEDBACK_TIMEOUT_S if name == "kill_plant" else RELAXED_FEEDBACK_S
+    base = {c.name: c for c in R.fault_cases(feedback_timeout_s=fb_s)}[name]
+    case = dataclasses.replace(base, extra_argv=(*base.extra_argv, *extra))
+    out = out_root / f"{name}_once"
+    out.mkdir(parents=True, exist_ok=True)
+    rc, msg, t_sig, *_ = R.run_process_fault(case, out)
+    row = R.analyse(case, out, rc, msg, t_sig)
+    assert row.recordings_ok, row.recordings_note
+    assert row.frames_lost == 0 and row.in_order, row.why_not
+    assert row.returncode != 0 and row.detected
+    if name == "stop_controller":
+        # The drives' heartbeat consumer (100 ms) faults them all; not before it.
+        assert row.by.startswith("drive") and "0x8130" in row.reason, row.reason
+        assert row.off_source == "EMCY" and row.off_ms is not None
+        assert 0.9 * case.limit <= row.off_ms <= case.limit + R.GRACE_PERIODS * R.PERIOD_MS, row.off_ms
+    else:
+        assert row.by.startswith("controller"), row.by
+        assert f"feedback incomplete after {fb_s} s" in row.reason, row.reason
+        assert row.detect_ms is not None and row.detect_ms >= case.limit - DROP_AFTER_WAIT_MS
+        if name == "kill_plant":
+            assert row.off_source == "quick stop sent"
+        else:  # the frozen plant applies the quick stop within 3 SYNC groups of resuming
+            assert row.off_cycles is not None and row.off_cycles <= R.GRACE_PERIODS
