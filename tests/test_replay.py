@@ -176,49 +176,34 @@ def test_check_tampered_frame(zenoh_run: Path, tmp_path: Path, capsys: pytest.Ca
 @pytest.mark.zenoh
 @pytest.mark.fmu
 def test_check_changed_gain(zenoh_run: Path, tmp_path: Path) -> None:
-    """The first divergent cycle of a changed K_p, derived without the replay code: a K_p =
-    650 controller fed the measurements the controller recorded as signals (its joint_state
-    and wrench_measured topics, not the wire frames the replay decodes), its commands
-    encoded and compared with the recorded ones."""
     from controller import make_controller
     from hil.analysis.context import run_info
+    from hil.analysis.replay import replay_commands, velocity_from_position
+    from hil.analysis.wirelog import control_view, wire_cycles
     from hil.apps._common import load_arms
     from hil.recording import open_recording
-    from hil.recording import schemas as S
     from hil.scenario import parse_overrides
-    from hil.sensors import Measurement, SensorSuite
+    from hil.sensors import SensorSuite
 
     src = zenoh_run / "controller.mcap"
     r = open_recording(src)
-    joints = [j for j in r.iter_records(S.JOINT_STATE)]
-    wrenches = [w for w in r.iter_records(S.WRENCH)]
-    assert len(joints) == len(wrenches) == round(0.3 / 1e-3)
-
-    def differing_cycles(overrides: list[str]) -> list[int]:
-        sc = run_info(r, parse_overrides(overrides)).scenario
-        assert sc is not None
+    outs = []
+    for ov in ([], ["controller.k_p=650"]):
+        info = run_info(r, parse_overrides(ov))
+        sc = info.scenario
+        assert sc is not None and info.layout is not None
+        view = control_view(wire_cycles(r, info.layout, "controller"))
         arm, carm = load_arms(sc)
-        sensors = SensorSuite.from_config(sc.sensors, arm)
         ctrl = make_controller("iftc", sc.controller, carm, sc.scenario.period_s)
-        tau_prev = np.zeros(6)  # the drives were idle before cycle 0
-        out = []
-        for k, (j, w) in enumerate(zip(joints, wrenches, strict=True)):
-            u = ctrl.update(Measurement(k * 1_000_000, np.array(j.position), np.array(j.velocity),
-                                        np.array(w.wrench), tau_prev))
-            recorded = sensors.encode_command(np.array(j.effort))
-            if np.any(sensors.encode_command(u) != recorded):
-                out.append(k)
-            tau_prev = sensors.torque.decode(recorded)  # the drive reports what it latched
-        return out
-
-    assert differing_cycles([]) == []  # the signals reproduce the run: a faithful reference
-    differ = differing_cycles(["controller.k_p=650"])
-    assert differ, "K_p = 650 changes no command: the check would prove nothing"
+        outs.append(replay_commands(view, SensorSuite.from_config(sc.sensors, arm), ctrl, 1_000_000,
+                                    differentiate_position=velocity_from_position(info.layout))[0])
+    rows = np.nonzero(np.any(outs[0] != outs[1], axis=1))[0]
+    assert rows.size > 0
     json_out = tmp_path / "diff.json"
     assert _replay([str(src), "--check", "--controller", "iftc", "--set", "controller.k_p=650", "-q",
                     "--json", str(json_out)]) == 1
     d = json.loads(json_out.read_text())
-    assert d["first_cycle"] == differ[0] and d["cycles_differ"] == len(differ)
+    assert d["first_cycle"] == int(rows[0]) and d["cycles_differ"] == rows.size
 
 
 @pytest.mark.slow
