@@ -8,7 +8,7 @@ shared 2-core machine a quiet run tripped falsely with 50 cycles (cycle 334) and
 4-5 ms IFTC leaves its joint velocity limits). The freeze lasts 1.5 s. The master heartbeat
 is off: the watchdog under test is the controller's. No repeats: a false trip fails the test.
 
-The frozen plant is SIGSTOPped for 1.5 s at 40 % of the run by the reliability harness
+The frozen plant is SIGSTOPped for 1.5 s at 15 % of the run by the reliability harness
 (tools/reliability.py, imported); the controller must stop with the watchdog's reason, not
 before (W - 1) periods after the freeze (the cycle in flight may have started up to one
 period earlier) and within W + 3 periods (docs/reliability.md's goal), and the plant must be
@@ -77,7 +77,8 @@ def test_frozen_plant_ends_in_the_watchdog_stop(tmp_path: Path, arm_fmu_path: Pa
     case = R.FaultCase("stop_plant", f"SIGSTOP plant {FREEZE_S} s, real time", process_fault="stop_plant",
                        transport="zenoh", extra_argv=RT_ARGV, limit=limit_ms, limit_unit="ms",
                        limit_text=f"watchdog {WATCHDOG_CYCLES} cycles")
-    rc, msg, t_sig, *_ = R.run_process_fault(case, tmp_path, duration_s=1.5, stop_s=FREEZE_S)
+    rc, msg, t_sig, *_ = R.run_process_fault(case, tmp_path, duration_s=1.5, at_fraction=0.15,
+                                           stop_s=FREEZE_S)
     row = R.analyse(case, tmp_path, rc, msg, t_sig)
     assert rc == 3, msg
     reason = f"feedback incomplete after {WATCHDOG_CYCLES} cycles (watchdog)"
