@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -150,9 +151,15 @@ def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
     msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01")
     rec = Recorder(path, queue_max=10)
     ch = rec.frame_channel("can0", "rx", "controller")
-    # Hold the writer off by holding the GIL-free part: enqueue far faster than it drains.
-    accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(5000))
+    # The writer process is stopped while 5000 records go in: at most queue_max are in
+    # flight, so most must be refused (whatever the machine's speed).
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    try:
+        accepted = sum(rec.frame(ch, msg, i, T0_WALL + i) for i in range(5000))
+    finally:
+        os.kill(rec._proc.pid, signal.SIGCONT)
     rec.close()
+    assert accepted <= 10 + 1
     assert rec.dropped == 5000 - accepted > 0
     r = open_recording(path, strict=True)
     assert len(list(r.iter_frames())) == accepted
@@ -162,8 +169,8 @@ def test_queue_overflow_is_counted_and_recorded(tmp_path: Path) -> None:
 
 
 def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
-    """A writer that keeps up: the recorded in-flight high-water mark stays near one
-    cycle's records, far below what was enqueued in all (it used to track the total)."""
+    """The recorded in-flight high-water mark is the largest backlog, not what was enqueued
+    in all (it used to track the total)."""
     path = tmp_path / "hw.mcap"
     msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
     with Recorder(path, ship_interval_ms=5) as rec:
@@ -172,13 +179,18 @@ def test_queue_high_water_is_the_real_backlog(tmp_path: Path) -> None:
         deadline = time.monotonic() + 30
         while rec.written < 1 and time.monotonic() < deadline:  # the writer process is up
             time.sleep(0.01)
-        for k in range(200):
-            for j in range(10):
-                rec.frame(ch, msg, 10 * k + j, T0_WALL + 10 * k + j)
-            time.sleep(0.002)  # a 2 ms "cycle": the writer has time to keep up
+        # Two bursts of 1000 with the writer drained in between: the backlog never
+        # exceeds one burst (+ the first record), though 2001 were enqueued in all.
+        for burst in range(2):
+            for j in range(1000):
+                i = 1 + 1000 * burst + j
+                rec.frame(ch, msg, i, T0_WALL + i)
+            while rec.written < 1 + 1000 * (burst + 1) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert rec.written == 1 + 1000 * (burst + 1)
     stats = open_recording(path, strict=True).recorder_stats()
     assert stats[-1].enqueued == 2001 and stats[-1].written == 2001
-    assert stats[-1].queue_high_water < 1000
+    assert 1 <= stats[-1].queue_high_water <= 1001
 
 
 def test_ring_wraps_many_times_and_every_record_comes_back_exact(tmp_path: Path) -> None:
@@ -434,3 +446,74 @@ def test_damaged_chunk_of_a_finished_file_is_skipped_when_read_and_reported(
     # strict refuses it at once: the damage is looked for when the file is opened.
     with pytest.raises(TruncatedRecordingError, match="damaged record at byte"):
         open_recording(bad, strict=True)
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"chunk_size": 1000}, "chunk_size=1000: must be >= 1024 bytes"),
+    ({"queue_max": 0}, "queue_max=0: must be >= 1"),
+    ({"compression": "gzip"}, "compression='gzip': choose from"),
+    ({"writer_nice": 20}, "writer_nice=20: must be 0..19"),
+    ({"hot_ship_records": 0}, "hot_ship_records=0: must be >= 1"),
+    ({"ship_interval_ms": 0}, "ship_interval_ms=0: must be >= 1"),
+    ({"ring_bytes": 1024}, "ring_bytes=1024: must be >= 65536 bytes"),
+])
+def test_recorder_config_refuses_bad_values(kw: dict[str, object], words: str) -> None:
+    from hil.errors import ConfigError
+    from hil.recording.recorder import RecorderConfig
+
+    with pytest.raises(ConfigError, match=words):
+        RecorderConfig(**kw)  # type: ignore[arg-type]
+
+
+def test_provenance_records_versions_git_host_and_the_fmu_hash(tmp_path: Path) -> None:
+    import hashlib
+
+    from hil.recording.provenance import (
+        attachment_from_file,
+        collect_provenance,
+        git_info,
+        package_versions,
+    )
+
+    fmu = tmp_path / "x.fmu"
+    fmu.write_bytes(b"\x00fmu" * 1000)
+    md = collect_provenance(packages=("numpy", "no-such-package-xyz"), repo_dir=tmp_path, fmu_path=fmu)
+    assert md["versions"]["numpy"] == np.__version__
+    assert md["versions"]["no-such-package-xyz"] == "not installed"
+    assert md["git"] == {"revision": "unknown", "dirty": "unknown"}  # not a checkout
+    assert md["fmu"] == {"path": str(fmu), "sha256": hashlib.sha256(fmu.read_bytes()).hexdigest()}
+    assert md["host"]["cpus"] == str(os.cpu_count())
+    here = git_info(Path(__file__).resolve().parents[1])
+    assert len(here["revision"]) == 40 and here["dirty"] in ("yes", "no")
+    assert "python" in package_versions(())
+    name, media, data = attachment_from_file(fmu)
+    assert (name, media, data) == ("x.fmu", "application/zip", fmu.read_bytes())  # an FMU is a zip
+    (tmp_path / "blob.xyz").write_bytes(b"1")
+    assert attachment_from_file(tmp_path / "blob.xyz")[1] == "application/octet-stream"
+    assert attachment_from_file(fmu, "text/plain")[1] == "text/plain"
+
+
+def test_recorder_counters_channel_checks_and_rare_records(tmp_path: Path) -> None:
+    from hil.errors import ConfigError
+
+    path = tmp_path / "c.mcap"
+    with Recorder(path, ship_interval_ms=5) as rec:
+        with pytest.raises(ConfigError, match="direction='up': must be 'rx' or 'tx'"):
+            rec.frame_channel("can0", "up", "controller")
+        for bad in ("", "a/b", "a b"):
+            with pytest.raises(ConfigError, match="must be non-empty, without '/' or spaces"):
+                rec.frame_channel(bad, "rx", "controller")
+        ch = rec.frame_channel("can0", "rx", "controller")
+        assert rec.frame_channel("can0", "rx", "controller") is ch  # idempotent
+        msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01")
+        for i in range(50):
+            assert rec.frame(ch, msg, i, T0_WALL + i)
+        rec.event("note", "a rare record among the frames", level="info", process="controller")
+        deadline = time.monotonic() + 30  # the writer drains it (a bound on a hang)
+        while rec.written < 51 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rec.written >= 51 and rec.queue_len == rec.enqueued - rec.written
+        assert rec.error is None and rec.flushes >= 0 and 0 <= rec.durable <= rec.written
+    r = open_recording(path, strict=True)
+    assert len(list(r.iter_frames())) == 50
+    assert [e.message for e in r.events() if e.kind == "note"] == ["a rare record among the frames"]
