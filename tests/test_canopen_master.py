@@ -522,3 +522,38 @@ def test_every_object_of_the_shipped_eds_uploads_from_the_drive(channel: str) ->
     finally:
         network.disconnect()
         srv.close()
+
+
+def test_a_lost_sdo_request_is_sent_again_within_the_timeout(channel: str) -> None:
+    """A node that misses the first request (a frame lost by a loaded socket or adapter)
+    answers the second: the set-up goes on, still bounded by --sdo-timeout."""
+    drive = EmulatedDrive(DriveConfig(node_id=7))
+    drive.start()
+    peer = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    dropped: list[int] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            msg = peer.recv(0.01)
+            if msg is None:
+                continue
+            if msg.arbitration_id == 0x607 and not dropped:
+                dropped.append(msg.arbitration_id)  # the first SDO request never arrives
+                continue
+            for m in drive.on_frame(msg):
+                peer.send(m)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        t0 = time.monotonic()
+        info = configure_drives(bus, [7], sdo_timeout_s=1.0)[7]
+        assert dropped == [0x607] and info.device_type == 0x00020192
+        assert time.monotonic() - t0 < 10.0
+    finally:
+        stop.set()
+        t.join(2.0)
+        peer.shutdown()
+        bus.shutdown()

@@ -215,12 +215,14 @@ def add_remote_node(network: canopen.Network, node_id: int, eds_path: Path,
     """A RemoteNode whose every SDO transfer gives up after `sdo_timeout_s`.
 
     canopen's client counts MAX_RETRIES down before it tests it: 1 is one attempt, 0 would
-    retry for ever (it becomes -1)."""
+    retry for ever (it becomes -1). Two attempts of half the time each: a request or answer
+    lost by a loaded adapter or socket is sent again, and a node that never answers still
+    fails within `sdo_timeout_s` (plus canopen's 0.1 s retry delay)."""
     node = canopen.RemoteNode(node_id, str(eds_path))
     define_dummy_objects(node.object_dictionary)
     network.add_node(node)
-    node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
-    node.sdo.MAX_RETRIES = 1
+    node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s / 2
+    node.sdo.MAX_RETRIES = 2
     return node
 
 
