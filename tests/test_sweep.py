@@ -277,7 +277,8 @@ def test_hil_fault_plans_are_a_dimension(tmp_path: Path) -> None:
     # Stray frames with a foreign ID from the plant side: the controller counts them and never
     # uses them, so the control is unchanged while the run (and its key) differ.
     (tmp_path / "stray.toml").write_text(
-        '[plant]\nseed = 3\n[[plant.rule]]\nkind = "stray"\nrate = 0.5\nstray_ids = [0x7F0]\ncount = 1\ndlc = 8\n')
+        '[faults]\nseed = 3\n[[faults.rule]]\nprocess = "plant"\nkind = "stray"\nrate = 0.5\n'
+        'stray_ids = [0x7F0]\ncount = 1\ndlc = 8\n')
     (tmp_path / "spec.toml").write_text(
         '[sweep]\nscenarios = ["plane_4_1"]\ncontrollers = ["iftc"]\nhil = true\nkeep = "mcap"\n'
         'faults = ["none", "stray.toml"]\n[sweep.set]\n"scenario.duration_s" = 0.2\n')

@@ -386,7 +386,11 @@ def _supervise(args: argparse.Namespace, sc: Any, out: Path, run_dir: Path,
                     "on a loaded machine the %d ms heartbeat / %g s feedback watchdogs may trip "
                     "falsely; pass longer --consumer-heartbeat-ms / --feedback-timeout",
                     args.node_priority, opts.consumer_heartbeat_ms, opts.feedback_timeout_s)
-    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    # Python lets only the main thread install handlers; called from another thread (a Dask
+    # worker running a sweep's `--hil` run) the caller owns the signals, and PDEATHSIG and the
+    # finally below still stop the children.
+    in_main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS} if in_main else {}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     failed: str | None = None  # the process that failed first
     t_start = time.monotonic()

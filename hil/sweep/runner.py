@@ -185,7 +185,7 @@ def closed_loop_trace(task: RunTask, fmu_path: Path | None) -> Trace:
         plant = PyArmPlant(parameters=params, q0_rad=q0, dq0_rad_s=dq0)
     try:
         return run_closed_loop(plant, controller, sensors, sc.environment, sc.scenario.period_s,
-                               sc.n_steps)
+                               sc.n_steps, timing=sc.plant.timing)
     finally:
         plant.close()
 

@@ -481,14 +481,13 @@ def _fault_source(spec: SweepSpec, name: str) -> str:
     text = cand.read_text()
     from hil.transport.faults import FaultPlan
 
-    tables = [t for t in ("plant", "controller") if f"[{t}" in text]
-    if not tables:
-        raise ConfigError(f"sweep.faults: {name}: the plan has no [plant] or [controller] table (docs/faults.md)")
-    for t in tables:
-        try:
-            FaultPlan.from_toml(text, table=t)
-        except ConfigError as exc:
-            raise ConfigError(f"sweep.faults: {name}: {exc}") from exc
+    try:
+        plan = FaultPlan.from_toml(text)  # the one format: [faults] + [[faults.rule]] (docs/faults.md)
+    except ConfigError as exc:
+        raise ConfigError(f"sweep.faults: {name}: {exc}") from exc
+    if not plan.rules:
+        raise ConfigError(f"sweep.faults: {name}: the plan has no [[faults.rule]] (docs/faults.md); "
+                          f"\"{NO_FAULTS}\" runs without faults")
     return text
 
 
