@@ -122,8 +122,9 @@ def test_hil_master_configure_enable_and_cycle(channel: str, server: DriveServer
 
 
 def test_configure_times_out_when_no_drive_answers(channel: str) -> None:
-    """A drive that never answers its SDO: one request, one timeout, then the clear error
-    (canopen's MAX_RETRIES counts tries: 0 used to mean retry forever, a hung controller)."""
+    """A drive that never answers its SDO: two attempts of half the timeout each (a lost
+    request is sent again), then the clear error within the timeout (canopen's MAX_RETRIES
+    counts tries: 0 used to mean retry forever, a hung controller)."""
     import threading
 
     from hil.errors import HilTimeoutError
@@ -151,9 +152,11 @@ def test_configure_times_out_when_no_drive_answers(channel: str) -> None:
         while (m := spy.recv(0.05)) is not None:
             if m.arbitration_id == 0x600 + 5:
                 sdo_requests.append(m)
-        # One upload request of 0x1000 (and the abort canopen sends after the timeout).
-        assert [bytes(m.data[:4]) for m in sdo_requests][:1] == [bytes([0x40, 0x00, 0x10, 0x00])]
-        assert len(sdo_requests) <= 2, [bytes(m.data).hex() for m in sdo_requests]
+        # Two upload requests of 0x1000, then at most the abort canopen sends after the timeout.
+        uploads = [m for m in sdo_requests if bytes(m.data[:4]) == bytes([0x40, 0x00, 0x10, 0x00])]
+        assert len(uploads) == 2, [bytes(m.data).hex() for m in sdo_requests]
+        assert sdo_requests[:2] == uploads
+        assert len(sdo_requests) <= 3, [bytes(m.data).hex() for m in sdo_requests]
     finally:
         spy.shutdown()
         bus.shutdown()

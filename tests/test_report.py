@@ -188,7 +188,7 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     try:
         ref = run_closed_loop(plant, make_controller("iftc", sc.controller, arm, sc.scenario.period_s),  # type: ignore[arg-type]
                               SensorSuite.from_config(sc.sensors, arm), sc.environment, sc.scenario.period_s,
-                              sc.n_steps, internals_keys=("F_e_W",))
+                              sc.n_steps, internals_keys=("F_e_W",), timing=sc.plant.timing)
     finally:
         plant.close()  # type: ignore[attr-defined]
     f = sc.environment.material_side * ref.internals["F_e_W"][:, :3] @ np.asarray(sc.environment.normal)
