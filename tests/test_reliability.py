@@ -281,13 +281,10 @@ def test_documented_process_fault_rows(name: str, out_root: Path) -> None:
     # The plant's idle timeout (the harness's 1 s) also covers the controller's start-up,
     # which took longer on a loaded machine: 5 s. The heartbeat is off where it is not
     # the watchdog under test.
-    # The feedback timeout is 0.2 s as for the bus rows (50 ms tripped falsely over Zenoh
-    # before the signal while other jobs ran), except for the killed plant: there the
-    # supervisor SIGTERMs the controller within its 0.1 s poll, so a timeout above that
-    # would no longer be what detects the fault (the documented 50 ms is kept).
+    # The process rows keep the shipped feedback timeout and consumer heartbeat (what the
+    # documented table measures).
     extra = ("--idle-timeout", "5.0") + (("--heartbeat-ms", "0") if name.endswith("plant") else ())
-    fb_s = R.FEEDBACK_TIMEOUT_S if name == "kill_plant" else RELAXED_FEEDBACK_S
-    base = {c.name: c for c in R.fault_cases(feedback_timeout_s=fb_s)}[name]
+    base = {c.name: c for c in R.fault_cases()}[name]
     case = dataclasses.replace(base, extra_argv=(*base.extra_argv, *extra))
     out = out_root / f"{name}_once"
     out.mkdir(parents=True, exist_ok=True)
@@ -302,9 +299,17 @@ def test_documented_process_fault_rows(name: str, out_root: Path) -> None:
         assert row.off_source == "EMCY" and row.off_ms is not None
         assert 0.9 * case.limit <= row.off_ms <= case.limit + R.GRACE_PERIODS * R.PERIOD_MS, row.off_ms
     else:
+        # The process rows run on the shipped defaults (tools/reliability.py: the feedback
+        # timeout is the case's limit). A killed plant is seen by whichever comes first: the
+        # controller's feedback timeout, or the supervisor's SIGTERM (a safe stop) on the
+        # plant's death; a frozen plant only by the timeout, and not before it.
         assert row.by.startswith("controller"), row.by
-        assert f"feedback incomplete after {fb_s} s" in row.reason, row.reason
-        assert row.detect_ms is not None and row.detect_ms >= case.limit - DROP_AFTER_WAIT_MS
+        timeout_text = f"feedback incomplete after {case.limit / 1000:g} s"
+        if name == "kill_plant":
+            assert timeout_text in row.reason or "(supervisor stop)" in row.reason, row.reason
+        else:
+            assert timeout_text in row.reason, row.reason
+            assert row.detect_ms is not None and row.detect_ms >= case.limit - DROP_AFTER_WAIT_MS
         if name == "kill_plant":
             assert row.off_source == "quick stop sent"
         else:  # the frozen plant applies the quick stop within 3 SYNC groups of resuming
