@@ -32,6 +32,7 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.fmu]
 
 ROOT = Path(__file__).resolve().parents[1]
 WATCHDOG_CYCLES = 300  # 300 ms at the scenario's 1 ms: 50 ms tripped falsely on a loaded machine
+LAG_PERIODS = 10  # slack for a loop behind its schedule (see the detection bound)
 PERIOD_MS = 1.0  # the law's design period (at 4-5 ms IFTC leaves its velocity limits)
 FREEZE_S = 1.5  # five times the watchdog
 
@@ -87,8 +88,12 @@ def test_frozen_plant_ends_in_the_watchdog_stop(tmp_path: Path, arm_fmu_path: Pa
     assert reason in (tmp_path / "controller.log").read_text()
     assert row.by.startswith("controller"), row.by
     assert row.detect_ms is not None
-    assert (WATCHDOG_CYCLES - 1) * PERIOD_MS <= row.detect_ms <= limit_ms + R.GRACE_PERIODS * PERIOD_MS, \
-        row.detect_ms
+    # Not before the watchdog: it counts from the scheduled time of the cycle whose feedback
+    # is missing, which precedes the SIGSTOP by up to the periods the loop runs behind its
+    # grid on a busy machine (2.3 ms seen once in CI): LAG_PERIODS of slack, far below the
+    # watchdog itself, so a shorter watchdog still fails this.
+    assert (WATCHDOG_CYCLES - LAG_PERIODS) * PERIOD_MS <= row.detect_ms \
+        <= limit_ms + R.GRACE_PERIODS * PERIOD_MS, row.detect_ms
     # After SIGCONT the plant applies the quick stop within 3 SYNC groups; nothing was lost.
     assert row.off_cycles is not None and row.off_cycles <= R.GRACE_PERIODS, row.off_cycles
     assert row.frames_lost == 0 and row.in_order, row.why_not
