@@ -18,10 +18,11 @@ Sequence of the controller process, per bus:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,28 +127,29 @@ class SdoObjectTimeout(canopen.SdoCommunicationError):
         self.index, self.subindex = index, subindex
 
 
-def sdo_upload(node: canopen.RemoteNode, index: int, subindex: int) -> bytes:
-    """One SDO upload (raw: the EDS need not list the object); failures name the object."""
+@contextlib.contextmanager
+def _naming_the_object(index: int, subindex: int) -> Iterator[None]:
+    """canopen's SDO failures as errors that name the object (an inner one passes as is)."""
     try:
-        return bytes(node.sdo.upload(index, subindex))
+        yield
     except SdoObjectAborted:
         raise
     except canopen.SdoAbortedError as exc:
         raise SdoObjectAborted(exc.code, index, subindex) from None
     except canopen.SdoCommunicationError as exc:
         raise SdoObjectTimeout(str(exc), index, subindex) from None
+
+
+def sdo_upload(node: canopen.RemoteNode, index: int, subindex: int) -> bytes:
+    """One SDO upload (raw: the EDS need not list the object); failures name the object."""
+    with _naming_the_object(index, subindex):
+        return bytes(node.sdo.upload(index, subindex))
 
 
 def sdo_download(node: canopen.RemoteNode, index: int, subindex: int, data: bytes) -> None:
     """One SDO download of raw bytes; failures name the object."""
-    try:
+    with _naming_the_object(index, subindex):
         node.sdo.download(index, subindex, data)
-    except SdoObjectAborted:
-        raise
-    except canopen.SdoAbortedError as exc:
-        raise SdoObjectAborted(exc.code, index, subindex) from None
-    except canopen.SdoCommunicationError as exc:
-        raise SdoObjectTimeout(str(exc), index, subindex) from None
 
 
 def _u(data: bytes, size: int = 4) -> int:
