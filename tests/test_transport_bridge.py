@@ -82,6 +82,14 @@ def test_bounded_queue_drops_and_counts() -> None:
     while bridge.stats()["a->b"].dropped_queue_full < 15 and time.monotonic() < deadline:
         time.sleep(0.01)
     gate.set()
+    # the failing frame goes in only once the queue has drained: sent earlier, it could meet
+    # a still-full queue and be dropped instead of failing in send (seen in CI under load)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        s = bridge.stats()["a->b"]
+        if s.forwarded + s.dropped_queue_full == 20:
+            break
+        time.sleep(0.01)
     src_node.send(can.Message(arbitration_id=0x7FF, is_extended_id=False))  # will fail to send
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline:
