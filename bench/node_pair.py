@@ -125,6 +125,7 @@ class NodePair:
             for h in hosts:
                 h.tick(time.monotonic_ns())
             if item is None:
+                node.step_pending()  # at_sync: the step the serve loop runs when idle
                 break
             node.handle_frame(*item)
         if hooks is not None:

@@ -192,10 +192,16 @@ class RssSampler:
         return self
 
     def stop(self) -> None:
+        """End the sampling thread with one last sample: a run shorter than the interval
+        still has a start and an end to fit its growth over."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+            try:
+                self.sample()
+            except OSError:
+                log.debug("RssSampler: process gone, no final sample")
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of (t_ns, rss_kib) of the retained samples."""

@@ -29,6 +29,7 @@ Files = dict[str, bytes | str]
 def _write(d: Path, files: Files) -> None:
     for name, content in files.items():
         p = d / name
+        p.parent.mkdir(parents=True, exist_ok=True)
         if isinstance(content, bytes):
             p.write_bytes(content)
         else:
@@ -141,6 +142,8 @@ CASES: list[tuple[str, Files, list[str], str]] = [
     ("report: not an MCAP", {"r.mcap": b"not an mcap file at all"}, ["report", "{d}/r.mcap"],
      "bad magic at byte 0"),
     ("report: missing file", {}, ["report", "{d}/none.mcap"], "does not exist"),
+    ("report: a run folder", {"run/controller.mcap": b"x"}, ["report", "{d}/run"],
+     "run is a folder; pass one of its files: "),
     ("export: not an MCAP", {"r.mcap": b"\x00" * 64}, ["export", "{d}/r.mcap", "--to", "{d}/x.log"],
      "bad magic at byte 0"),
 ]

@@ -9,6 +9,8 @@ scenario's `plant.timing`:
     at_sync (default, as a CiA 402 drive with synchronous PDOs):
         send TPDOs + F/T of y_k (torque actual: the torque latched at SYNC k-1)   # at once
         plant.set_environment(env(t_k)); y_k+1 = plant.step(torques in N.m)      # [t_k, t_k+1]
+        (the step waits until the frames already received are served: a polled sensor's
+        request, sent right behind SYNC, is answered before the physics runs)
     after_step (the paper's ideal zero-delay timing):
         y_k = plant.step(torques in N.m)                                          # [t_k-1, t_k]
         plant.set_environment(env(t_k))
@@ -194,6 +196,17 @@ class PlantNode:
         self._max_syncs: int | None = None
         self.at_sync = scenario.plant.timing == "at_sync"
         self._ta_wire = sensors.zero_torque_wire()  # torque latched at the previous SYNC
+        # at_sync: the FMU step of the cycle just answered, run once the frames already
+        # received are served (`step_pending`): a polled F/T sensor's request arrives right
+        # behind SYNC and must not wait for the physics.
+        self._pending: tuple[int, np.ndarray | None, Any, np.ndarray, Any] | None = None
+        # The replies to the frames that arrived together (one transport batch: the SYNC or
+        # FD command and a polled sensor's request) leave together, one send per bus: on
+        # Zenoh that is one sample instead of two, and each sample costs a wake-up of the
+        # other process. None: every reply is sent at once (outside `serve_ready`).
+        self._outbox: dict[str, list[can.Message]] | None = None
+        # at_sync: the next sample's wire values, encoded after the step (`_precompute`).
+        self._pre: tuple[Any, list[int], list[int], list[int]] | None = None
         # The cycle's records, packed into preallocated buffers (Recorder.vec_packed).
         self._js_buf = np.zeros(18)
         self._w_buf = np.zeros(6)
@@ -205,6 +218,9 @@ class PlantNode:
     def _on_sync_all(self) -> None:
         """One SYNC on every bus: latch, then (after_step) step, sample, send, or (at_sync)
         sample, send, step. See the module docstring."""
+        self._flush()  # a new SYNC: the previous cycle's replies leave first
+        if self._pending is not None:
+            self.step_pending()  # the previous cycle's physics before this cycle's sample
         t0 = time.monotonic_ns()
         torques = np.array([d.latch() for d in self.drives], dtype=np.int64)
         enabled = all(d.state == State.OPERATION_ENABLED for d in self.drives)
@@ -224,15 +240,16 @@ class PlantNode:
             # A drive left OPERATION ENABLED (quick stop, fault, disable): brakes hold the arm.
             self._braked = True
         step_ns = 0
-        tau_nm = self.sensors.decode_command(torques) if stepping else None
-        if tau_nm is not None and not at_sync:
+        tau_nm = None
+        if stepping and not at_sync:
             # after_step: physics over [t_k-1, t_k] with the torque latched now, then answer.
+            tau_nm = self.sensors.decode_command(torques)
             s0 = time.monotonic_ns()
             self._y = self.plant.step(tau_nm, self.period_s)
             step_ns = time.monotonic_ns() - s0
-        t_s = max(self.k, 0) * self.period_ns * 1e-9
-        ek = environment_at(self.scenario.environment, t_s)
+        ek: Any = None
         if self._y is None:
+            ek = environment_at(self.scenario.environment, max(self.k, 0) * self.period_ns * 1e-9)
             self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
                                        ek.damping_n_s_m)
             self._y = self.plant.outputs()
@@ -241,16 +258,85 @@ class PlantNode:
         # the one latched now (after_step) or at the previous SYNC (at_sync).
         ta_wire = self._ta_wire if at_sync else torques
         self._send_sample(y, ta_wire)
+        # What only the step needs comes after the answer.
+        if stepping and at_sync:
+            tau_nm = self.sensors.decode_command(torques)
+        if ek is None:
+            ek = environment_at(self.scenario.environment, max(self.k, 0) * self.period_ns * 1e-9)
         self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
                                    ek.damping_n_s_m)
-        if tau_nm is not None and at_sync:
-            # at_sync: the answer is out; physics over [t_k, t_k+1] with the torque latched now.
+        self._ta_wire = torques
+        if at_sync:
+            # The answer is out; physics over [t_k, t_k+1] with the torque latched now, once
+            # the frames queued behind this SYNC are served (the serve loop calls step_pending
+            # before it blocks, and the next SYNC at the latest).
+            self._pending = (t0, tau_nm, y, torques, ek)
+            return
+        if self.recorder is not None:
+            self._record(t0, step_ns, y, torques, tau_nm, ek)
+
+    def _send(self, bus_name: str, frames: list[can.Message]) -> None:
+        if not frames:
+            return
+        box = self._outbox
+        if box is None:
+            self.buses.send_all(bus_name, frames)
+        else:
+            box.setdefault(bus_name, []).extend(frames)
+
+    def _flush(self) -> None:
+        """Send what `serve_ready` collected so far, one batch per bus, in arrival order."""
+        box = self._outbox
+        if box:
+            for name, frames in box.items():
+                if frames:
+                    self.buses.send_all(name, frames)
+            box.clear()
+
+    def serve_ready(self, bus_name: str, msg: can.Message) -> str | None:
+        """`handle_frame` for `msg` and every frame already received behind it, their
+        replies sent together at the end (see `_outbox`); returns as `handle_frame`."""
+        self._outbox = {}
+        try:
+            stop = self.handle_frame(bus_name, msg)
+            while stop is None:
+                item = self.buses.recv(0)
+                if item is None:
+                    break
+                stop = self.handle_frame(*item)
+            self._flush()
+        finally:
+            self._outbox = None
+        return stop
+
+    def step_pending(self) -> bool:
+        """at_sync: run the FMU step (and the cycle's records) of the SYNC last answered, if
+        it has not run yet; True if it ran. The serve loop calls it when no frame is waiting."""
+        pending = self._pending
+        if pending is None:
+            return False
+        self._pending = None
+        t0, tau_nm, y, torques, ek = pending
+        step_ns = 0
+        if tau_nm is not None:
             s0 = time.monotonic_ns()
             self._y = self.plant.step(tau_nm, self.period_s)
             step_ns = time.monotonic_ns() - s0
-        self._ta_wire = torques
+            if not self._braked:
+                self._precompute(self._y, torques)
         if self.recorder is not None:
             self._record(t0, step_ns, y, torques, tau_nm, ek)
+        return True
+
+    def _precompute(self, y: Any, ta_wire: np.ndarray) -> None:
+        """at_sync: the wire values of the next SYNC's sample, from the state the step just
+        reached, encoded now (idle time) instead of between SYNC and the answer. The noise
+        draw is the one that sample would make: nothing else draws from this generator. A
+        SYNC that finds the drives braked (a stop; braking is for good) discards it."""
+        wire = self.sensors.encode_feedback(np.asarray(y.q_rad), np.asarray(y.dq_rad_s), ta_wire,
+                                            np.asarray(y.wrench_S), self._rng)
+        self._pre = (y, wire.position_counts.tolist(), wire.velocity_counts_s.tolist(),
+                     wire.ft_counts.tolist())
 
     def _record(self, t0: int, step_ns: int, y: Any, torques: np.ndarray,
                 tau_nm: np.ndarray | None, ek: Any) -> None:
@@ -275,18 +361,24 @@ class PlantNode:
 
     def _send_sample(self, y: Any, ta_wire: np.ndarray) -> None:
         """Encode the state `y` (brakes on: velocity zero) into TPDOs and F/T frames; send them."""
-        q = np.asarray(y.q_rad)
-        dq = np.asarray(y.dq_rad_s) if not self._braked else np.zeros(6)
-        w_s = np.asarray(y.wrench_S)
-        rng = self._rng if (self.k >= 0 and not self._braked) else self._idle_rng
-        wire = self.sensors.encode_feedback(q, dq, ta_wire, w_s, rng)
-        # Python ints once per vector (indexing numpy scalars per joint costs more).
-        pos, vel, ta = wire.position_counts.tolist(), wire.velocity_counts_s.tolist(), ta_wire.tolist()
+        pre, self._pre = self._pre, None
+        running = self.k >= 0 and not self._braked
+        if pre is not None and pre[0] is y and running:
+            pos, vel, ft_counts = pre[1], pre[2], pre[3]
+        else:
+            q = np.asarray(y.q_rad)
+            dq = np.asarray(y.dq_rad_s) if not self._braked else np.zeros(6)
+            w_s = np.asarray(y.wrench_S)
+            wire = self.sensors.encode_feedback(q, dq, ta_wire, w_s, self._rng if running else self._idle_rng)
+            # Python ints once per vector (indexing numpy scalars per joint costs more).
+            pos, vel = wire.position_counts.tolist(), wire.velocity_counts_s.tolist()
+            ft_counts = wire.ft_counts.tolist()
+        ta = ta_wire.tolist()
         out: dict[str, list[can.Message]] = {name: [] for name in self.hosts}
         joint_bus = self.joint_bus
         for j, d in enumerate(self.drives):
             out[joint_bus[j]] += d.sample(JointSample(pos[j], vel[j], ta[j]))
-        out[self.ft_bus] += self.ft.sample(wire.ft_counts.tolist(), anticipate_request=self.bus_timing)
+        out[self.ft_bus] += self.ft.sample(ft_counts, anticipate_request=self.bus_timing)
         if self.bus_timing and self._ft_request_ns:
             # The polled sensor's request follows SYNC on the wire: the replies queue behind it.
             self._sync_cmd_ns[self.ft_bus] += self._ft_request_ns
@@ -294,7 +386,7 @@ class PlantNode:
             self._send_timed(out)
         else:
             for name, frames in out.items():
-                self.buses.send_all(name, frames)
+                self._send(name, frames)
 
     def _record_scene(self, rec: Recorder, y: Any, ek: Any, mono: int, now_wall: int) -> None:
         """The tool pose (foxglove.FrameTransform world -> tool) every cycle and, ten times a
@@ -370,12 +462,12 @@ class PlantNode:
                 self._cmd_bus_ns[bus_name] = 0.0
             valid, emcy = host.check_sync(msg)
             if emcy:
-                self.buses.send_all(bus_name, emcy)
+                self._send(bus_name, emcy)
             if not valid:
                 return None  # a SYNC of the wrong length is no SYNC (EMCY 0x8240)
             if msg.arbitration_id != pdo.SYNC_ID:
                 # CAN FD profile: the command frame is also the SYNC; hand it to the drives.
-                self.buses.send_all(bus_name, host.on_frame(msg))
+                self._send(bus_name, host.on_frame(msg))
             if bus_name == self.ft_bus:
                 self.ft.on_sync()  # a polled sensor's request now waits for this sample
             self._sync_seen.add(bus_name)
@@ -393,11 +485,11 @@ class PlantNode:
             return None
         out = host.on_frame(msg)
         if out:
-            self.buses.send_all(bus_name, out)
+            self._send(bus_name, out)
         if bus_name == self.ft_bus:
             ft_out = self.ft.on_frame(msg)
             if ft_out:
-                self.buses.send_all(bus_name, ft_out)
+                self._send(bus_name, ft_out)
         if (msg.arbitration_id == pdo.NMT_ID and self.k >= 0
                 and all(d.nmt_state == pdo.HB_STOPPED for d in self.drives)):
             return ""
@@ -427,7 +519,14 @@ class PlantNode:
                 dl = h.next_deadline_ns()
                 if dl is not None:
                     wait_s = min(wait_s, max(0.0, (dl - time.monotonic_ns()) * 1e-9))
-            item = self.buses.recv(wait_s)
+            item = None
+            if self._pending is not None:
+                # Serve what already arrived (the F/T request behind SYNC) before the step.
+                item = self.buses.recv(0)
+                if item is None:
+                    self.step_pending()
+            if item is None:
+                item = self.buses.recv(wait_s)
             now = time.monotonic()
             now_ns = time.monotonic_ns()
             if item is not None and item[1].timestamp > 0:
@@ -451,12 +550,13 @@ class PlantNode:
                     raise HilTimeoutError(f"plant: no SYNC within {idle_timeout_s:.1f} s of start; "
                                           "is the controller running on the same buses?")
                 continue
-            stop = self.handle_frame(*item)
+            stop = self.serve_ready(*item)
             if stop is not None:
                 if stop:
                     reason = stop
                 break
             last_sync = max(last_sync, self._last_sync_s)
+        self.step_pending()  # the last cycle's records
         return PlantResult(cycles=max(self.k, 0), syncs=self.syncs, reason=reason,
                            t_s=max(self.k, 0) * self.period_s)
 

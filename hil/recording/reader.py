@@ -510,6 +510,11 @@ def open_recording(path: str | os.PathLike[str], *, strict: bool = False, verify
     Recording of what is readable, with `report` saying what was lost.
     """
     p = os.fspath(path)
+    if os.path.isdir(p):
+        inside = sorted(n for n in os.listdir(p) if n.endswith(".mcap"))
+        hint = f"pass one of its files: {', '.join(os.path.join(p, n) for n in inside)}" if inside \
+            else "it holds no .mcap file"
+        raise RecordingError(f"recording {p} is a folder; {hint}")
     if not os.path.isfile(p):
         raise RecordingError(f"recording {p} does not exist")
     size = os.path.getsize(p)
