@@ -6,6 +6,12 @@ the same finite-time + time-delay-estimation inner loop (`controller/inner.py`),
 docs/design.md, Control prescribes for a like-for-like comparison. A cycle is: kinematics of the
 measured q, X_c'' from the outer loop with the measured (world-rotated) force, the inner
 loop's torque, then the outer loop integrates X_c to the next sample.
+
+Missed cycles (a real-time cycle whose feedback never completed: no update for it) show
+in the measurement's own time: t_ns jumps by g > 1 periods. The outer loop then integrates
+X_c over the g - 1 missed periods with its last X_c'' before the step, and the inner loop
+estimates the acceleration over the real spacing (`FiniteTimeTdeInnerLoop.gap`). Without
+gaps the cycle is unchanged to the bit.
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ class ImpedanceController:
         self.kind = kind
         self.cfg = cfg
         self.period_s = float(period_s)
+        self.period_ns = round(self.period_s * 1e9)
+        self._t_prev_ns: int | None = None
         self.outer = ImpedanceOuterLoop(kind, cfg, period_s)
         self.inner = FiniteTimeTdeInnerLoop(cfg, arm, period_s, cfg.alpha1)
         m = self.inner.m
@@ -44,6 +52,13 @@ class ImpedanceController:
         t_s = m.t_ns * 1e-9
         if not outer.initialized:
             outer.reset(inner.start(m.q_rad, m.dq_rad_s))
+        elif self._t_prev_ns is not None:
+            g = round((m.t_ns - self._t_prev_ns) / self.period_ns)
+            if g > 1:  # g - 1 cycles missed since the last update
+                for _ in range(g - 1):
+                    outer.advance()
+                inner.gap(g)
+        self._t_prev_ns = m.t_ns
         f_w = inner.sense(m.q_rad, m.dq_rad_s, m.wrench_S)
         xdd_c = outer.step(f_w.tolist(), t_s)
         tau = inner._command(m.q_rad, m.dq_rad_s, m.tau_prev_nm, outer._x_c, outer._xd_c, xdd_c)

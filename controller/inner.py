@@ -22,6 +22,9 @@ Mbar/M ~ 2); "eq24" the paper's (q_{k-1} - 2 q_{k-2} + q_{k-3})/L^2 (an extra sa
 delay, stable only for Mbar/M below ~0.8); "vel1" (dq_k - dq_{k-1})/L from the drives'
 velocity. Until a history is available the estimate falls back to "vel1", and on the very
 first sample H_hat is the model's gravity torque (plus the contact term for pure TDE).
+The differences need equally spaced samples: after a gap of g periods (missed cycles,
+`gap`) the history restarts, the estimate is "vel1" over g L, and "pos2" / "eq24" come
+back once two / three samples at the period are in again.
 
 Cost: the cycle is dominated by call overhead, not arithmetic (a numpy call on a 6-vector
 costs as much as ~25 Python bytecodes). So element-wise steps run as scalar Python float
@@ -124,6 +127,8 @@ class FiniteTimeTdeInnerLoop:
         self._dq_prev = z6
         self._jtf_prev = z6
         self.n_samples = 0
+        self._spaced = 0  # samples in the history at the period before this one (0 after a gap)
+        self._gap = 1  # periods between the previous sample and this one
         # This sample's quantities (lists; array copies through the properties below).
         self._z = [0.0] * (2 * m)  # [e, e_dot]
         self._u = [0.0] * m
@@ -186,16 +191,21 @@ class FiniteTimeTdeInnerLoop:
         self.p0 = self.kin.p.copy()
         return np.concatenate([self.kin.p, np.zeros(3)])
 
+    def gap(self, g: int) -> None:
+        """The next sample comes `g` > 1 periods after the previous one (missed cycles)."""
+        self._gap = g
+        self._spaced = 0
+
     def _accel_estimate(self, q: list[float], dq: list[float]) -> list[float]:
         h = self._q_hist
-        n = self.n_samples
+        n = self._spaced
         if self.accel_estimate == "pos2" and n >= 2:
             s = self.inv_l2
             return [(a - b - b + c) * s for a, b, c in zip(q, h[0], h[1])]
         if self.accel_estimate == "eq24" and n >= 3:
             s = self.inv_l2
             return [(a - b - b + c) * s for a, b, c in zip(h[0], h[1], h[2])]
-        s = 1.0 / self.period_s
+        s = 1.0 / self.period_s if self._gap == 1 else 1.0 / (self._gap * self.period_s)
         return [(a - b) * s for a, b in zip(dq, self._dq_prev)]
 
     def sense(self, q: np.ndarray, dq: np.ndarray, wrench_S: np.ndarray) -> np.ndarray:
@@ -282,4 +292,6 @@ class FiniteTimeTdeInnerLoop:
         self._jtf = jtf
         self._jtf_prev = jtf
         self.n_samples += 1
+        self._spaced += 1
+        self._gap = 1
         return np.array(tau)

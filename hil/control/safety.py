@@ -3,7 +3,8 @@
 `SafetyLimits.check` runs in every control cycle of every controller runtime that commands
 hardware (the CANopen master; `hil.control.step.ControlStep` calls it): contact force,
 joint position limits, joint velocity limits, torque rate, and an encoder plausibility
-check (a joint cannot jump further in one period than twice its velocity limit allows).
+check (a joint cannot jump further in one period than twice its velocity limit allows);
+`period_s` is the time since the previous checked cycle (several periods after missed cycles).
 It returns the first violated limit as a message (the caller stops the arm), or None. The
 fast path compares Python floats; only a failing cycle builds the message with numpy.
 """
@@ -58,7 +59,9 @@ class SafetyLimits:
         """The first violated limit as a message naming it, or None.
 
         With `q_prev`, an encoder plausibility check too: a joint cannot move more than twice
-        its velocity limit allows in one period (a corrupt or spoofed position frame)."""
+        its velocity limit allows in one period (a corrupt or spoofed position frame).
+        `period_s` is the time since the cycle of `u_prev` and `q_prev`: g periods when the
+        g - 1 cycles in between were missed."""
         # Every cycle passes this on Python floats (six joints: cheaper than a dozen numpy
         # calls); only a cycle that fails one test goes through `_explain` for the message.
         lo: list[float] = self._lo_l  # type: ignore[attr-defined]

@@ -12,7 +12,9 @@ through `hil.control.loop.ControlLoop`, so the three cannot drift apart: a lock-
 run, `hil sim` and `hil replay --check` compute the same commands bit for bit from the
 same feedback. The step keeps the little state a cycle needs from the previous one (the
 previous position for the velocity difference and the plausibility check, the previous
-torque for the rate limit); `reset()` forgets it.
+torque for the rate limit); `reset()` forgets it. After missed real-time cycles (no step
+for them: cycle k follows cycle k - g) the difference, the rate limit and the plausibility
+check use the elapsed g periods, not one.
 """
 
 from __future__ import annotations
@@ -65,25 +67,30 @@ class ControlStep:
         self.label = label
         self._q_prev: np.ndarray | None = None
         self._u_prev: np.ndarray | None = None
+        self._k_prev = 0
 
     def reset(self) -> None:
         """Forget the previous cycle (a new run)."""
         self._q_prev = None
         self._u_prev = None
+        self._k_prev = 0
 
     def __call__(self, k: int, fb: DriveFeedback) -> StepOutput:
         meas = self.sensors.measurement(k * self.period_ns, fb)
         q_prev = self._q_prev
+        g = k - self._k_prev  # periods since the previous step: 1 unless cycles were missed
+        dt_s = self.period_s if g <= 1 else g * self.period_s
         if self.velocity_from_position:
-            dq = np.zeros(6) if q_prev is None else (meas.q_rad - q_prev) / self.period_s
+            dq = np.zeros(6) if q_prev is None else (meas.q_rad - q_prev) / dt_s
             meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
         u = np.asarray(self.controller.update(meas), dtype=np.float64)
         if u.shape != (6,) or not np.all(np.isfinite(u)):
             raise SafetyStop(f"{self.label} {k} (t = {meas.t_ns * 1e-9:.4f} s): the controller "
                              f"returned a non-finite or misshaped torque: {u}")
         self._q_prev = meas.q_rad
+        self._k_prev = k
         if self.safety is not None:
-            violation = self.safety.check(k, meas, u, self._u_prev, self.period_s, q_prev)
+            violation = self.safety.check(k, meas, u, self._u_prev, dt_s, q_prev)
             if violation is not None:
                 raise SafetyStop(violation)
         self._u_prev = u
