@@ -47,11 +47,11 @@ def _capture_step(c: ImpedanceController) -> list[tuple[list[float], list[float]
     seen: list[tuple[list[float], list[float]]] = []
     step = c.outer.step
 
-    def spy(f, t_s):  # type: ignore[no-untyped-def]
+    def spy(f: object, t_s: float) -> list[float]:
         seen.append((list(c.outer._x_c), list(c.outer._xd_c)))
-        return step(f, t_s)
+        return step(f, t_s)  # type: ignore[arg-type]
 
-    c.outer.step = spy  # type: ignore[method-assign]
+    c.outer.step = spy  # type: ignore[method-assign, assignment]
     return seen
 
 

@@ -98,9 +98,13 @@ def test_real_time_writes_the_previous_command_on_the_tick_and_the_last_one_at_t
     assert r.mode == "realtime" and r.jitter_p99_us is not None
 
 
-@pytest.mark.parametrize("pacing, what", [(LockStep(P, 0.25), "0.25 s"), (None, "3 cycles (watchdog)")])
-def test_missing_feedback_is_a_safe_stop_naming_the_limit(pacing: LockStep | None, what: str) -> None:
-    hw = Script(missing=frozenset({2}))
+@pytest.mark.parametrize("pacing, what, missing, stop_at", [
+    (LockStep(P, 0.25), "0.25 s", {2}, 2),
+    # Real time misses cycles and stops only after the watchdog's consecutive misses.
+    (None, "3 cycles (watchdog)", {2, 3, 4}, 4)])
+def test_missing_feedback_is_a_safe_stop_naming_the_limit(pacing: LockStep | None, what: str,
+                                                          missing: set[int], stop_at: int) -> None:
+    hw = Script(missing=frozenset(missing))
     if pacing is None:
         now = [10**12]
 
@@ -111,10 +115,12 @@ def test_missing_feedback_is_a_safe_stop_naming_the_limit(pacing: LockStep | Non
         pacing = RealTime(RtConfig(period_ns=P), 3, clock=clock,  # type: ignore[assignment]
                           sleep_until=lambda t: now.__setitem__(0, max(now[0], t)))
     loop = ControlLoop(hw, _step(), pacing, gc=GcPause(enabled=False))  # type: ignore[arg-type]
-    with pytest.raises(SafetyStop, match=re.escape(f"cycle 2: feedback incomplete after {what} (drives [False])")):
-        loop.run(5)
+    with pytest.raises(SafetyStop, match=re.escape(f"cycle {stop_at}: feedback incomplete after {what} "
+                                                   "(drives [False])")):
+        loop.run(6)
     assert hw.calls[-1] == "safe_stop" and hw.calls.count("safe_stop") == 1 and "stop" not in hw.calls
-    assert loop.partial_summary()["cycles"] == 2
+    assert loop.partial_summary()["cycles"] == stop_at
+    assert loop.partial_summary()["missed_cycles"] == len(missing)
 
 
 def test_the_three_hardwares_implement_the_protocol() -> None:

@@ -79,9 +79,11 @@ def read_control_signals(rec: Recording) -> ControlSignals:
         keys = [mono for _c, mono in order if "js" in by_mono[mono]]
         cycles = [c for c, mono in order if "js" in by_mono[mono]]
     else:
-        # Internals not recorded: joint states are written once per cycle, in order.
+        # Internals not recorded: joint states are written once per computed cycle, in
+        # order; missed cycles (feedback_complete_ns null) have none.
         keys = sorted(k for k, v in by_mono.items() if "js" in v)
-        cycles = list(range(len(keys)))
+        stepped = [c.cycle for c in rec.controller_cycles() if c.feedback_complete_ns is not None]
+        cycles = stepped if len(stepped) == len(keys) else list(range(len(keys)))
     nan6 = [float("nan")] * 6
     rows = [by_mono[k] for k in keys]
 

@@ -11,6 +11,9 @@ the wire; where the recording also has the control law's float output (joint_sta
 effort) that is compared too, bit for bit. A controller of this version on a lock-step
 recording of this version reproduces both exactly; anything else gives a `CommandDiff`
 naming the first divergent cycle, the joints, the magnitudes and how many cycles differ.
+A real-time recording with missed cycles (feedback incomplete at the next deadline: no
+step, the command held) is replayed with those cycles missed too: the recording's
+hardware reports them missed, so the replayed law sees the same gaps in time.
 
 Playback (`hil replay --onto`): the recorded frames of chosen IDs, buses and directions are
 sent onto any python-can bus at the recorded pace (monotonic application time, scaled by
@@ -21,10 +24,10 @@ ends: at the last frame, after `max_frames`, or after `max_s` seconds.
 from __future__ import annotations
 
 __all__ = ["CommandDiff", "RecordedFeedback", "ReplayedCommands", "compare_commands", "format_diff",
-           "play_frames", "replay_commands", "select_frames", "velocity_from_position"]
+           "missed_cycles", "play_frames", "replay_commands", "select_frames", "velocity_from_position"]
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
 
 import can
@@ -45,10 +48,12 @@ from hil.types import ControllerLike
 
 class RecordedFeedback:
     """A recording as `hil.control.hardware.Hardware`: cycle k's feedback is the recorded
-    wire integers of cycle k; commands are not sent anywhere (`ReplayedCommands` keeps them)."""
+    wire integers of cycle k, or None for a cycle in `missed` (the controller missed it);
+    commands are not sent anywhere (`ReplayedCommands` keeps them)."""
 
-    def __init__(self, view: ControlView) -> None:
+    def __init__(self, view: ControlView, missed: Collection[int] = ()) -> None:
         self.view = view
+        self.missed = frozenset(missed)
         self._k = 0
 
     def _feedback(self, k: int) -> DriveFeedback:
@@ -62,6 +67,8 @@ class RecordedFeedback:
 
     def read(self, deadline_ns: int) -> DriveFeedback | None:
         self._k += 1
+        if self._k in self.missed:
+            return None
         return self._feedback(self._k) if self._k < self.view.n_cycles else None
 
     def write(self, command_wire: np.ndarray) -> None:
@@ -85,19 +92,38 @@ class ReplayedCommands:
         self.wire[k] = out.cmd_wire
         self.tau[k] = out.u_nm
 
+    def record_missed(self, k: int, cycle: ControllerCycle) -> None:
+        """The held command (what went out with the next SYNC), the law's last output."""
+        if k > 0:
+            self.wire[k] = self.wire[k - 1]
+            self.tau[k] = self.tau[k - 1]
+
+
+def missed_cycles(rec: Recording, view: ControlView) -> frozenset[int]:
+    """The control cycles the controller missed: its `/controller/cycle` records with
+    feedback_complete_ns null; without such records (a plant's recording) the cycles whose
+    recorded feedback is incomplete."""
+    cycles = [c.cycle for c in rec.controller_cycles() if c.feedback_complete_ns is None]
+    if cycles or any(True for _ in rec.controller_cycles()):
+        return frozenset(k for k in cycles if 0 < k < view.n_cycles)
+    return frozenset(int(k) for k in np.nonzero(~view.feedback_complete)[0] if k > 0)
+
 
 def replay_commands(view: ControlView, sensors: SensorSuite, controller: ControllerLike,
                     period_ns: int, *, differentiate_position: bool,
-                    progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    progress: Callable[[int, int], None] | None = None,
+                    missed: Collection[int] = ()) -> tuple[np.ndarray, np.ndarray]:
     """(per-mille commands (N, 6) int64, control-law output (N, 6) N.m) for the recorded
-    feedback: the one control loop over the recording, lock-step, without safety limits."""
+    feedback: the one control loop over the recording, lock-step, without safety limits;
+    the cycles in `missed` are missed (no step, the command held) as the controller missed them."""
     n = view.n_cycles
     out = ReplayedCommands(n)
     if n == 0:
         return out.wire, out.tau
     step = ControlStep(controller, sensors, period_ns, velocity_from_position=differentiate_position,
                        label="replay cycle")
-    ControlLoop(RecordedFeedback(view), step, LockStep(period_ns), recorders=(out,),
+    ControlLoop(RecordedFeedback(view, missed), step, LockStep(period_ns, watchdog_cycles=n + 1),
+                recorders=(out,),
                 gc=GcPause(enabled=False), progress=progress, progress_every=500).run(n)
     return out.wire, out.tau
 

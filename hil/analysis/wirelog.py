@@ -54,6 +54,7 @@ class ControlView:
     torque_actual_permille: np.ndarray
     ft_counts: np.ndarray
     statusword: np.ndarray
+    feedback_complete: np.ndarray  # (N,) bool: every TPDO and both F/T frames after SYNC k0 + k
 
     @property
     def n_cycles(self) -> int:
@@ -172,4 +173,4 @@ def control_view(wc: WireCycles) -> ControlView:
     sl = slice(k0, k0 + n)
     return ControlView(k0, wc.cmd_torque_permille[k0 + 1:k0 + 1 + n], wc.position_counts[sl],
                        wc.velocity_counts_s[sl], wc.torque_actual_permille[sl], wc.ft_counts[sl],
-                       wc.statusword[sl])
+                       wc.statusword[sl], wc.feedback_complete[sl])

@@ -32,6 +32,7 @@ from hil.analysis.control import read_control_signals
 from hil.analysis.replay import (
     compare_commands,
     format_diff,
+    missed_cycles,
     parse_ids,
     play_frames,
     replay_commands,
@@ -132,21 +133,30 @@ def run_check(args: argparse.Namespace) -> int:
     sensors = SensorSuite.from_config(sc.sensors, arm)
     ctrl = make_controller(kind, sc.controller, ctrl_arm, sc.scenario.period_s)
     period_ns = round(sc.scenario.period_s * 1e9)
+    missed = missed_cycles(rec, view)
     wire, tau = replay_commands(view, sensors, ctrl, period_ns,
                                 differentiate_position=velocity_from_position(layout),
-                                progress=None if args.quiet else _progress(args, "cycle"))
+                                progress=None if args.quiet else _progress(args, "cycle"),
+                                missed=missed)
     rec_nm = None
     gap: tuple[int, int] | None = None  # (last cycle before, first cycle after) a damaged gap
     try:
         sig = read_control_signals(rec)
-        steps = np.diff(np.asarray(sig.cycle, dtype=np.int64)) if sig.n > 1 else np.zeros(0)
+        cyc = np.asarray(sig.cycle, dtype=np.int64)
+        # Missed cycles have no step, so no float output: they are not a gap.
+        stepped = np.array([k for k in range(view.n_cycles) if k not in missed], dtype=np.int64)
+        steps = np.diff(cyc) if sig.n > 1 else np.zeros(0)
         jumps = np.nonzero(steps != 1)[0]
+        jumps = np.array([i for i in jumps if not all(int(k) in missed for k in range(cyc[i] + 1, cyc[i + 1]))],
+                         dtype=np.int64)
         if jumps.size and not rec.report.complete:
             i = int(jumps[0])
-            gap = (int(sig.cycle[i]), int(sig.cycle[i + 1]))
-        # The float outputs line up with the wire commands only if every cycle was recorded.
-        if gap is None and sig.n >= view.n_cycles and sig.cycle[0] == 0:
-            rec_nm = sig.tau_request_nm[:view.n_cycles]
+            gap = (int(cyc[i]), int(cyc[i + 1]))
+        # The float outputs line up with the wire commands only if every stepped cycle was
+        # recorded; a missed cycle's row is the held output on both sides.
+        if gap is None and sig.n >= stepped.size and np.array_equal(cyc[:stepped.size], stepped):
+            rec_nm = tau.copy()
+            rec_nm[stepped] = sig.tau_request_nm[:stepped.size]
     except RecordingError:
         rec_nm = None
     if gap is not None:

@@ -14,10 +14,24 @@ reports OPERATION ENABLED is control cycle 0's. `write(cmd)`: each drive's RPDO
 (controlword + target torque) and SYNC on every bus, the polled F/T sensor's request after
 SYNC, plus the master's heartbeat when due.
 `read(deadline)`: frames until every TPDO and the F/T frames of the cycle are in (None
-at the deadline); a bus error or malformed frame, an EMCY, a drive leaving OPERATION
+at the deadline: the loop misses the cycle, or stops); a bus error or malformed frame, an EMCY, a drive leaving OPERATION
 ENABLED or a node's heartbeat leaving OPERATIONAL raises `SafetyStop`; strays and repeats
 are counted (`anomalies`) and recorded. `stop(None)`: disable, NMT stop; `stop(reason)`:
 quick stop and zero torque to every drive, then NMT stop.
+
+After a missed cycle (feedback incomplete at the deadline) the next SYNC goes out and the
+partial reply set is discarded with it (`_send_cycle` resets the cycle's feedback). Its
+missing frames may still come, after that SYNC, and must not pass for the new cycle's.
+The F/T sensor's sample counter tags its reply set (`_check_sample_counter` discards a
+stale one, with what was collected since the SYNC); TPDOs carry no such tag, so the
+master uses the order of a bus (frames of one bus arrive in the order they were sent, and
+a reply set of SYNC k is sent before the one of SYNC k+1): a TPDO whose ID was outstanding
+at the miss, arriving on its bus before any frame that can only be the new set's (an ID
+that was not outstanding), may be the old set's. It is taken but not counted: the cycle
+completes only with a second frame of that ID (the new one, which overwrites it) or stays
+incomplete and is missed too. A lost (not late) TPDO therefore costs one missed cycle, or
+two when it was the first of its bus's reply set; a late one never shifts the feedback by
+a period.
 """
 
 from __future__ import annotations
@@ -37,7 +51,7 @@ from hil.fieldbus.checks import drive_findings, joint_scaling
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
 from hil.fieldbus.ftsensor import FtDecoder
 from hil.fieldbus.layout import MASTER_NODE_ID, Layout  # the master's heartbeat node (0x77F)
-from hil.fieldbus.master import CyclicCodec, DriveInfo, configure_drives, next_controlword
+from hil.fieldbus.master import CyclicCodec, DriveInfo, Feedback, configure_drives, next_controlword
 from hil.fieldbus.pdo_map import pdo_objects
 from hil.fieldbus.profile import EDS_PATH
 from hil.recording.recorder import Recorder
@@ -58,6 +72,7 @@ class _BusCycle:
         self.joints = tuple(joints)
         self.codec = CyclicCodec(node_ids, fd_packed=fd_packed, velocity_tpdo=velocity_tpdo,
                                  sync_counter=sync_counter)
+        self.tpdo_ids = self.codec.feedback.frame_ids
 
 
 class CanopenMaster:
@@ -113,6 +128,12 @@ class CanopenMaster:
         self._k = 0  # the control cycle whose feedback is awaited
         self._bus_fault: str | None = None
         self._seen_this_cycle: set[int] = set()
+        # After a missed cycle (module docstring): per bus, the TPDO IDs outstanding at the
+        # miss (`_outstanding`), armed for the next cycle at its SYNC (`_suspect`); IDs taken
+        # but not counted yet, whose second frame is the one to use (`_unconfirmed`).
+        self._outstanding: dict[str, set[int]] = {}
+        self._suspect: dict[str, set[int]] = {}
+        self._unconfirmed: set[int] = set()
         self._running = False  # control cycles under way (node guarding armed)
         self._node_set = frozenset(self.all_nodes)
         self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
@@ -149,6 +170,10 @@ class CanopenMaster:
         if not self._wait_feedback(deadline_ns):
             if self._bus_fault is not None:
                 raise SafetyStop(f"cycle {k}: {self._bus_fault}")
+            self._note("missed_cycle", f"cycle {k}: feedback incomplete at its deadline ({self.missing()})")
+            heard = self._seen_this_cycle
+            self._outstanding = {c.name: set(c.tpdo_ids - heard) for c in self.cycles
+                                 if not c.tpdo_ids <= heard}
             return None
         fb = self._collect()
         if self._bus_fault is not None:
@@ -168,6 +193,7 @@ class CanopenMaster:
         if reason is not None:
             self.safe_stop(reason)
             return
+        self._suspect = {}  # the last feedback only ends the run: whatever comes will do
         try:
             self._wait_feedback(time.monotonic_ns() + int(self.feedback_timeout_s * 1e9))
         except BaseException as exc:
@@ -255,6 +281,8 @@ class CanopenMaster:
             self.buses.send_all(c.name, frames)
         self.ft.reset()
         self._seen_this_cycle.clear()
+        self._unconfirmed.clear()
+        self._suspect, self._outstanding = self._outstanding, {}
         if self._ft_expected is not None:
             self._ft_expected = (self._ft_expected + 1) & 0xFFFF
 
@@ -279,9 +307,16 @@ class CanopenMaster:
                 if c.name == bus_name:
                     fb = c.codec.feedback
                     if cid in self._seen_this_cycle:
-                        self._note("duplicate_frame", f"bus {bus_name}: 0x{cid:03X} twice in cycle")
+                        if cid in self._unconfirmed:
+                            self._unconfirmed.discard(cid)
+                            self._note("stale_feedback", f"bus {bus_name}: 0x{cid:03X} twice after a "
+                                       "missed cycle: the first was the missed SYNC's, replaced")
+                        else:
+                            self._note("duplicate_frame", f"bus {bus_name}: 0x{cid:03X} twice in cycle")
                     if fb.on_frame(msg):
                         self._seen_this_cycle.add(cid)
+                        if self._suspect:
+                            self._after_miss(bus_name, fb, cid)
                         return
                     break
             if bus_name == self.ft_bus and self.ft.on_frame(msg):
@@ -312,6 +347,18 @@ class CanopenMaster:
         self._note("unexpected_frame", f"bus {bus_name}: frame 0x{cid:X} (len {len(msg.data)}) not "
                    "expected by this master: ignored (stray or spoofed?)")
 
+    def _after_miss(self, bus_name: str, fb: Feedback, cid: int) -> None:
+        """A TPDO in the cycle after a missed one: see the module docstring."""
+        sus = self._suspect.get(bus_name)
+        if not sus:
+            return
+        if cid in sus:  # the missed SYNC's late frame, or this SYNC's: not counted yet
+            sus.discard(cid)
+            fb.forget(cid)
+            self._unconfirmed.add(cid)
+        else:  # only this SYNC's set has it: what follows on this bus is this set's too
+            del self._suspect[bus_name]
+
     def _check_sample_counter(self) -> None:
         """The F/T sensor's sample counter tags the SYNC a reply set belongs to. A reply to an
         older SYNC (it came late, after this cycle's SYNC went out) is stale: forget what was
@@ -332,6 +379,7 @@ class CanopenMaster:
             c.codec.feedback.reset()
         self.ft.reset()
         self._seen_this_cycle.clear()
+        self._unconfirmed.clear()
 
     def _note(self, kind: str, message: str) -> None:
         """Count an anomaly; record the first few of each kind (a flood must not flood the MCAP)."""

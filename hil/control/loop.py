@@ -2,12 +2,20 @@
 
     fb = hardware.start()                       # cycle 0's feedback
     for each cycle k (timing from the pacing):
-        k > 0: pacing.before_read(hw, cmd)      # real time: cycle k-1's command on the tick
-               fb = hardware.read(deadline)     # None: SafetyStop (timeout / watchdog)
+        k > 0: pacing.before_read(hw, cmd)      # real time: the last command + SYNC k on the tick
+               fb = hardware.read(limit)        # None: cycle k is missed (below)
         out = step(k, fb)                       # hil.control.step.ControlStep
         pacing.after_step(hw, out.cmd_wire)     # lock-step: the command goes out at once
         recorders: record(k, fb, out, timing)   # off the round trip in lock-step
     pacing.finish(hw, cmd); hardware.stop(None) # any error: hardware.stop(reason), re-raised
+
+A missed cycle (feedback still incomplete at the read's limit) has no control step: the
+last command is held (the next tick sends it again with the next SYNC), the recorders get
+`record_missed`, and the loop goes on to the next tick. `pacing.watchdog_cycles`
+consecutive missed cycles raise `SafetyStop` (lock-step: 1, the first incomplete read
+after `feedback_timeout_s`). Real time keeps the period: a read may wait up to the next
+deadline (feedback after the due time is used and counted late), never longer, so SYNC
+goes out every period whatever the feedback did, as a CANopen master's does.
 
 Real time and lock-step are the two pacing policies (`RealTime`, `LockStep`): when the
 command is written, how long a read may wait, and which clock drives the cycles (absolute
@@ -39,12 +47,18 @@ class CycleRecorder(Protocol):
 
     def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None: ...
 
+    def record_missed(self, k: int, cycle: ControllerCycle) -> None:
+        """Cycle k was missed: no feedback, no step; the last command was held
+        (`cycle.feedback_complete_ns` is None)."""
+        ...
+
 
 class Pacing(Protocol):
     """When the loop's cycles run and when the command is written."""
 
     mode: Mode
     timeout_text: str  # how long a read may wait, for the message of a timeout
+    watchdog_cycles: int  # consecutive missed cycles that stop the run
 
     def cycles(self, n_cycles: int) -> Iterator[CycleTiming]: ...
 
@@ -56,6 +70,8 @@ class Pacing(Protocol):
 
     def after_step(self, hw: Hardware, cmd: np.ndarray) -> None: ...
 
+    def missed(self, hw: Hardware, cmd: np.ndarray) -> None: ...
+
     def finish(self, hw: Hardware, cmd: np.ndarray) -> None: ...
 
     def summary(self) -> LoopSummary: ...
@@ -66,13 +82,19 @@ class Pacing(Protocol):
 class LockStep:
     """Next cycle as soon as the feedback is in: the command goes out the moment it is
     computed (the plant steps while this process records), a read waits up to
-    `feedback_timeout_s`. Deterministic, as fast as the machine allows."""
+    `feedback_timeout_s`. Deterministic, as fast as the machine allows. An incomplete read
+    stops the run (`watchdog_cycles` = 1); the replay of a recording with missed cycles
+    passes more, its hardware reports those cycles missed at once."""
 
     mode: Mode = "lockstep"
 
-    def __init__(self, period_ns: int, feedback_timeout_s: float = 5.0) -> None:
+    def __init__(self, period_ns: int, feedback_timeout_s: float = 5.0, *,
+                 watchdog_cycles: int = 1) -> None:
         if not feedback_timeout_s > 0:
             raise ConfigError(f"feedback timeout {feedback_timeout_s} s: must be > 0")
+        if watchdog_cycles < 1:
+            raise ConfigError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
+        self.watchdog_cycles = watchdog_cycles
         self.timeout_ns = int(feedback_timeout_s * 1e9)
         self.timeout_text = f"{feedback_timeout_s} s"
         self.loop = FixedPeriodLoop(RtConfig(period_ns=period_ns, spin_margin_ns=0, pacing=False))
@@ -98,6 +120,9 @@ class LockStep:
         self._sent_ns = time.monotonic_ns()
         hw.write(cmd)
 
+    def missed(self, hw: Hardware, cmd: np.ndarray) -> None:
+        self.after_step(hw, cmd)  # no step: the held command goes out, for the next read
+
     def finish(self, hw: Hardware, cmd: np.ndarray) -> None:
         return None  # the last command is out already
 
@@ -110,11 +135,15 @@ class LockStep:
 
 class RealTime:
     """Absolute deadlines at the period (`hil.control.pacing.FixedPeriodLoop`): cycle k-1's
-    command goes out on cycle k's tick, as a fieldbus master sends SYNC. Feedback is due
-    before the next deadline (minus the spin margin); later feedback is still this cycle's
-    sample (the plant's time advances per SYNC): it is used and counted late, and the
-    loop stops only when it is missing for `watchdog_cycles` periods. Computing on a stale
-    or skipped sample would feed the TDE a false acceleration."""
+    command goes out on cycle k's tick with SYNC k, as a fieldbus master sends SYNC: every
+    period, whatever the feedback did. Feedback is due before the next deadline minus the
+    spin margin; feedback after that but before the next deadline is still this cycle's
+    sample (the plant's time advances per SYNC): it is used and counted late. Feedback
+    still incomplete at the next deadline makes the cycle missed: no step, the command is
+    held and SYNC k+1 goes out on its tick (the master discards the partial reply set);
+    `watchdog_cycles` consecutive missed cycles stop the run. The control law learns of
+    the gap from the next measurement's time (k * period), so it never computes on a
+    stale sample nor differences samples as if they were one period apart."""
 
     mode: Mode = "realtime"
 
@@ -126,7 +155,8 @@ class RealTime:
         self.loop = FixedPeriodLoop(replace(rt, pacing=True), clock=clock, sleep_until=sleep_until)
         self.period_ns = rt.period_ns
         self.due_ns = rt.period_ns - rt.spin_margin_ns
-        self.limit_ns = rt.period_ns * watchdog_cycles
+        self.limit_ns = rt.period_ns  # the next deadline: SYNC k+1 is due then
+        self.watchdog_cycles = watchdog_cycles
         self.timeout_text = f"{watchdog_cycles} cycles (watchdog)"
 
     def cycles(self, n_cycles: int) -> Iterator[CycleTiming]:
@@ -144,6 +174,11 @@ class RealTime:
     def after_step(self, hw: Hardware, cmd: np.ndarray) -> None:
         return None  # written on the next tick
 
+    def missed(self, hw: Hardware, cmd: np.ndarray) -> None:
+        # The held command goes out on the next tick (before_read); the wait ended on that
+        # tick's deadline on purpose: not an overrun, no slot skipped.
+        self.loop.waited_for_next()
+
     def finish(self, hw: Hardware, cmd: np.ndarray) -> None:
         hw.write(cmd)  # the last command, so the plant steps n_cycles times
 
@@ -156,12 +191,13 @@ class RealTime:
 
 @dataclass(frozen=True)
 class LoopResult:
-    cycles: int  # control cycles computed
+    cycles: int  # control cycles run (missed ones included)
     mode: Mode
     wall_s: float  # wall time of the control cycles
     overruns: int  # real time: cycles whose work ended after the next deadline
-    late_cycles: int  # cycles whose feedback came after its due time
+    late_cycles: int  # cycles whose feedback came after its due time (used)
     jitter_p99_us: float | None
+    missed_cycles: int = 0  # cycles whose feedback was incomplete at the limit (no step)
 
 
 class ControlLoop:
@@ -185,11 +221,12 @@ class ControlLoop:
         self.cycles_done = 0
         self.late_done = 0
         self.overruns_done = 0
+        self.missed_done = 0
 
     def partial_summary(self) -> dict[str, object]:
         """What a run that ended early had done (for the summary of a safe stop)."""
         return {"cycles": self.cycles_done, "mode": self.pacing.mode, "overruns": self.overruns_done,
-                "missing_feedback_cycles": self.late_done}
+                "missing_feedback_cycles": self.late_done, "missed_cycles": self.missed_done}
 
     def run(self, n_cycles: int) -> LoopResult:
         """Start the hardware, run `n_cycles` cycles, stop it (torque off or safe stop)."""
@@ -213,7 +250,8 @@ class ControlLoop:
         fb = hw.start()
         step.reset()
         cmd = np.zeros(6, np.int64)
-        late = overruns = k = 0
+        late = overruns = k = missed = run_missed = 0
+        watchdog = pacing.watchdog_cycles
         t_start = time.perf_counter()
         try:
             with gc:
@@ -226,8 +264,25 @@ class ControlLoop:
                         due, limit = pacing.read_window(timing)
                         got = hw.read(limit)
                         if got is None:
-                            raise SafetyStop(f"cycle {k}: feedback incomplete after "
-                                             f"{pacing.timeout_text} ({hw.missing()})")
+                            # Missed: no step; the last command is held. Enough in a row: stop.
+                            missed += 1
+                            run_missed += 1
+                            self.missed_done = missed
+                            if run_missed >= watchdog:
+                                raise SafetyStop(f"cycle {k}: feedback incomplete after "
+                                                 f"{pacing.timeout_text} ({hw.missing()})")
+                            pacing.missed(hw, cmd)
+                            if timing.overrun:
+                                overruns += 1
+                            if recorders:
+                                cycle = ControllerCycle(k, timing.scheduled_ns, pacing.woke_ns(timing), 0,
+                                                        None, timing.overrun, overruns, 1, 0)
+                                for r in recorders:
+                                    r.record_missed(k, cycle)
+                            self.cycles_done = k + 1
+                            self.overruns_done = overruns
+                            continue
+                        run_missed = 0
                         fb = got
                         fb_ns = clock()
                         if fb_ns > due:
@@ -260,4 +315,4 @@ class ControlLoop:
         hw.stop(None)
         return LoopResult(cycles=k + 1, mode=pacing.mode, wall_s=wall,
                           overruns=pacing.summary().overruns, late_cycles=late,
-                          jitter_p99_us=pacing.jitter_p99_us())
+                          jitter_p99_us=pacing.jitter_p99_us(), missed_cycles=missed)

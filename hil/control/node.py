@@ -7,8 +7,10 @@ The law it runs is injected (anything with `update(Measurement) -> tau_nm` and
 `internals()`), so this module never imports `controller/`. Lock-step sends u_k as soon
 as it is computed and records the cycle while the plant steps, then waits for the
 feedback (up to the feedback timeout): a run is deterministic and as fast as the machine
-allows. Real time sends u_k on the next period's tick, paced on absolute deadlines, and
-stops the arm when feedback is missing for the watchdog's cycles. Any error ends in a
+allows. Real time sends u_k on the next period's tick with the SYNC, paced on absolute
+deadlines: a cycle whose feedback is still incomplete at the next deadline is missed (no
+step, the command held, SYNC goes on every period), and the arm is stopped after the
+watchdog's number of consecutive missed cycles. Any error ends in a
 safe stop: quick stop controlword and zero torque to every drive, then the error is raised.
 """
 
@@ -47,8 +49,9 @@ class ControlResult:
     mode: Mode
     wall_s: float  # wall time of the control cycles
     overruns: int = 0  # real-time mode: cycles whose work ended after the next deadline
-    missing_feedback_cycles: int = 0  # cycles whose feedback was incomplete at the deadline
+    missing_feedback_cycles: int = 0  # cycles whose feedback came after its due time (used, late)
     jitter_p99_us: float | None = None
+    missed_cycles: int = 0  # real time: cycles whose feedback was incomplete at the next deadline
     tau_cmd_wire: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), np.int64))
     q_counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), np.int64))
 
@@ -132,7 +135,7 @@ class ControllerNode:
         return ControlResult(
             cycles=r.cycles, period_s=self.period_s, mode=r.mode, wall_s=r.wall_s,
             overruns=r.overruns, missing_feedback_cycles=r.late_cycles,
-            jitter_p99_us=r.jitter_p99_us,
+            jitter_p99_us=r.jitter_p99_us, missed_cycles=r.missed_cycles,
             tau_cmd_wire=log_.cmd[:n] if log_ is not None else np.zeros((0, 6), np.int64),
             q_counts=log_.q_counts[:n] if log_ is not None else np.zeros((0, 6), np.int64))
 
@@ -141,4 +144,4 @@ def result_summary(r: ControlResult) -> Mapping[str, object]:
     return {"cycles": r.cycles, "mode": r.mode, "wall_s": round(r.wall_s, 3),
             "speed_x_real_time": round(r.speed_x_real_time, 3),
             "overruns": r.overruns, "missing_feedback_cycles": r.missing_feedback_cycles,
-            "jitter_p99_us": r.jitter_p99_us}
+            "missed_cycles": r.missed_cycles, "jitter_p99_us": r.jitter_p99_us}

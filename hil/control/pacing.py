@@ -8,7 +8,8 @@ on this VM a plain sleep wakes 50-300 us late and a spin the whole period would 
 throttled by the kernel (sched_rt_runtime: a SCHED_FIFO thread that never sleeps is
 stopped ~50 ms every second). When a cycle's work ends after the *next* deadline it is
 an overrun: by default the loop skips to the first deadline still ahead and counts the
-skipped slots, so the schedule stays on the grid. Timings go into preallocated numpy ring
+skipped slots, so the schedule stays on the grid (a cycle that waited up to the next
+deadline on purpose, `waited_for_next`, is no overrun). Timings go into preallocated numpy ring
 buffers (nothing grows per cycle) and summarise into `hil.types.LatencyStats`.
 `pacing=False` runs the same cycles back to back (lock-step mode: the caller's wait for
 feedback paces the loop), still recording timings. The clock and the sleep are injectable
@@ -281,10 +282,18 @@ class FixedPeriodLoop:
         self._sleep_until = sleep_until or make_sleep_until(cfg.sleep_method)
         self.stats = LoopStats(stats_capacity)
         self._stop = False
+        self._waited = False
 
     def stop(self) -> None:
         """Ask the loop to end before its next cycle (e.g. from a signal handler)."""
         self._stop = True
+
+    def waited_for_next(self) -> None:
+        """The cycle the caller holds ended by waiting up to the next deadline on purpose
+        (real time: its feedback never came, the cycle is missed). That is no overrun: the
+        next cycle runs at once, on its own deadline; it overruns only when it ended after
+        the deadline after that one."""
+        self._waited = True
 
     def summary(self) -> LoopSummary:
         return self.stats.summary(self.cfg.period_ns, self.cfg.pacing)
@@ -330,6 +339,7 @@ class FixedPeriodLoop:
         sched_a, woke_a, end_a, missed_a, over_a = (st.scheduled_ns, st.woke_ns, st.end_ns,
                                                     st.missed, st.overrun)
         self._stop = False
+        self._waited = False
         t0 = clock() + period if start_ns is None else start_ns
         if st.first_scheduled_ns is None:
             st.first_scheduled_ns = t0
@@ -366,7 +376,11 @@ class FixedPeriodLoop:
                 yield CycleTiming(run, slot, deadline, now, jitter, prev_overrun, missed)
                 end = clock()
                 end_a[pos] = end
-                prev_overrun = end > deadline + period
+                if self._waited:  # a missed cycle: its wait ends on the next deadline
+                    self._waited = False
+                    prev_overrun = end > deadline + period + period
+                else:
+                    prev_overrun = end > deadline + period
                 over_a[pos] = prev_overrun
                 pos = -1
                 run += 1

@@ -52,6 +52,12 @@ class McapCycles:
             flat = np.concatenate([np.ravel(v) for v in ints.values()]).astype(np.float64, copy=False)
             rec.task_state_packed("/controller/task_state", mono, wall, k, self._task_layout, flat)
 
+    def record_missed(self, k: int, cycle: ControllerCycle) -> None:
+        """A missed cycle: its /controller/cycle record alone (feedback_complete_ns null);
+        no joint state, wrench or internals (there was no step). The master's
+        `missed_cycle` event names what was missing."""
+        self.rec.controller_cycle(cycle, wall_ns=time.time_ns())
+
 
 class WireLog:
     """Commands and positions on the wire per cycle, for in-process callers (tests). Off by
@@ -66,4 +72,11 @@ class WireLog:
     def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None:
         self.cmd[k] = out.cmd_wire
         self.q_counts[k] = fb.position_counts
+        self.n = k + 1
+
+    def record_missed(self, k: int, cycle: ControllerCycle) -> None:
+        """The held command went out again; the positions are the last ones known."""
+        if k > 0:
+            self.cmd[k] = self.cmd[k - 1]
+            self.q_counts[k] = self.q_counts[k - 1]
         self.n = k + 1

@@ -571,6 +571,19 @@ class Feedback:
     def reset(self) -> None:
         self._seen.clear()
 
+    def forget(self, can_id: int) -> None:
+        """Do not count `can_id` towards this cycle's completeness (its value stays until
+        the next frame of that ID overwrites it)."""
+        self._seen.discard(can_id)
+
+    @property
+    def frame_ids(self) -> frozenset[int]:
+        """The IDs of one cycle's TPDOs on this bus."""
+        ids = [pdo.TPDO1_BASE + n for n in self.node_ids]
+        if self._vel:
+            ids += [pdo.TPDO2_BASE + n for n in self.node_ids]
+        return frozenset(ids)
+
     @property
     def complete(self) -> bool:
         return len(self._seen) >= self._expected

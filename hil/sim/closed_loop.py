@@ -88,6 +88,10 @@ class TraceRecorder:
                 self.ints[key].append(np.asarray(internals[key], dtype=np.float64).copy())
         self.n_done = k + 1
 
+    def record_missed(self, k: int, cycle: ControllerCycle) -> None:
+        """The in-process plant never misses a cycle; were one missed, its row stays NaN."""
+        self.n_done = k + 1
+
     def trace(self, n: int, period_ns: int, period_s: float, diverged_at: float | None) -> Trace:
         internals_arr: dict[str, np.ndarray] = {}
         for key, rows in self.ints.items():
