@@ -57,7 +57,8 @@ def test_summaries(node: ControllerNode) -> None:
     assert r.speed_x_real_time == pytest.approx(2.0)
     assert ControlResult(cycles=5, period_s=1e-3, mode="lockstep", wall_s=0.0).speed_x_real_time == 0.0
     assert result_summary(r) == {"cycles": 500, "mode": "realtime", "wall_s": 0.25, "speed_x_real_time": 2.0,
-                                 "overruns": 2, "missing_feedback_cycles": 1, "jitter_p99_us": 12.5}
+                                 "overruns": 2, "missing_feedback_cycles": 1, "missed_cycles": 0,
+                                 "jitter_p99_us": 12.5}
 
 
 def test_frames_are_classified(node: ControllerNode) -> None:

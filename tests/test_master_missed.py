@@ -1,0 +1,142 @@
+"""The CANopen master after a missed real-time cycle, frame by frame (no plant, no clock).
+
+Cycle k's feedback is incomplete at its deadline: the loop misses it and sends SYNC k+1.
+The partial reply set is discarded with that SYNC, and the frames of SYNC k still in
+flight must not pass for SYNC k+1's: the F/T sample counter tags its frames; a TPDO whose
+ID was outstanding at the miss counts for the new cycle only once its bus has shown a
+frame of the new set, or when it comes a second time (hil/control/canopen_hw.py).
+Layout classical_3bus: can0 drives 1, 2 and the F/T sensor, can1 drives 3, 4, can2 5, 6.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from hil.control.node import ControllerNode
+from hil.fieldbus import pdo
+from hil.fieldbus.ftsensor import encode_ft
+from hil.fieldbus.layout import load_layout
+from hil.scenario import load_scenario
+from hil.sensors import SensorSuite
+from hil.transport.busset import BusSet
+
+SW_OP = 0x0027  # statusword OPERATION ENABLED
+BUS_OF = {1: "can0", 2: "can0", 3: "can1", 4: "can1", 5: "can2", 6: "can2"}
+
+
+class _Law:
+    def update(self, m: Any) -> np.ndarray:
+        return np.zeros(6)
+
+    def internals(self) -> dict[str, np.ndarray]:
+        return {}
+
+
+@pytest.fixture
+def hw(arm: Any) -> Iterator[Any]:
+    sc = load_scenario("plane_4_1")
+    layout = load_layout("classical_3bus")
+    buses = BusSet({b.name: can.Bus(interface="virtual", channel=f"miss-{b.name}-{uuid.uuid4().hex}")
+                    for b in layout.buses})
+    node = ControllerNode(sc, layout, buses, _Law(), SensorSuite.from_config(sc.sensors, arm))
+    m: Any = node.hw
+    # As after start(): running, cycle 0's F/T sample counter is 0.
+    m._running, m._ft_expected, m._k = True, 0, 0
+    yield m
+    buses.close()
+
+
+def tpdo(node: int, pos: int) -> tuple[str, can.Message]:
+    return BUS_OF[node], pdo.encode_tpdo1(node, SW_OP, pos, 0)
+
+
+def ft(counter: int, fz: int) -> list[tuple[str, can.Message]]:
+    a, b = encode_ft(0x20, [0, 0, fz, 0, 0, 0], 0, counter)
+    return [("can0", a), ("can0", b)]
+
+
+def reply_set(counter: int, pos: int, without: int = 0) -> list[tuple[str, can.Message]]:
+    """SYNC `counter`'s replies: every drive's TPDO (but node `without`'s), then the F/T frames."""
+    return [tpdo(n, pos) for n in range(1, 7) if n != without] + ft(counter, pos)
+
+
+def feed(m: Any, frames: list[tuple[str, can.Message]]) -> None:
+    for bus, msg in frames:
+        m._on_frame(bus, msg)
+
+
+def miss(m: Any) -> None:
+    """The deadline has passed with the feedback incomplete: read gives None."""
+    assert m.read(time.monotonic_ns()) is None
+
+
+def used(m: Any) -> Any:
+    assert m._feedback_complete()
+    fb = m.read(time.monotonic_ns() + 10**9)  # complete already: returns at once
+    assert fb is not None
+    return fb
+
+
+CMD = np.zeros(6, np.int64)
+
+
+def test_a_late_tpdo_of_the_missed_sync_does_not_complete_the_next_cycle(hw: Any) -> None:
+    hw.write(CMD)  # SYNC 1
+    feed(hw, reply_set(1, 100, without=3))  # node 3's TPDO is late
+    miss(hw)
+    hw.write(CMD)  # SYNC 2: the partial set of SYNC 1 is discarded
+    assert not hw._feedback_complete()
+    feed(hw, [tpdo(3, 100)])  # SYNC 1's late frame arrives after SYNC 2
+    # SYNC 2's set, node 3 last: without the bus-order rule the stale frame would
+    # complete the cycle before the fresh one arrives.
+    feed(hw, [tpdo(4, 200), tpdo(1, 200), tpdo(2, 200), tpdo(5, 200), tpdo(6, 200), *ft(2, 200)])
+    assert not hw._feedback_complete()
+    feed(hw, [tpdo(3, 200)])
+    fb = used(hw)
+    assert fb.position_counts.tolist() == [200] * 6 and int(fb.ft_counts[2]) == 200
+    assert hw.anomalies["missed_cycle"] == 1 and hw.anomalies["stale_feedback"] == 1
+
+
+def test_a_lost_tpdo_costs_one_missed_cycle(hw: Any) -> None:
+    hw.write(CMD)
+    feed(hw, reply_set(1, 100, without=4))  # node 4's TPDO is lost
+    miss(hw)
+    hw.write(CMD)
+    # Node 3 (not outstanding) first on can1: node 4's frame after it is SYNC 2's.
+    feed(hw, reply_set(2, 200))
+    assert used(hw).position_counts.tolist() == [200] * 6
+    assert hw.anomalies == {"missed_cycle": 1}
+
+
+def test_a_lost_first_tpdo_of_its_bus_costs_two_missed_cycles_never_a_stale_sample(hw: Any) -> None:
+    hw.write(CMD)
+    feed(hw, reply_set(1, 100, without=3))  # lost, and first on can1
+    miss(hw)
+    hw.write(CMD)
+    # Node 3's frame comes first on can1: SYNC 1's late one, or SYNC 2's? Not counted.
+    feed(hw, reply_set(2, 200))
+    assert not hw._feedback_complete()
+    miss(hw)
+    hw.write(CMD)  # SYNC 3: every TPDO of SYNC 2 was heard, nothing outstanding
+    feed(hw, reply_set(3, 300))
+    assert used(hw).position_counts.tolist() == [300] * 6
+    assert hw.anomalies == {"missed_cycle": 2}
+
+
+def test_a_whole_late_reply_set_is_discarded_by_the_sample_counter(hw: Any) -> None:
+    hw.write(CMD)
+    feed(hw, [tpdo(3, 100), tpdo(4, 100), tpdo(5, 100), tpdo(6, 100)])  # can0 and the F/T late
+    miss(hw)
+    hw.write(CMD)
+    feed(hw, [tpdo(1, 100), tpdo(2, 100), *ft(1, 100)])  # SYNC 1's rest: stale counter, dropped
+    assert hw.anomalies["stale_feedback"] == 1
+    feed(hw, reply_set(2, 200))
+    fb = used(hw)
+    assert fb.position_counts.tolist() == [200] * 6 and int(fb.ft_counts[2]) == 200
