@@ -240,8 +240,8 @@ class ControlLoop:
         finally:
             self.gc.release()
 
-    # long function: the cycle is the hot path, locals instead of attributes and one
-    # function on purpose (a split would add calls per cycle).
+    # The cycle is the hot path: locals instead of attributes, the missed cycle's path inline.
+    # long function: the hot path, one function on purpose (a split would add calls per cycle).
     def _run(self, n_cycles: int) -> LoopResult:
         hw, step, pacing, recorders, gc = self.hardware, self.step, self.pacing, self.recorders, self.gc
         progress = self.progress
