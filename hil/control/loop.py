@@ -13,7 +13,8 @@ A missed cycle (feedback still incomplete at the read's limit) has no control st
 last command is held (the next tick sends it again with the next SYNC), the recorders get
 `record_missed`, and the loop goes on to the next tick. `pacing.watchdog_cycles`
 consecutive missed cycles raise `SafetyStop` (lock-step: 1, the first incomplete read
-after `feedback_timeout_s`). Real time keeps the period: a read may wait up to the next
+after `feedback_timeout_s`); in real time also a missed cycle scheduled that many periods
+after the last cycle with complete feedback (skipped slots, a send that blocked). Real time keeps the period: a read may wait up to the next
 deadline (feedback after the due time is used and counted late), never longer, so SYNC
 goes out every period whatever the feedback did, as a CANopen master's does.
 
@@ -59,6 +60,7 @@ class Pacing(Protocol):
     mode: Mode
     timeout_text: str  # how long a read may wait, for the message of a timeout
     watchdog_cycles: int  # consecutive missed cycles that stop the run
+    watchdog_ns: int | None  # or this long since the last complete feedback's cycle (real time)
 
     def cycles(self, n_cycles: int) -> Iterator[CycleTiming]: ...
 
@@ -95,6 +97,7 @@ class LockStep:
         if watchdog_cycles < 1:
             raise ConfigError(f"watchdog_cycles = {watchdog_cycles}: must be >= 1")
         self.watchdog_cycles = watchdog_cycles
+        self.watchdog_ns: int | None = None
         self.timeout_ns = int(feedback_timeout_s * 1e9)
         self.timeout_text = f"{feedback_timeout_s} s"
         self.loop = FixedPeriodLoop(RtConfig(period_ns=period_ns, spin_margin_ns=0, pacing=False))
@@ -157,6 +160,8 @@ class RealTime:
         self.due_ns = rt.period_ns - rt.spin_margin_ns
         self.limit_ns = rt.period_ns  # the next deadline: SYNC k+1 is due then
         self.watchdog_cycles = watchdog_cycles
+        # On the deadline grid: skipped slots (overruns) or a blocked send count too.
+        self.watchdog_ns: int | None = rt.period_ns * watchdog_cycles
         self.timeout_text = f"{watchdog_cycles} cycles (watchdog)"
 
     def cycles(self, n_cycles: int) -> Iterator[CycleTiming]:
@@ -251,7 +256,8 @@ class ControlLoop:
         step.reset()
         cmd = np.zeros(6, np.int64)
         late = overruns = k = missed = run_missed = 0
-        watchdog = pacing.watchdog_cycles
+        watchdog, watchdog_ns = pacing.watchdog_cycles, pacing.watchdog_ns
+        last_ok_ns = 0  # scheduled time of the last cycle with complete feedback
         t_start = time.perf_counter()
         try:
             with gc:
@@ -268,7 +274,8 @@ class ControlLoop:
                             missed += 1
                             run_missed += 1
                             self.missed_done = missed
-                            if run_missed >= watchdog:
+                            if run_missed >= watchdog or (watchdog_ns is not None and timing.scheduled_ns
+                                                          - last_ok_ns >= watchdog_ns):
                                 raise SafetyStop(f"cycle {k}: feedback incomplete after "
                                                  f"{pacing.timeout_text} ({hw.missing()})")
                             pacing.missed(hw, cmd)
@@ -288,6 +295,7 @@ class ControlLoop:
                         if fb_ns > due:
                             is_late = True
                             late += 1
+                    last_ok_ns = timing.scheduled_ns
                     c0 = clock()
                     out = step(k, fb)
                     compute_ns = clock() - c0
