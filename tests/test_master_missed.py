@@ -140,3 +140,74 @@ def test_a_whole_late_reply_set_is_discarded_by_the_sample_counter(hw: Any) -> N
     feed(hw, reply_set(2, 200))
     fb = used(hw)
     assert fb.position_counts.tolist() == [200] * 6 and int(fb.ft_counts[2]) == 200
+
+
+# --- a silent peer: nothing at all of the reply by the deadline --------------------------
+
+
+@pytest.fixture
+def rt_hw(arm: Any) -> Iterator[tuple[Any, dict[str, can.BusABC]]]:
+    """The master as real time builds it (silent wait = the watchdog), and the drives' ends."""
+    from hil.options import RunOptions
+
+    sc = load_scenario("plane_4_1")
+    layout = load_layout("classical_3bus")
+    chans = {b.name: f"silent-{b.name}-{uuid.uuid4().hex}" for b in layout.buses}
+    buses = BusSet({n: can.Bus(interface="virtual", channel=c) for n, c in chans.items()})
+    peers: dict[str, can.BusABC] = {n: can.Bus(interface="virtual", channel=c) for n, c in chans.items()}
+    opts = RunOptions(heartbeat_ms=0, consumer_heartbeat_ms=0, mode="realtime", watchdog_cycles=400)
+    node = ControllerNode(sc, layout, buses, _Law(), SensorSuite.from_config(sc.sensors, arm), options=opts)
+    m: Any = node.hw
+    m._running, m._ft_expected, m._k = True, 0, 0
+    yield m, peers
+    for p in peers.values():
+        p.shutdown()
+    buses.close()
+
+
+def test_a_late_whole_reply_is_waited_for_not_missed(rt_hw: tuple[Any, dict[str, can.BusABC]]) -> None:
+    """A slow peer (not one frame by the deadline): the reply is this cycle's and is used;
+    no missed cycle, and no new SYNC pushed behind it."""
+    import threading
+
+    m, peers = rt_hw
+    m.write(CMD)  # SYNC 1
+    def answer() -> None:
+        time.sleep(0.02)  # 20 periods late
+        for bus, msg in reply_set(1, 100):
+            peers[bus].send(msg)
+    t = threading.Thread(target=answer)
+    t.start()
+    fb = m.read(time.monotonic_ns() + 1_000_000)  # the deadline: one period
+    t.join()
+    assert fb is not None and fb.position_counts.tolist() == [100] * 6
+    assert "missed_cycle" not in m.anomalies
+
+
+def test_a_peer_silent_for_the_watchdog_stops_the_run(rt_hw: tuple[Any, dict[str, can.BusABC]]) -> None:
+    from hil.errors import SafetyStop
+
+    m, _peers = rt_hw
+    m.write(CMD)
+    with pytest.raises(SafetyStop, match=r"cycle 1: feedback incomplete after 400 cycles \(watchdog\)"):
+        m.read(time.monotonic_ns() + 1_000_000)
+
+
+def test_a_partial_reply_is_missed_at_the_deadline_even_in_real_time(
+        rt_hw: tuple[Any, dict[str, can.BusABC]]) -> None:
+    """The peer is alive (part of the reply came): the deadline holds. Node 4's TPDO comes
+    50 periods late; a master that waited like for a silent peer would complete with it."""
+    import threading
+
+    m, peers = rt_hw
+    m.write(CMD)
+    feed(m, reply_set(1, 100, without=4))
+    def late() -> None:
+        time.sleep(0.05)
+        bus, msg = tpdo(4, 100)
+        peers[bus].send(msg)
+    t = threading.Thread(target=late)
+    t.start()
+    assert m.read(time.monotonic_ns() + 1_000_000) is None
+    t.join()
+    assert m.anomalies == {"missed_cycle": 1}

@@ -86,7 +86,8 @@ class CanopenMaster:
                  recorder: Recorder | None = None, feedback_timeout_s: float = 5.0,
                  boot_timeout_s: float = 30.0, sdo_timeout_s: float = 2.0,
                  heartbeat_ms: int = 0, consumer_heartbeat_ms: int = 0,
-                 eds_path: Path = EDS_PATH) -> None:
+                 eds_path: Path = EDS_PATH, silent_wait_ns: int = 0,
+                 silent_text: str = "") -> None:
         if not boot_timeout_s > 0:
             raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -98,6 +99,11 @@ class CanopenMaster:
         self.layout = layout
         self.buses = buses
         self.sensors = sensors
+        # Real time: a read that heard nothing at all of its cycle's reply by its deadline
+        # waits this much longer for it (a slow or stalled peer, not a lost frame), then
+        # stops the run with "feedback incomplete after {silent_text}".
+        self.silent_wait_ns = silent_wait_ns
+        self.silent_text = silent_text
         self.recorder = recorder
         self.feedback_timeout_s = feedback_timeout_s
         self.boot_timeout_s = boot_timeout_s
@@ -167,7 +173,15 @@ class CanopenMaster:
         bus or a drive raises `SafetyStop`."""
         self._k += 1
         k = self._k
-        if not self._wait_feedback(deadline_ns):
+        ok = self._wait_feedback(deadline_ns)
+        if not ok and self.silent_wait_ns > 0 and self._bus_fault is None and not self._heard_any():
+            # Not one frame of the reply: the peer is slow or stalled, not lossy. A new SYNC
+            # would only queue up behind it (a stalled plant would then run the backlog on
+            # held torque); wait for this reply instead, up to the watchdog.
+            ok = self._wait_feedback(deadline_ns + self.silent_wait_ns)
+            if not ok and self._bus_fault is None and not self._heard_any():
+                raise SafetyStop(f"cycle {k}: feedback incomplete after {self.silent_text} ({self.missing()})")
+        if not ok:
             if self._bus_fault is not None:
                 raise SafetyStop(f"cycle {k}: {self._bus_fault}")
             self._note("missed_cycle", f"cycle {k}: feedback incomplete at its deadline ({self.missing()})")
@@ -184,6 +198,10 @@ class CanopenMaster:
         if any(s != State.OPERATION_ENABLED for s in self._states):
             raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
         return fb
+
+    def _heard_any(self) -> bool:
+        """Some frame of this cycle's reply came (a TPDO or an F/T frame)."""
+        return bool(self._seen_this_cycle) or self.ft.heard
 
     def missing(self) -> str:
         return f"drives {[c.codec.feedback.complete for c in self.cycles]}, F/T {self.ft.complete}"

@@ -143,9 +143,13 @@ class RealTime:
     spin margin; feedback after that but before the next deadline is still this cycle's
     sample (the plant's time advances per SYNC): it is used and counted late. Feedback
     still incomplete at the next deadline makes the cycle missed: no step, the command is
-    held and SYNC k+1 goes out on its tick (the master discards the partial reply set);
-    `watchdog_cycles` consecutive missed cycles stop the run. The control law learns of
-    the gap from the next measurement's time (k * period), so it never computes on a
+    held and SYNC k+1 goes out on its tick (the master discards the partial reply set), so
+    one lost frame costs a cycle, not the run; `watchdog_cycles` consecutive missed cycles
+    stop the run. (A peer that sent nothing at all of the cycle's reply is not lossy but
+    slow or stalled: the CANopen master then waits for that reply up to the watchdog
+    instead, `hil.control.canopen_hw`, so a slow machine's late answers are used and a
+    stalled plant is not sent a backlog of SYNCs.) The control law learns
+    of the gap from the next measurement's time (k * period), so it never computes on a
     stale sample nor differences samples as if they were one period apart."""
 
     mode: Mode = "realtime"

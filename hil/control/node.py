@@ -84,12 +84,18 @@ class ControllerNode:
         wd = scenario.safety.watchdog_cycles if options.watchdog_cycles is None else options.watchdog_cycles
         # Without limits from the caller only the watchdog is armed (in-process tests).
         self.safety = safety or SafetyLimits(watchdog_cycles=wd)
+        watchdog = self.safety.watchdog_cycles
+        realtime = options.mode == "realtime"
         self.hw = CanopenMaster(
             layout, buses, sensors, recorder=recorder, feedback_timeout_s=options.feedback_timeout_s,
             boot_timeout_s=options.boot_timeout_s, sdo_timeout_s=options.sdo_timeout_s,
             heartbeat_ms=options.heartbeat_ms,
             consumer_heartbeat_ms=options.consumer_heartbeat_ms if options.heartbeat_ms > 0 else 0,
-            eds_path=EDS_PATH)
+            eds_path=EDS_PATH,
+            # Real time: a silent peer's reply is waited for up to the watchdog (the read's own
+            # deadline is one period; the watchdog counts from the cycle's tick).
+            silent_wait_ns=(watchdog - 1) * self.period_ns if realtime else 0,
+            silent_text=f"{watchdog} cycles (watchdog)")
         self.step = ControlStep(controller, sensors, self.period_ns,
                                 velocity_from_position=self.hw.velocity_from_position,
                                 safety=self.safety)

@@ -216,6 +216,11 @@ class FtDecoder:
     def complete(self) -> bool:
         return self._have == 3
 
+    @property
+    def heard(self) -> bool:
+        """Some frame of this cycle's reply came (complete or not)."""
+        return self._have != 0
+
     def on_frame(self, msg: can.Message) -> bool:
         can_id = msg.arbitration_id
         if can_id == self._id_a:
