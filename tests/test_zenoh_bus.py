@@ -4,8 +4,9 @@ the python-can entry point."""
 from __future__ import annotations
 
 import struct
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import pytest
@@ -332,3 +333,173 @@ def test_large_batches_are_split_into_samples_below_the_limit() -> None:
     chunks = zc._chunks([part] * n)
     assert len(chunks) >= 3 and sum(map(len, chunks)) == n
     assert all(zc.BATCH_HEADER.size + sum(map(len, c)) <= zc.MAX_SAMPLE_BYTES for c in chunks)
+
+
+# --------------------------------------------------------------------------- edge paths
+# Two buses of one key on one shared session deliver to each other (Locality.ANY, see
+# ZenohBus._declare_publisher): no network, no discovery wait. Delivery can still run on a
+# Zenoh thread after put() returned, so counters are awaited (`_until`), never assumed.
+
+
+@pytest.fixture
+def session() -> Iterator[zenoh.Session]:
+    s = zenoh.open(zenoh_config())  # no listener, no connection: this process only
+    yield s
+    s.close()
+
+
+def _until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def _m(can_id: int, **kw: object) -> can.Message:
+    return can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes([can_id & 0xFF]), **kw)
+
+
+def test_bad_options_are_refused_naming_the_option(session: zenoh.Session,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    with pytest.raises(ConfigError, match="needs a channel name"):
+        zb.ZenohBus("", session=session)
+    with pytest.raises(ConfigError, match=r"channel 'a//b': 'hil/can/a//b' is not a valid Zenoh key"):
+        zb.ZenohBus("a//b", session=session)
+    with pytest.raises(ConfigError, match="rx_queue_size must be > 0, got 0"):
+        zb.ZenohBus("q", session=session, rx_queue_size=0)
+    # Physical options pass silently (python-can's config hands them to every interface);
+    # anything else is named in a warning, not silently dropped.
+    with caplog.at_level("WARNING", logger="hil.transport.zenoh_bus"), \
+            zb.ZenohBus("opt", session=session, bitrate=500_000, sample_point=0.8, colour="red") as b:
+        assert b.bitrate == 500_000
+    warned = [r.getMessage() for r in caplog.records if "ignores options" in r.getMessage()]
+    assert warned == ["ZenohBus opt ignores options it does not know: ['colour']"]
+
+
+@pytest.mark.zenoh
+def test_a_closed_session_gives_clear_errors_not_hangs(session: zenoh.Session) -> None:
+    bus = zb.ZenohBus("gone", session=session)
+    session.close()
+    with pytest.raises(can.CanOperationError, match="hil/can/gone: put failed"):
+        bus.send(_m(1))
+    with pytest.raises(can.CanOperationError, match="hil/can/gone: put failed"):
+        bus.send_batch([_m(1), _m(2)])
+    assert bus.stats().tx_frames == 0  # nothing counted as sent that was not
+    bus.shutdown()  # undeclaring on a closed session is logged, not raised
+    with pytest.raises(can.CanInitializationError, match="could not declare hil/can/late"):
+        zb.ZenohBus("late", session=session)
+
+
+@pytest.mark.zenoh
+def test_send_after_shutdown_is_refused(session: zenoh.Session) -> None:
+    bus = zb.ZenohBus("shut", session=session)
+    bus.shutdown()
+    for call in (lambda: bus.send(_m(1)), lambda: bus.send_batch([_m(1), _m(2)]),
+                 lambda: bus.recv(0)):
+        with pytest.raises(can.CanOperationError, match="hil/can/shut is shut down"):
+            call()
+    bus.shutdown()  # a second shutdown is harmless
+
+
+@pytest.mark.zenoh
+def test_shutdown_wakes_a_reader_blocked_without_timeout(session: zenoh.Session) -> None:
+    bus = zb.ZenohBus("block", session=session)
+    result: list[BaseException | can.Message | None] = []
+    started = threading.Event()
+
+    def reader() -> None:
+        started.set()
+        try:
+            result.append(bus.recv(None))
+        except can.CanOperationError as exc:
+            result.append(exc)
+
+    t = threading.Thread(target=reader, daemon=True)
+    t.start()
+    assert started.wait(5)
+    bus.shutdown()
+    t.join(10)
+    assert not t.is_alive(), "a reader blocked in recv(None) was not woken by shutdown()"
+    assert len(result) == 1 and isinstance(result[0], can.CanOperationError)
+    assert "shut down" in str(result[0])
+
+
+@pytest.mark.zenoh
+def test_send_batch_edge_sizes_and_fd_policy(session: zenoh.Session) -> None:
+    with zb.ZenohBus("edge", session=session) as a, zb.ZenohBus("edge", session=session, fd=True) as b:
+        a.send_batch([])
+        assert a.stats().tx_frames == 0 and b.recv(0) is None
+        a.send_batch([_m(0x10)])  # one frame goes as a plain version-1 sample
+        got = b.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x10
+        fd = can.Message(arbitration_id=0x2A, is_extended_id=False, is_fd=True, data=bytes(12))
+        with pytest.raises(can.CanOperationError, match="fd=False; cannot send CAN FD frame 0x2a"):
+            a.send_batch([_m(0x11), fd])
+        assert a.stats().tx_frames == 1 and b.recv(0) is None  # the refused batch sent nothing
+
+
+@pytest.mark.zenoh
+def test_own_batches_on_a_shared_session_are_dropped_and_counted(session: zenoh.Session) -> None:
+    with zb.ZenohBus("own", session=session) as a, zb.ZenohBus("own", session=session) as b:
+        a.send_batch([_m(1), _m(2), _m(3)])
+        assert [m.arbitration_id for m in b.recv_batch(1.0)] == [1, 2, 3]
+        assert a.stats().rx_own_dropped == 3 and a.recv(0) is None
+
+
+@pytest.mark.zenoh
+def test_receive_own_messages_covers_batches(session: zenoh.Session) -> None:
+    with zb.ZenohBus("self", session=session, receive_own_messages=True) as a, \
+            zb.ZenohBus("self", session=session) as b:
+        t0 = time.time()
+        a.send_batch([_m(1), _m(2), _m(3)])
+        own = [a.recv(1.0) for _ in range(3)]
+        assert [m.arbitration_id if m else None for m in own] == [1, 2, 3]
+        assert all(m is not None and not m.is_rx and m.channel == "self" and t0 <= m.timestamp <= time.time()
+                   for m in own)
+        assert [m.arbitration_id for m in b.recv_batch(1.0)] == [1, 2, 3]  # and the peer got them
+
+
+@pytest.mark.zenoh
+def test_a_full_receive_queue_drops_and_counts_frames_keeping_the_first(session: zenoh.Session) -> None:
+    with zb.ZenohBus("full", session=session, rx_queue_size=2) as a, zb.ZenohBus("full", session=session) as b:
+        for i in range(5):
+            b.send(_m(0x100 + i))
+        assert _until(lambda: a.stats().rx_queue_full == 3)  # two samples fit, three frames dropped
+        b.send_batch([_m(0x200 + i) for i in range(4)])
+        assert _until(lambda: a.stats().rx_queue_full == 3 + 4)  # a dropped batch counts its frames
+        time.sleep(0.05)  # nothing more arrives (no frame counted twice)
+        assert a.stats().rx_queue_full == 7
+        assert [a.recv(0).arbitration_id for _ in range(2)] == [0x100, 0x101]  # type: ignore[union-attr]
+        assert a.recv(0) is None
+
+
+@pytest.mark.zenoh
+def test_own_frames_beyond_the_queue_bound_are_counted(session: zenoh.Session) -> None:
+    with zb.ZenohBus("ownfull", session=session, rx_queue_size=1, receive_own_messages=True) as a:
+        for i in range(3):
+            a.send(_m(i))
+        assert a.stats().rx_queue_full == 2 and a.stats().tx_frames == 3
+        got = a.recv(0)
+        assert got is not None and got.arbitration_id == 0 and a.recv(0) is None
+
+
+@pytest.mark.zenoh
+def test_recv_batch_applies_the_filters(session: zenoh.Session) -> None:
+    flt: list[can.typechecking.CanFilter] = [{"can_id": 0x100, "can_mask": 0x7FE}]  # 0x100, 0x101
+    with zb.ZenohBus("flt", session=session, can_filters=flt) as a, zb.ZenohBus("flt", session=session) as b:
+        b.send_batch([_m(0x100), _m(0x200), _m(0x101), _m(0x102)])
+        assert [m.arbitration_id for m in a.recv_batch(1.0)] == [0x100, 0x101]
+        assert a.stats().rx_frames == 2
+
+
+@pytest.mark.zenoh
+def test_a_lost_peer_clears_the_matching_status() -> None:
+    port = free_tcp_port()
+    with zb.ZenohBus("match", listen=[tcp_endpoint(port)]) as a:
+        b = zb.ZenohBus("match", connect=[tcp_endpoint(port)])
+        assert a.wait_for_peer(5)
+        b.shutdown()
+        # No subscriber left: wait_for_peer must say so (frames sent now would be lost).
+        assert _until(lambda: not a.wait_for_peer(0))
