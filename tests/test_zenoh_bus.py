@@ -462,6 +462,17 @@ def test_receive_own_messages_covers_batches(session: zenoh.Session) -> None:
 
 
 @pytest.mark.zenoh
+def test_own_batch_frames_keep_the_application_timestamp_with_preserve(session: zenoh.Session) -> None:
+    # preserve_timestamps: an own frame carries the timestamp that travelled, whether it was
+    # sent alone or in a batch (send() always did so).
+    with zb.ZenohBus("pts", session=session, receive_own_messages=True, preserve_timestamps=True) as a:
+        a.send(_m(1, timestamp=12.5))
+        a.send_batch([_m(2, timestamp=13.5), _m(3, timestamp=14.5)])
+        got = [a.recv(1.0) for _ in range(3)]
+        assert [(m.arbitration_id, m.timestamp) if m else None for m in got] == [(1, 12.5), (2, 13.5), (3, 14.5)]
+
+
+@pytest.mark.zenoh
 def test_a_full_receive_queue_drops_and_counts_frames_keeping_the_first(session: zenoh.Session) -> None:
     with zb.ZenohBus("full", session=session, rx_queue_size=2) as a, zb.ZenohBus("full", session=session) as b:
         for i in range(5):

@@ -458,7 +458,9 @@ class ZenohBus(BatchBus):  # the batch interface, declared (hil.transport.batch)
             for payload, _ in samples:
                 for own in self._codec.decode(payload):
                     own.is_rx = False
-                    own.timestamp = now_ns / 1e9
+                    # As send(): with preserve_timestamps the timestamp that travelled.
+                    own.timestamp = own.sender_timestamp_ns / 1e9 if self.preserve_timestamps \
+                        else now_ns / 1e9
                     own.channel = self.channel_name
                     self._enqueue(own)
 
