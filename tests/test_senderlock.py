@@ -1,16 +1,21 @@
 """The sender lock (hil/transport/senderlock.py) in the process, without a run: the first
 sender is the peer, a second sender's frame is refused, counted, reported once and stops
-the run, and frames without a sender id pass."""
+the run, frames without a sender id pass, and the batch interface reaches the bus below
+(`hil.transport.batch`: every wrapper must forward it)."""
 
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
 
 import can
 import pytest
 
 from hil.errors import SafetyStop
-from hil.transport.batch import BatchBus
+from hil.recording.reader import open_recording
+from hil.recording.recorder import Recorder
+from hil.transport.batch import BatchBus, recv_batch, send_batch, wait_for_peer
+from hil.transport.busset import BusSet
 from hil.transport.senderlock import SenderLock, StrangerFrame
 from hil.transport.zenoh_bus import ZenohMessage
 
@@ -91,3 +96,39 @@ def test_frames_without_a_sender_id_pass_and_pick_no_peer() -> None:
     assert lock.peer is None and lock.strangers == 0
     assert lock.recv(0) is None
     assert lock.name == "fake-inner" and lock.channel_info == "senderlock:fake-inner"  # named after inner
+
+
+def test_the_batch_interface_reaches_the_bus_below() -> None:
+    inner = Inner()
+    lock = SenderLock(inner, name="can0")
+    assert wait_for_peer(lock, 0.5) is False and inner.peer_waits == [0.5]
+    send_batch(lock, [can.Message(arbitration_id=i, is_extended_id=False) for i in (1, 2, 3)])
+    lock.send(can.Message(arbitration_id=4, is_extended_id=False))
+    assert inner.batches == [[1, 2, 3], [4]]  # one batch stays one batch
+    inner.rx.extend([_zm(0x181, PEER), _zm(0x182, PEER), _zm(0x183, PEER)])
+    assert [m.arbitration_id for m in recv_batch(lock, 0)] == [0x181, 0x182, 0x183]
+    # A stranger anywhere in what is ready stops the run; none of it is delivered.
+    inner.rx.extend([_zm(0x184, PEER), _zm(0x300, STRANGER)])
+    with pytest.raises(StrangerFrame, match="0x300"):
+        recv_batch(lock, 0)
+    assert lock.strangers == 1
+    lock.shutdown()
+    assert inner.closed
+
+
+def test_through_a_recorded_bus_set(tmp_path: Path) -> None:
+    """The stack the nodes use (BusSet -> RecordedBus -> SenderLock -> bus): the master's
+    wait for its peer and the cycle's batch go through to the bus at the bottom."""
+    path = tmp_path / "lock.mcap"
+    inner = Inner()
+    with Recorder(path) as rec:
+        buses = BusSet({"can0": SenderLock(inner, name="can0")}, recorder=rec, process="controller")
+        assert buses.wait_for_peer("can0", 0.25) is False and inner.peer_waits == [0.25]
+        buses.send_all("can0", [can.Message(arbitration_id=i, is_extended_id=False) for i in (5, 6)])
+        assert inner.batches == [[5, 6]]
+        inner.rx.extend([_zm(0x181, PEER), _zm(0x182, PEER)])
+        got = [buses.recv(0), buses.recv(0)]
+        assert [g[1].arbitration_id if g else None for g in got] == [0x181, 0x182]
+        buses.close()
+    frames = [(f.direction, f.msg.arbitration_id) for f in open_recording(path, strict=True).iter_frames()]
+    assert sorted(frames) == [("rx", 0x181), ("rx", 0x182), ("tx", 5), ("tx", 6)]

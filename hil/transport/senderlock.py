@@ -21,7 +21,7 @@ from collections.abc import Callable
 import can
 
 from hil.errors import SafetyStop
-from hil.transport.busset import send_batch
+from hil.transport.batch import BatchBus, recv_batch, send_batch, wait_for_peer
 from hil.transport.zenoh_bus import ZenohMessage
 
 log = logging.getLogger(__name__)
@@ -31,8 +31,13 @@ class StrangerFrame(SafetyStop):
     """A frame from a sender that is not the run's peer arrived (refused, never applied)."""
 
 
-class SenderLock(can.BusABC):
-    """A python-can bus passing frames of one sender only (see the module docstring)."""
+class SenderLock(BatchBus):
+    """A python-can bus passing frames of one sender only (see the module docstring).
+
+    It declares the batch interface (`hil.transport.batch`) and forwards it to `inner`, as
+    every wrapper must: undeclared, `wait_for_peer` returned at once without waiting for
+    Zenoh's discovery, and every batch went out frame by frame, one sample each.
+    """
 
     def __init__(self, inner: can.BusABC, *, name: str = "",
                  on_stranger: Callable[[int, can.Message], None] | None = None) -> None:
@@ -47,12 +52,29 @@ class SenderLock(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.inner.recv(timeout)
-        if msg is None or not isinstance(msg, ZenohMessage):
-            return msg, False
+        if msg is not None:
+            self._admit(msg)
+        return msg, False
+
+    def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        # Every frame is judged: the frames ready at once may come from several samples.
+        # A stranger among them stops the run before any of the batch is delivered.
+        msgs = recv_batch(self.inner, timeout)
+        for msg in msgs:
+            self._admit(msg)
+        return msgs
+
+    def wait_for_peer(self, timeout_s: float) -> bool:
+        return wait_for_peer(self.inner, timeout_s)
+
+    def _admit(self, msg: can.Message) -> None:
+        """Return if `msg` is the peer's (or carries no sender id); else count, report, raise."""
+        if not isinstance(msg, ZenohMessage):
+            return
         if self.peer is None:
             self.peer = msg.sender_id
         if msg.sender_id == self.peer:
-            return msg, False
+            return
         self.strangers += 1
         if msg.sender_id not in self._seen:
             self._seen.add(msg.sender_id)
