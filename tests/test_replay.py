@@ -1,10 +1,10 @@
 """`hil replay`: closed-loop regression check and frame playback, on a recorded Zenoh run.
 
 The check must say "identical" for a recording of this version, and for a tampered
-recording (one torque command frame changed) or a changed gain it must name the first
-divergent cycle exactly: the tampered cycle, or the first cycle where the two controllers'
-outputs on the same recorded feedback differ (computed here independently). Playback onto
-a python-can virtual bus must deliver the selected frames equal and in order.
+recording (one torque command frame, or one force reading the controller received,
+changed) it must name the tampered cycle exactly, known by construction; a changed gain
+must be a diff. Playback onto a python-can virtual bus must deliver the selected frames
+equal and in order.
 """
 
 from __future__ import annotations
@@ -172,38 +172,99 @@ def test_check_tampered_frame(zenoh_run: Path, tmp_path: Path, capsys: pytest.Ca
     assert d["first_cycle_nm"] is None  # the float outputs were not touched
 
 
+def _tamper_force(src: Path, dst: Path, bus: str, group: int, ft_b_id: int,
+                  delta_counts: int) -> tuple[int, int]:
+    """Copy `src` with Fz of the F/T answer the controller received in group `group` (the
+    first base+6 frame after that group's SYNC, the CAN FD command frame) changed by
+    `delta_counts`; returns (old, new) Fz counts. Groups are counted from the command
+    frames as sent, in time order, without the analysis code under test."""
+    from hil.fieldbus import pdo
+
+    with open(src, "rb") as f:
+        syncs = sorted(json.loads(m.data)["mono_ns"] for _s, ch, m in make_reader(f).iter_messages()
+                       if ch.topic == f"/can/{bus}/tx/controller" and json.loads(m.data)["can_id"] == pdo.FD_COMMAND_ID)
+    t_from, t_to = syncs[group], syncs[group + 1]
+    old_new: tuple[int, int] | None = None
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        w = Writer(out, compression=CompressionType.LZ4)
+        w.start()
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], dict(c.metadata))
+                for cid, c in summary.channels.items()}
+        for _s, ch, msg in reader.iter_messages(log_time_order=True):
+            data = msg.data
+            if ch.topic == f"/can/{bus}/rx/controller" and old_new is None:
+                d = json.loads(data)
+                if d["can_id"] == ft_b_id and t_from < d["mono_ns"] < t_to:
+                    raw = bytearray(d["data"])
+                    fz = int.from_bytes(raw[0:2], "big", signed=True)  # ATI layout: Fz first, big-endian
+                    raw[0:2] = (fz + delta_counts).to_bytes(2, "big", signed=True)
+                    d["data"] = list(raw)
+                    data = json.dumps(d).encode()
+                    old_new = (fz, fz + delta_counts)
+            w.add_message(cids[ch.id], msg.log_time, data, msg.publish_time, msg.sequence)
+        w.finish()
+    assert old_new is not None, f"no F/T answer between the SYNCs of groups {group} and {group + 1}"
+    return old_new
+
+
 @pytest.mark.slow
 @pytest.mark.zenoh
 @pytest.mark.fmu
-def test_check_changed_gain(zenoh_run: Path, tmp_path: Path) -> None:
-    from controller import make_controller
+def test_check_tampered_feedback_names_its_cycle(zenoh_run: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The recorded commands are left as they were; one force reading the controller got is
+    changed by 20 N. Command k depends on feedback 0..k only, so the replayed commands must
+    equal the recorded ones before the tampered cycle and differ at it: the first divergent
+    cycle is the tampered one, known by construction."""
     from hil.analysis.context import run_info
-    from hil.analysis.replay import replay_commands, velocity_from_position
     from hil.analysis.wirelog import control_view, wire_cycles
-    from hil.apps._common import load_arms
     from hil.recording import open_recording
-    from hil.scenario import parse_overrides
-    from hil.sensors import SensorSuite
 
     src = zenoh_run / "controller.mcap"
     r = open_recording(src)
-    outs = []
-    for ov in ([], ["controller.k_p=650"]):
-        info = run_info(r, parse_overrides(ov))
-        sc = info.scenario
-        assert sc is not None and info.layout is not None
-        view = control_view(wire_cycles(r, info.layout, "controller"))
-        arm, carm = load_arms(sc)
-        ctrl = make_controller("iftc", sc.controller, carm, sc.scenario.period_s)
-        outs.append(replay_commands(view, SensorSuite.from_config(sc.sensors, arm), ctrl, 1_000_000,
-                                    differentiate_position=velocity_from_position(info.layout))[0])
-    rows = np.nonzero(np.any(outs[0] != outs[1], axis=1))[0]
-    assert rows.size > 0
+    layout = run_info(r).layout
+    assert layout is not None
+    ft_bus = layout.ft_bus()
+    assert ft_bus is not None and ft_bus.fd_packed and ft_bus.ft_sensor is not None
+    ft = ft_bus.ft_sensor
+    # Feedback k is group first_group + k (hil.analysis.wirelog), the convention the
+    # tampered-command test above pins on the command side.
+    k0 = control_view(wire_cycles(r, layout, "controller")).first_group
+    old, new = _tamper_force(src, tmp_path / "force.mcap", ft_bus.name, k0 + TAMPER_CYCLE,
+                             ft.frame_ids[1], 20 * ft.counts_per_force)
+    assert new - old == 1000  # sensors.ft.counts_per_n = 50 in the run
+    json_out = tmp_path / "diff.json"
+    assert _replay([str(tmp_path / "force.mcap"), "--check", "--controller", "iftc", "-q",
+                    "--json", str(json_out)]) == 1
+    out = capsys.readouterr().out
+    assert f"first divergent cycle {TAMPER_CYCLE} (t = 0.150 s)" in out
+    d = json.loads(json_out.read_text())
+    assert d["first_cycle"] == TAMPER_CYCLE and d["first_cycle_nm"] == TAMPER_CYCLE
+    # The untampered recording replays identically: the divergence is the tampering's.
+    assert _replay([str(src), "--check", "--controller", "iftc", "-q"]) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_check_changed_gain(zenoh_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Which cycle a changed gain first shows in is a property of the law, not of the input;
+    # computing it here would rerun the CLI's own code (the exact cycle is pinned by the
+    # tampered-feedback test above). What must hold: a changed gain is a diff, never
+    # "identical", and the recording itself replays identically.
+    src = zenoh_run / "controller.mcap"
     json_out = tmp_path / "diff.json"
     assert _replay([str(src), "--check", "--controller", "iftc", "--set", "controller.k_p=650", "-q",
                     "--json", str(json_out)]) == 1
+    assert "DIFFERENT" in capsys.readouterr().out
     d = json.loads(json_out.read_text())
-    assert d["first_cycle"] == int(rows[0]) and d["cycles_differ"] == rows.size
+    assert d["identical"] is False and d["first_cycle"] is not None and d["cycles_differ"] >= 1
 
 
 @pytest.mark.slow
