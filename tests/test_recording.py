@@ -517,3 +517,62 @@ def test_recorder_counters_channel_checks_and_rare_records(tmp_path: Path) -> No
     r = open_recording(path, strict=True)
     assert len(list(r.iter_frames())) == 50
     assert [e.message for e in r.events() if e.kind == "note"] == ["a rare record among the frames"]
+
+
+def test_recorder_options_and_paths_are_refused_naming_them(tmp_path: Path) -> None:
+    from hil.errors import RecordingError
+    from hil.recording.recorder import RecorderConfig
+
+    with pytest.raises(ConfigError, match=r"live_port=70000: must be 1\.\.65535"):
+        RecorderConfig(live_port=70000)
+    with pytest.raises(ConfigError, match=r"Recorder: unknown option in \['chunk_bytes'\]"):
+        Recorder(tmp_path / "x.mcap", chunk_bytes=4096)
+    bad = tmp_path / "no-such-dir" / "r.mcap"
+    with pytest.raises(RecordingError, match=f"cannot create recording {bad}"):
+        Recorder(bad)
+
+
+def test_malformed_records_fail_in_the_caller_naming_the_topic(tmp_path: Path) -> None:
+    """A record of the wrong shape raises at the call (the writer process would only see
+    it later, far from its cause); the recording stays good."""
+    msg = can.Message(arbitration_id=1, is_extended_id=False)
+    with Recorder(tmp_path / "m.mcap") as rec:
+        ch = rec.frame_channel("can0", "rx", "controller")
+        with pytest.raises(ConfigError, match=r"frames\(\): 2 frames but 1 hw times"):
+            rec.frames(ch, [msg, msg], 0, T0_WALL, [5])
+        with pytest.raises(ConfigError, match="joint state on /js: 2 names, 2 positions, 1 velocities"):
+            rec.joint_state(JointState(0, T0_WALL, ("a", "b"), (0.0, 1.0), (0.0,), (0.0, 0.0)), topic="/js")
+        with pytest.raises(ConfigError, match="wrench on /w: 5 values, a wrench has 6"):
+            rec.wrench(Wrench(0, T0_WALL, "s", (0.0,) * 5), topic="/w")
+        with pytest.raises(ConfigError, match="frame transform on /tf: translation needs 3 values"):
+            rec.frame_transform("/tf", 0, T0_WALL, "world", "tool", (0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        layout = (("X", 6), ("X_c", 6), ("X_d", 6), ("F_d", 6))
+        with pytest.raises(ConfigError, match="packed task state on /ts: 16 bytes, the layout wants 192"):
+            rec.task_state_packed("/ts", 0, T0_WALL, 0, layout, np.zeros(2))
+        with pytest.raises(ConfigError, match=r"generic record on /g: unknown schema 'hil\.Nope'"):
+            rec.generic("/g", "hil.Nope", {}, T0_WALL)
+        assert rec.frame(ch, msg, 1, T0_WALL)
+    r = open_recording(tmp_path / "m.mcap", strict=True)
+    assert [f.mono_ns for f in r.iter_frames()] == [1]
+
+
+def test_a_dead_writer_is_reported_and_records_are_dropped_not_blocking(tmp_path: Path) -> None:
+    from hil.errors import RecordingError
+
+    path = tmp_path / "dead.mcap"
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+    rec = Recorder(path, ship_interval_ms=5)
+    ch = rec.frame_channel("can0", "rx", "controller")
+    os.kill(rec._proc.pid, signal.SIGKILL)
+    rec._proc.wait()
+    deadline = time.monotonic() + 30  # the next ship finds the pipe broken (a bound on a hang)
+    while rec.error is None and time.monotonic() < deadline:
+        rec.frame(ch, msg, 0, T0_WALL)
+        time.sleep(0.01)
+    assert isinstance(rec.error, RecordingError) and "is gone" in str(rec.error)
+    before = rec.dropped
+    assert rec.frame(ch, msg, 1, T0_WALL) is False  # refused at once, counted
+    assert rec.event("e", "after the failure") is False and rec.dropped == before + 2
+    with pytest.raises(RecordingError, match=f"recording {path} failed: .*recover the readable part"):
+        rec.close()
+    rec.close()  # closing again does not raise twice
