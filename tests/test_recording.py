@@ -556,6 +556,19 @@ def test_malformed_records_fail_in_the_caller_naming_the_topic(tmp_path: Path) -
     assert [f.mono_ns for f in r.iter_frames()] == [1]
 
 
+def test_a_record_marshal_cannot_encode_goes_through_pickle(tmp_path: Path) -> None:
+    # numpy float64 is a float, and supports the buffer protocol: marshal writes it as bytes
+    # without complaint. A task state's values often are numpy scalars; they must arrive
+    # as their values (and the writer must not fail on them).
+    path = tmp_path / "p.mcap"
+    v6 = tuple(np.float64(i) for i in range(6))
+    with Recorder(path) as rec:
+        assert rec.task_state(TaskState(1, T0_WALL, 7, v6, v6, v6, v6, {"k": (np.float64(2.5),)}))
+    r = open_recording(path, strict=True)
+    (ts,) = list(r.iter_records(S.TASK_STATE))
+    assert ts.cycle == 7 and tuple(ts.X) == tuple(range(6)) and dict(ts.internals) == {"k": [2.5]}
+
+
 def test_a_dead_writer_is_reported_and_records_are_dropped_not_blocking(tmp_path: Path) -> None:
     from hil.errors import RecordingError
 

@@ -342,6 +342,11 @@ class Recorder:
         """A rare record (event, generic, declaration) as a marshal / pickle blob."""
         try:
             blob = marshal.dumps(item)
+            # marshal writes any buffer object (a numpy scalar) as bytes without complaint;
+            # the writer then failed on them and the recording with it. Only a round trip
+            # shows it; rare records, so the microseconds do not matter.
+            if marshal.loads(blob) != item:
+                raise ValueError("marshal changed the record")
             codec = W.CODEC_MARSHAL
         except ValueError:
             blob = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
