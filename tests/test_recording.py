@@ -566,7 +566,7 @@ def test_a_record_marshal_cannot_encode_goes_through_pickle(tmp_path: Path) -> N
         assert rec.task_state(TaskState(1, T0_WALL, 7, v6, v6, v6, v6, {"k": (np.float64(2.5),)}))
     r = open_recording(path, strict=True)
     (ts,) = list(r.iter_records(S.TASK_STATE))
-    assert ts.cycle == 7 and tuple(ts.X) == tuple(range(6)) and dict(ts.internals) == {"k": [2.5]}
+    assert ts.cycle == 7 and tuple(ts.X) == tuple(range(6)) and dict(ts.internals) == {"k": (2.5,)}
 
 
 def test_a_dead_writer_is_reported_and_records_are_dropped_not_blocking(tmp_path: Path) -> None:
