@@ -543,7 +543,7 @@ def test_malformed_records_fail_in_the_caller_naming_the_topic(tmp_path: Path) -
         with pytest.raises(ConfigError, match="joint state on /js: 2 names, 2 positions, 1 velocities"):
             rec.joint_state(JointState(0, T0_WALL, ("a", "b"), (0.0, 1.0), (0.0,), (0.0, 0.0)), topic="/js")
         with pytest.raises(ConfigError, match="wrench on /w: 5 values, a wrench has 6"):
-            rec.wrench(Wrench(0, T0_WALL, "s", (0.0,) * 5), topic="/w")
+            rec.wrench(Wrench(0, T0_WALL, "s", (0.0,) * 5), topic="/w")  # type: ignore[arg-type]
         with pytest.raises(ConfigError, match="frame transform on /tf: translation needs 3 values"):
             rec.frame_transform("/tf", 0, T0_WALL, "world", "tool", (0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         layout = (("X", 6), ("X_c", 6), ("X_d", 6), ("F_d", 6))

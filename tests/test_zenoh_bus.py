@@ -357,8 +357,9 @@ def _until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     return True
 
 
-def _m(can_id: int, **kw: object) -> can.Message:
-    return can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes([can_id & 0xFF]), **kw)
+def _m(can_id: int, timestamp: float = 0.0) -> can.Message:
+    return can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=False,
+                       data=bytes([can_id & 0xFF]))
 
 
 def test_bad_options_are_refused_naming_the_option(session: zenoh.Session,
