@@ -32,8 +32,12 @@ class StrangerFrame(SafetyStop):
 
 
 class SenderLock(BatchBus):
-    """A python-can bus passing frames of one sender only (see the module docstring). The
-    batch interface and the peer wait are forwarded to `inner`, every frame of a batch checked."""
+    """A python-can bus passing frames of one sender only (see the module docstring).
+
+    It declares the batch interface (`hil.transport.batch`) and forwards it to `inner`, as
+    every wrapper must: undeclared, `wait_for_peer` returned at once without waiting for
+    Zenoh's discovery, and every batch went out frame by frame, one sample each.
+    """
 
     def __init__(self, inner: can.BusABC, *, name: str = "",
                  on_stranger: Callable[[int, can.Message], None] | None = None) -> None:
@@ -49,20 +53,22 @@ class SenderLock(BatchBus):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.inner.recv(timeout)
         if msg is not None:
-            self._check(msg)
+            self._admit(msg)
         return msg, False
 
     def recv_batch(self, timeout: float | None) -> list[can.Message]:
+        # Every frame is judged: the frames ready at once may come from several samples.
+        # A stranger among them stops the run before any of the batch is delivered.
         msgs = recv_batch(self.inner, timeout)
         for msg in msgs:
-            self._check(msg)
+            self._admit(msg)
         return msgs
 
     def wait_for_peer(self, timeout_s: float) -> bool:
         return wait_for_peer(self.inner, timeout_s)
 
-    def _check(self, msg: can.Message) -> None:
-        """Pass a frame of the run's peer (the first sender seen); refuse any other."""
+    def _admit(self, msg: can.Message) -> None:
+        """Return if `msg` is the peer's (or carries no sender id); else count, report, raise."""
         if not isinstance(msg, ZenohMessage):
             return
         if self.peer is None:
