@@ -188,3 +188,25 @@ def test_the_velocity_from_positions_divides_by_the_elapsed_periods() -> None:
     assert (t2, t5, t6) == (2 * P, 5 * P, 6 * P)
     np.testing.assert_array_equal(dq5, (q[5] - q[2]) / (3 * P * 1e-9))
     np.testing.assert_array_equal(dq6, (q[6] - q[5]) / (P * 1e-9))
+
+
+def test_real_time_records_a_cycle_once_its_command_is_out() -> None:
+    """The recording of cycle k runs after the next tick sent cycle k's command, so it sits
+    in the next round trip's wait, not between the feedback and the deadline."""
+    _clock, hw, law, pacing, step = _setup({})
+
+    class WhenRecorded(Keep):
+        def __init__(self) -> None:
+            super().__init__()
+            self.writes_at_record: list[int] = []
+
+        def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None:
+            super().record(k, fb, out, cycle)
+            self.writes_at_record.append(len(hw.writes))
+
+    keep = WhenRecorded()
+    ControlLoop(hw, step, pacing, recorders=(keep,), gc=GcPause(enabled=False)).run(6)
+    assert keep.done == list(range(6))
+    # writes[i] is tick i+1 carrying cycle i's command: cycle k is recorded after it.
+    assert keep.writes_at_record == [k + 1 for k in range(6)]
+    assert [w[1] for w in hw.writes] == [0, 1, 2, 3, 4, 5]

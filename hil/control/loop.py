@@ -6,7 +6,8 @@
                fb = hardware.read(limit)        # None: cycle k is missed (below)
         out = step(k, fb)                       # hil.control.step.ControlStep
         pacing.after_step(hw, out.cmd_wire)     # lock-step: the command goes out at once
-        recorders: record(k, fb, out, timing)   # off the round trip in lock-step
+        recorders: record(k, fb, out, timing)   # once cycle k's command is out (real time:
+                                                # after the next tick's write)
     pacing.finish(hw, cmd); hardware.stop(None) # any error: hardware.stop(reason), re-raised
 
 A missed cycle (feedback still incomplete at the read's limit) has no control step: the
@@ -59,6 +60,7 @@ class Pacing(Protocol):
 
     mode: Mode
     timeout_text: str  # how long a read may wait, for the message of a timeout
+    writes_after_step: bool  # the command goes out in after_step (else on the next tick)
     watchdog_cycles: int  # consecutive missed cycles that stop the run
     watchdog_ns: int | None  # or this long since the last complete feedback's cycle (real time)
 
@@ -89,6 +91,7 @@ class LockStep:
     passes more, its hardware reports those cycles missed at once."""
 
     mode: Mode = "lockstep"
+    writes_after_step = True
 
     def __init__(self, period_ns: int, feedback_timeout_s: float = 5.0, *,
                  watchdog_cycles: int = 1) -> None:
@@ -153,6 +156,7 @@ class RealTime:
     stale sample nor differences samples as if they were one period apart."""
 
     mode: Mode = "realtime"
+    writes_after_step = False
 
     def __init__(self, rt: RtConfig, watchdog_cycles: int, *,
                  clock: Callable[[], int] | None = None,
@@ -262,6 +266,11 @@ class ControlLoop:
         late = overruns = k = missed = run_missed = 0
         watchdog, watchdog_ns = pacing.watchdog_cycles, pacing.watchdog_ns
         last_ok_ns = 0  # scheduled time of the last cycle with complete feedback
+        # A cycle is recorded right after its command went out: lock-step writes it after the
+        # step, real time on the next tick, so there the recording runs during the next
+        # round trip's wait instead of between the feedback and the deadline.
+        record_now = pacing.writes_after_step
+        held: tuple[int, DriveFeedback, StepOutput, ControllerCycle] | None = None
         t_start = time.perf_counter()
         try:
             with gc:
@@ -271,6 +280,10 @@ class ControlLoop:
                     is_late = False
                     if k > 0:
                         pacing.before_read(hw, cmd)
+                        if held is not None:
+                            for r in recorders:
+                                r.record(*held)
+                            held = None
                         due, limit = pacing.read_window(timing)
                         got = hw.read(limit)
                         if got is None:
@@ -311,8 +324,11 @@ class ControlLoop:
                     if recorders:
                         cycle = ControllerCycle(k, timing.scheduled_ns, woke, compute_ns, fb_ns,
                                                 timing.overrun, overruns, 0, 1 if is_late else 0)
-                        for r in recorders:
-                            r.record(k, fb, out, cycle)
+                        if record_now:
+                            for r in recorders:
+                                r.record(k, fb, out, cycle)
+                        else:
+                            held = (k, fb, out, cycle)
                     self.cycles_done = k + 1
                     self.late_done = late
                     self.overruns_done = overruns
@@ -320,8 +336,15 @@ class ControlLoop:
                     if progress is not None and (k + 1) % every == 0:
                         progress(k + 1, n_cycles)
                 pacing.finish(hw, cmd)
+                if held is not None:
+                    for r in recorders:
+                        r.record(*held)
+                    held = None
         except BaseException as exc:
             hw.stop(f"{type(exc).__name__}: {exc}")
+            if held is not None:  # the last computed cycle, after the safe stop went out
+                for r in recorders:
+                    r.record(*held)
             raise
         wall = time.perf_counter() - t_start
         hw.stop(None)
