@@ -193,7 +193,7 @@ def test_the_velocity_from_positions_divides_by_the_elapsed_periods() -> None:
 def test_real_time_records_a_cycle_once_its_command_is_out() -> None:
     """The recording of cycle k runs after the next tick sent cycle k's command, so it sits
     in the next round trip's wait, not between the feedback and the deadline."""
-    _clock, hw, law, pacing, step = _setup({})
+    _clock, hw, _law, pacing, step = _setup({})
 
     class WhenRecorded(Keep):
         def __init__(self) -> None:
