@@ -96,17 +96,10 @@ class CanopenMaster:
         ft_bus = layout.ft_bus()
         if ft_bus is None or ft_bus.ft_sensor is None:
             raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
-        self.layout = layout
-        self.buses = buses
-        self.sensors = sensors
-        # Real time: a read that heard nothing at all of its cycle's reply by its deadline
-        # waits this much longer for it (a slow or stalled peer, not a lost frame), then
-        # stops the run with "feedback incomplete after {silent_text}".
-        self.silent_wait_ns = silent_wait_ns
-        self.silent_text = silent_text
-        self.recorder = recorder
-        self.feedback_timeout_s = feedback_timeout_s
-        self.boot_timeout_s = boot_timeout_s
+        self.layout, self.buses, self.sensors, self.recorder = layout, buses, sensors, recorder
+        # Real time: a silent peer's reply is waited for this much longer (see `read`).
+        self.silent_wait_ns, self.silent_text = silent_wait_ns, silent_text
+        self.feedback_timeout_s, self.boot_timeout_s = feedback_timeout_s, boot_timeout_s
         self.eds_path = eds_path
         # CANopen heartbeat of the master (node MASTER_NODE_ID): the drives consume it
         # (0x1016, written at set-up) and fault if it stops, e.g. when this process dies.
@@ -170,7 +163,10 @@ class CanopenMaster:
 
     def read(self, deadline_ns: int) -> DriveFeedback | None:
         """The next cycle's feedback, None when incomplete at `deadline_ns`; a fault of the
-        bus or a drive raises `SafetyStop`."""
+        bus or a drive raises `SafetyStop`. With `silent_wait_ns`, a read that heard nothing
+        at all of its reply by `deadline_ns` waits that much longer for it (a slow or stalled
+        peer, not a lost frame), then raises `SafetyStop` ("feedback incomplete after
+        {silent_text}")."""
         self._k += 1
         k = self._k
         ok = self._wait_feedback(deadline_ns)

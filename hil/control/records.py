@@ -12,7 +12,7 @@ import numpy as np
 
 from hil.control.step import StepOutput
 from hil.recording.recorder import Recorder
-from hil.recording.schemas import ControllerCycle, JointState, Wrench
+from hil.recording.schemas import ControllerCycle
 from hil.sensors import DriveFeedback
 from hil.types import ControllerLike
 
@@ -29,27 +29,41 @@ class McapCycles:
         self.record_internals = record_internals
         self._task_keys: tuple[str, ...] = ()
         self._task_layout: tuple[tuple[str, int], ...] = ()
+        self._task_flat = np.zeros(0)
+        self._task_1d = False
+        # The joint state (q, dq, commanded torque) and the wrench as packed float64 buffers
+        # (`Recorder.vec_packed`): no JointState / Wrench objects and tuples per cycle.
+        self._js_topic = recorder.joint_state_topic("/controller/joint_state", JOINT_NAMES)
+        self._w_topic = recorder.wrench_topic("/controller/wrench_measured", "sensor")
+        self._js_buf = np.zeros(18)
 
     def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None:
         rec = self.rec
-        meas, u = out.meas, out.u_nm
+        meas = out.meas
         wall = time.time_ns()
         mono = time.monotonic_ns()
         rec.controller_cycle(cycle, wall_ns=wall)
-        rec.joint_state(JointState(mono, wall, JOINT_NAMES, tuple(meas.q_rad.tolist()),
-                                   tuple(meas.dq_rad_s.tolist()), tuple(u.tolist())),
-                        topic="/controller/joint_state")
-        rec.wrench(Wrench(mono, wall, "sensor", tuple(meas.wrench_S.tolist())),
-                   topic="/controller/wrench_measured")
+        js = self._js_buf
+        js[0:6] = meas.q_rad
+        js[6:12] = meas.dq_rad_s
+        js[12:18] = out.u_nm
+        rec.vec_packed(self._js_topic, mono, wall, js)
+        rec.vec_packed(self._w_topic, mono, wall, np.ascontiguousarray(meas.wrench_S, dtype=np.float64))
         if self.record_internals:
             ints = self.controller.internals()
             keys = tuple(ints)
             if keys != self._task_keys:
                 self._task_keys = keys
                 self._task_layout = tuple((key, int(np.size(v))) for key, v in ints.items())
+                self._task_flat = np.zeros(sum(n for _, n in self._task_layout))
+                self._task_1d = all(np.ndim(v) == 1 for v in ints.values())
             # One float64 buffer, copied into the recorder's ring; the writer process splits
-            # it into the TaskState.
-            flat = np.concatenate([np.ravel(v) for v in ints.values()]).astype(np.float64, copy=False)
+            # it into the TaskState. 1-D entries (the laws' own) go in by one concatenate.
+            flat = self._task_flat
+            if self._task_1d:
+                np.concatenate(tuple(ints.values()), out=flat)
+            else:
+                flat[:] = np.concatenate([np.ravel(v) for v in ints.values()])
             rec.task_state_packed("/controller/task_state", mono, wall, k, self._task_layout, flat)
 
     def record_missed(self, k: int, cycle: ControllerCycle) -> None:
