@@ -33,8 +33,9 @@ class McapCycles:
         self._task_1d = False
         # The joint state (q, dq, commanded torque) and the wrench as packed float64 buffers
         # (`Recorder.vec_packed`): no JointState / Wrench objects and tuples per cycle.
-        self._js_topic = recorder.joint_state_topic("/controller/joint_state", JOINT_NAMES)
-        self._w_topic = recorder.wrench_topic("/controller/wrench_measured", "sensor")
+        # Declared at the first cycle: a node built only for its set-up records no cycle.
+        self._js_topic: int | None = None
+        self._w_topic = 0
         self._js_buf = np.zeros(18)
 
     def record(self, k: int, fb: DriveFeedback, out: StepOutput, cycle: ControllerCycle) -> None:
@@ -43,6 +44,9 @@ class McapCycles:
         wall = time.time_ns()
         mono = time.monotonic_ns()
         rec.controller_cycle(cycle, wall_ns=wall)
+        if self._js_topic is None:
+            self._js_topic = rec.joint_state_topic("/controller/joint_state", JOINT_NAMES)
+            self._w_topic = rec.wrench_topic("/controller/wrench_measured", "sensor")
         js = self._js_buf
         js[0:6] = meas.q_rad
         js[6:12] = meas.dq_rad_s
