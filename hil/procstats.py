@@ -192,16 +192,18 @@ class RssSampler:
         return self
 
     def stop(self) -> None:
-        """End the sampling thread with one last sample: a run shorter than the interval
-        still has a start and an end to fit its growth over."""
+        """End the sampling thread. A run shorter than the interval gets one last sample, so
+        it still has a start and an end to fit over; a longer one does not (stop() comes
+        after the run's summary was built, whose arrays would read as growth)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-            try:
-                self.sample()
-            except OSError:
-                log.debug("RssSampler: process gone, no final sample")
+            if self._n < 2:
+                try:
+                    self.sample()
+                except OSError:
+                    log.debug("RssSampler: process gone, no final sample")
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of (t_ns, rss_kib) of the retained samples."""
