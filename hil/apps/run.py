@@ -373,9 +373,15 @@ def _supervise(args: argparse.Namespace, sc: Any, out: Path, run_dir: Path,
     exe = [sys.executable, "-m", "hil.cli"]
     logs = {name: out / f"{name}.log" for name in ("plant", "controller")}
     signalled: list[int] = []
+    procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def on_signal(signum: int, _frame: object) -> None:
         signalled.append(signum)  # the loop below stops the children in order
+        # The controller's safe stop (its SIGTERM handler) starts now, not at the loop's next
+        # poll (up to POLL_S = 20 ms later: the quick stop's 10 ms goal was then missed).
+        c = procs.get("controller")
+        if c is not None and c.poll() is None:
+            c.send_signal(signal.SIGTERM)
 
     # Lock-step only: a real-time run schedules its own loop (`--fifo`, after the transport's
     # threads exist); inherited SCHED_FIFO made Zenoh's threads starve the loop there.
@@ -391,7 +397,6 @@ def _supervise(args: argparse.Namespace, sc: Any, out: Path, run_dir: Path,
     # finally below still stop the children.
     in_main = threading.current_thread() is threading.main_thread()
     old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS} if in_main else {}
-    procs: dict[str, subprocess.Popen[bytes]] = {}
     failed: str | None = None  # the process that failed first
     t_start = time.monotonic()
     me = os.getpid()
