@@ -211,3 +211,62 @@ def test_a_partial_reply_is_missed_at_the_deadline_even_in_real_time(
     assert m.read(time.monotonic_ns() + 1_000_000) is None
     t.join()
     assert m.anomalies == {"missed_cycle": 1}
+
+
+# --- a corrupt F/T sample counter (found by the 10-minute soak) ----------------------------
+
+
+def test_a_corrupt_counter_ahead_is_used_once_and_never_resyncs(hw: Any) -> None:
+    """One set whose counter reads ahead (a flipped bit, not skipped SYNCs) is this cycle's;
+    the next, normal sets stay current. Resyncing on it made every later set read as stale
+    (the soak stopped on the watchdog 50 cycles later)."""
+    hw.write(CMD)  # SYNC 1
+    feed(hw, reply_set(1 + 40, 100))  # counter corrupted: 41 instead of 1
+    assert used(hw).position_counts.tolist() == [100] * 6
+    for k in (2, 3, 4):
+        hw.write(CMD)
+        feed(hw, reply_set(k, 100 * k))
+        assert used(hw).position_counts.tolist() == [100 * k] * 6
+    assert "stale_feedback" not in hw.anomalies and hw.anomalies["sample_counter_jump"] == 1
+
+
+def test_skipped_syncs_resync_on_the_second_set(hw: Any) -> None:
+    """A sensor that really skipped (SYNCs lost on its way): two consecutive sets agree on
+    the jump; the first is used, the second resyncs, the third is current."""
+    hw.write(CMD)  # SYNC 1, but the sensor counts 6
+    feed(hw, reply_set(6, 100))
+    assert used(hw) is not None
+    hw.write(CMD)  # expected 2; the sensor's next is 7: the jump confirmed
+    feed(hw, reply_set(7, 200))
+    assert used(hw).position_counts.tolist() == [200] * 6
+    hw.write(CMD)
+    feed(hw, reply_set(8, 300))
+    assert used(hw).position_counts.tolist() == [300] * 6
+    assert "stale_feedback" not in hw.anomalies
+
+
+def test_a_corrupt_counter_behind_misses_one_cycle_at_the_deadline(
+        rt_hw: tuple[Any, dict[str, can.BusABC]]) -> None:
+    """A set whose counter reads behind is discarded as stale; the peer is alive, so the
+    cycle is missed at its deadline (not waited for as a silent peer's, which ended the
+    run). It cannot be told from a really late set, so the next cycle is judged by the bus
+    order as after any miss (its TPDOs were all outstanding: missed too); the one after is
+    current."""
+    from hil.errors import SafetyStop
+
+    m, _peers = rt_hw
+    m.write(CMD)  # SYNC 1
+    feed(m, reply_set((1 - 0x100) & 0xFFFF, 100))  # counter corrupted far behind
+    assert m.anomalies["stale_feedback"] == 1
+    try:
+        got = m.read(time.monotonic_ns() + 1_000_000)
+    except SafetyStop as exc:  # the silent peer's wait: what this must not be
+        raise AssertionError(f"a live peer's discarded set was waited for: {exc}") from exc
+    assert got is None and m.anomalies["missed_cycle"] == 1
+    m.write(CMD)  # SYNC 2
+    feed(m, reply_set(2, 200))
+    assert m.read(time.monotonic_ns() + 1_000_000) is None
+    m.write(CMD)  # SYNC 3
+    feed(m, reply_set(3, 300))
+    fb = m.read(time.monotonic_ns() + 10**9)
+    assert fb is not None and fb.position_counts.tolist() == [300] * 6

@@ -1,6 +1,6 @@
 """Mutation check of the controller's safety limits: every flipped comparison must fail a test.
 
-Finds `class SafetyLimits` under hil/ (hil/control/node.py today), and for every comparison
+Finds `class SafetyLimits` under hil/ (hil/control/safety.py today), and for every comparison
 operator inside it makes one mutant per flip: its negation (`>` -> `<=`, `is not` -> `is`,
 ...) and its boundary twin (`>` -> `>=`, `<` -> `<=`, and back). Each mutant is a copy of
 hil/ with that one operator changed, put first on PYTHONPATH, and the safety tests

@@ -340,8 +340,8 @@ def _progress(log: Path) -> tuple[int, int]:
 
 
 class FaultNotInjected(HilError):
-    """The run ended (or timed out) before its fault was injected: a false trip or a stall,
-    repeated by `run_case` like a spurious safe stop."""
+    """The run ended (or timed out) before its fault was injected: a false trip or a stall;
+    `run_case` makes it a failing row (never repeated)."""
 
 
 def run_process_fault(case: FaultCase, out: Path, *, duration_s: float = 3.0,
@@ -1094,15 +1094,15 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
                   "than the run's peer; the plant's recording holds every frame it received.", ""]
     parts += ["## Soak", ""]
     if soak_result is not None:
-        parts += [f"One short soak (`python tools/reliability.py --soak {soak_result.minutes:g}`):",
+        parts += [f"One soak (`python tools/reliability.py --soak {soak_result.minutes:g}`):",
                   "", soak_result.markdown(), ""]
         if soak_result.returncode != 0 and soak_result.faults_injected:
-            parts += [f"The soak did not complete (exit {soak_result.returncode}): it stopped "
-                      "safely after an injected fault (the plan allows it), but the stop came "
-                      "50 cycles after a single dropped TPDO: in real-time mode no cycle after "
-                      "the drop had complete feedback until the watchdog's limit, i.e. one lost "
-                      "frame is not recovered (`hil/control/node.py`, reported, not fixed here). "
-                      "The counts above are of the part that ran.", ""]
+            injected = ", ".join(f"{k} {v}" for k, v in sorted(soak_result.faults_injected.items()))
+            parts += [f"The soak did not run its full {soak_result.minutes:g} min (exit "
+                      f"{soak_result.returncode}): it stopped safely at cycle "
+                      f"{soak_result.cycles} after the plan had injected {injected}; the stop: "
+                      f"{soak_result.stop_reason or soak_result.message}. The counts above are of "
+                      "the part that ran.", ""]
         elif soak_result.returncode != 0:
             parts += [f"The soak did not complete (exit {soak_result.returncode}) before any "
                       "fault was injected: real-time mode on this machine, shared with other "

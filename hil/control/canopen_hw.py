@@ -117,9 +117,7 @@ class CanopenMaster:
         self.all_nodes = tuple(n for b in layout.buses for n in b.node_ids)
         self.drive_infos: dict[int, DriveInfo] = {}
         self._cws: dict[str, list[int]] = {c.name: [0] * len(c.node_ids) for c in self.cycles}
-        self._pos = np.zeros(6, np.int64)
-        self._vel = np.zeros(6, np.int64)
-        self._tq = np.zeros(6, np.int64)
+        self._pos, self._vel, self._tq = (np.zeros(6, np.int64) for _ in range(3))
         self._states: list[State] = [State.NOT_READY_TO_SWITCH_ON] * 6
         self._emcy: list[pdo.Emcy] = []
         self.velocity_from_position = velocity_from_position(layout)
@@ -136,6 +134,8 @@ class CanopenMaster:
         self._running = False  # control cycles under way (node guarding armed)
         self._node_set = frozenset(self.all_nodes)
         self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
+        self._ft_jump: int | None = None  # a counter ahead of the expected one, not yet confirmed
+        self._heard_stale = False  # this cycle discarded a stale reply set (the peer is alive)
         self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
         self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID,
@@ -197,7 +197,7 @@ class CanopenMaster:
 
     def _heard_any(self) -> bool:
         """Some frame of this cycle's reply came (a TPDO or an F/T frame)."""
-        return bool(self._seen_this_cycle) or self.ft.heard
+        return bool(self._seen_this_cycle) or self.ft.heard or self._heard_stale
 
     def missing(self) -> str:
         return f"drives {[c.codec.feedback.complete for c in self.cycles]}, F/T {self.ft.complete}"
@@ -296,6 +296,7 @@ class CanopenMaster:
         self.ft.reset()
         self._seen_this_cycle.clear()
         self._unconfirmed.clear()
+        self._heard_stale = False
         self._suspect, self._outstanding = self._outstanding, {}
         if self._ft_expected is not None:
             self._ft_expected = (self._ft_expected + 1) & 0xFFFF
@@ -382,11 +383,26 @@ class CanopenMaster:
         assert want is not None
         ahead = (got - want) & 0xFFFF
         if ahead == 0:
+            self._ft_jump = None
             return
-        if ahead < 0x8000:  # the sensor skipped ahead (a SYNC we sent was lost): resync
-            self._ft_expected = got
-            self._note("sample_counter_jump", f"F/T sample counter {got}, expected {want}")
+        if ahead < 0x8000:
+            # Ahead: the sensor skipped SYNCs we sent (lost), or this counter is corrupt. The
+            # set is this cycle's either way; resync only when the next set confirms the
+            # jump (a corrupt counter once resynced would read every later set as stale).
+            confirmed = self._ft_jump is not None and got == (self._ft_jump + 1) & 0xFFFF
+            self._ft_jump = None if confirmed else got
+            if confirmed:
+                self._ft_expected = got
+            self._note("sample_counter_jump", f"F/T sample counter {got}, expected {want}"
+                       + ("" if confirmed else " (resynced if the next set confirms it)"))
             return
+        if self._ft_jump is not None and got == (self._ft_jump + 1) & 0xFFFF:
+            # The set after a jump confirms it: the sensor did skip; this set is current.
+            self._ft_expected, self._ft_jump = got, None
+            self._note("sample_counter_jump", f"F/T sample counter {got}: jump confirmed, resynced")
+            return
+        self._ft_jump = None
+        self._heard_stale = True  # the peer answers: a miss at the deadline, not a silent wait
         self._note("stale_feedback", f"reply set of an earlier SYNC (F/T counter {got}, expected "
                    f"{want}) arrived late: discarded")
         for c in self.cycles:
