@@ -270,3 +270,18 @@ def test_a_corrupt_counter_behind_misses_one_cycle_at_the_deadline(
     feed(m, reply_set(3, 300))
     fb = m.read(time.monotonic_ns() + 10**9)
     assert fb is not None and fb.position_counts.tolist() == [300] * 6
+
+
+def test_a_reply_already_received_at_the_deadline_is_taken_whole(hw: Any) -> None:
+    """The deadline passed while the frames of one batch waited to be decoded: they were
+    received in time, so the cycle is complete, not missed (in a 40 s real-time run this
+    alone had missed 2177 cycles)."""
+    m = hw
+    m.write(CMD)
+    # The frames in the BusSet's queue, as its readers put them on receipt; then a read
+    # whose deadline has already passed.
+    for item in reply_set(1, 100):
+        m.buses._queue.put(item)
+    fb = m.read(time.monotonic_ns() - 1)
+    assert fb is not None and fb.position_counts.tolist() == [100] * 6
+    assert "missed_cycle" not in m.anomalies

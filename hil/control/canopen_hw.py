@@ -419,12 +419,22 @@ class CanopenMaster:
             self.recorder.event(kind, f"{message} (#{n})", level="warning", process="controller")
 
     def _wait_feedback(self, deadline_ns: int) -> bool:
-        """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes."""
+        """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes.
+        At the deadline the frames already received are still taken: a reply set that came
+        in one batch is not cut in two by the time its decoding took."""
+        late_left = 64  # frames taken past the deadline at most (a flood cannot hold us)
         while not self._feedback_complete():
             now = time.monotonic_ns()
             left_ns = deadline_ns - now
-            if left_ns <= 0 or self._bus_fault is not None:
+            if self._bus_fault is not None:
                 return False
+            if left_ns <= 0:
+                item = self.buses.recv(0) if late_left > 0 else None
+                if item is None:
+                    return False
+                late_left -= 1
+                self._on_frame(*item)
+                continue
             if self.heartbeat_ns > 0:
                 # A long wait (a stalled plant) must not silence the master's heartbeat.
                 self._heartbeat()
