@@ -285,3 +285,27 @@ def test_a_reply_already_received_at_the_deadline_is_taken_whole(hw: Any) -> Non
     fb = m.read(time.monotonic_ns() - 1)
     assert fb is not None and fb.position_counts.tolist() == [100] * 6
     assert "missed_cycle" not in m.anomalies
+
+
+def test_a_late_partial_reply_ends_the_silent_wait(rt_hw: tuple[Any, dict[str, can.BusABC]]) -> None:
+    """Nothing by the deadline (a slow peer), then part of the reply: one TPDO was lost on
+    the way. The wait ends with the frames that came (a missed cycle, the next SYNC can go
+    out), not at the watchdog 400 periods later (the 10-minute soak stopped on this)."""
+    import threading
+
+    m, peers = rt_hw
+    m.write(CMD)
+    def late() -> None:
+        time.sleep(0.02)
+        for bus, msg in reply_set(1, 100, without=3):
+            peers[bus].send(msg)
+    t = threading.Thread(target=late)
+    t.start()
+    t0 = time.monotonic()
+    assert m.read(time.monotonic_ns() + 1_000_000) is None
+    waited_s = time.monotonic() - t0
+    t.join()
+    assert m.anomalies.get("missed_cycle") == 1
+    # Ordering, not timing: the read returned with the partial reply, long before the
+    # silent wait's 0.4 s limit would have (that limit raises SafetyStop, not None).
+    assert waited_s < 0.4

@@ -87,7 +87,7 @@ class CanopenMaster:
                  boot_timeout_s: float = 30.0, sdo_timeout_s: float = 2.0,
                  heartbeat_ms: int = 0, consumer_heartbeat_ms: int = 0,
                  eds_path: Path = EDS_PATH, silent_wait_ns: int = 0,
-                 silent_text: str = "") -> None:
+                 silent_text: str = "", silent_grace_ns: int = 1_000_000) -> None:
         if not boot_timeout_s > 0:
             raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
         missing = [b.name for b in layout.buses if b.name not in buses.buses]
@@ -98,7 +98,7 @@ class CanopenMaster:
             raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
         self.layout, self.buses, self.sensors, self.recorder = layout, buses, sensors, recorder
         # Real time: a silent peer's reply is waited for this much longer (see `read`).
-        self.silent_wait_ns, self.silent_text = silent_wait_ns, silent_text
+        self.silent_wait_ns, self.silent_text, self.silent_grace_ns = silent_wait_ns, silent_text, silent_grace_ns
         self.feedback_timeout_s, self.boot_timeout_s = feedback_timeout_s, boot_timeout_s
         self.eds_path = eds_path
         # CANopen heartbeat of the master (node MASTER_NODE_ID): the drives consume it
@@ -174,7 +174,7 @@ class CanopenMaster:
             # Not one frame of the reply: the peer is slow or stalled, not lossy. A new SYNC
             # would only queue up behind it (a stalled plant would then run the backlog on
             # held torque); wait for this reply instead, up to the watchdog.
-            ok = self._wait_feedback(deadline_ns + self.silent_wait_ns)
+            ok = self._wait_feedback(deadline_ns + self.silent_wait_ns, until_heard=True)
             if not ok and self._bus_fault is None and not self._heard_any():
                 raise SafetyStop(f"cycle {k}: feedback incomplete after {self.silent_text} ({self.missing()})")
         if not ok:
@@ -418,16 +418,25 @@ class CanopenMaster:
         if self.recorder is not None and (n <= 10 or n % 1000 == 0):
             self.recorder.event(kind, f"{message} (#{n})", level="warning", process="controller")
 
-    def _wait_feedback(self, deadline_ns: int) -> bool:
+    def _wait_feedback(self, deadline_ns: int, *, until_heard: bool = False) -> bool:
         """Receive until this cycle's feedback is complete or `deadline_ns` (monotonic) passes.
         At the deadline the frames already received are still taken: a reply set that came
-        in one batch is not cut in two by the time its decoding took."""
+        in one batch is not cut in two by the time its decoding took. `until_heard` (the
+        wait for a silent peer's reply): the first frame of the reply ends the wait as if
+        the wait one period later (the reply is late, not lost: what comes with it is taken,
+        and a frame still missing then is a lost one, a missed cycle)."""
         late_left = 64  # frames taken past the deadline at most (a flood cannot hold us)
         while not self._feedback_complete():
             now = time.monotonic_ns()
             left_ns = deadline_ns - now
             if self._bus_fault is not None:
                 return False
+            if until_heard and self._heard_any():
+                # The rest of the set gets one more period (frames of other buses, or of a
+                # transport that delivers frame by frame, follow the first).
+                until_heard = False
+                deadline_ns = min(deadline_ns, now + self.silent_grace_ns)
+                left_ns = deadline_ns - now
             if left_ns <= 0:
                 item = self.buses.recv(0) if late_left > 0 else None
                 if item is None:

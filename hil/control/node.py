@@ -95,7 +95,7 @@ class ControllerNode:
             # Real time: a silent peer's reply is waited for up to the watchdog (the read's own
             # deadline is one period; the watchdog counts from the cycle's tick).
             silent_wait_ns=(watchdog - 1) * self.period_ns if realtime else 0,
-            silent_text=f"{watchdog} cycles (watchdog)")
+            silent_text=f"{watchdog} cycles (watchdog)", silent_grace_ns=self.period_ns)
         self.step = ControlStep(controller, sensors, self.period_ns,
                                 velocity_from_position=self.hw.velocity_from_position,
                                 safety=self.safety)
