@@ -446,6 +446,11 @@ def test_own_batches_on_a_shared_session_are_dropped_and_counted(session: zenoh.
     with zb.ZenohBus("own", session=session) as a, zb.ZenohBus("own", session=session) as b:
         a.send_batch([_m(1), _m(2), _m(3)])
         assert [m.arbitration_id for m in b.recv_batch(1.0)] == [1, 2, 3]
+        # a's own copy of the sample reaches a's callback on Zenoh's thread, independently
+        # of b's: wait for it (CI saw b's before a's), then nothing is left for a to read.
+        deadline = time.monotonic() + 5.0
+        while a.stats().rx_own_dropped < 3 and time.monotonic() < deadline:
+            time.sleep(0.005)
         assert a.stats().rx_own_dropped == 3 and a.recv(0) is None
 
 
