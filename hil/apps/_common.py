@@ -194,12 +194,13 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     dbc = EDS_PATH.parent / f"{layout.name}.dbc"
     if dbc.is_file():
         attachments.append(attachment_from_file(dbc, "text/plain"))
-    # The writer process shares its loop's CPU (`cpu`) at SCHED_IDLE: it runs only when the
-    # loop waits. On the other CPU it stalled the *peer* process there for 1-3 ms every
-    # 20 ms ship (real time 1 kHz: SYNC -> plant p99 3.4 ms against 0.25 ms on the same CPU,
-    # 315 against 16 cycles over 1 ms in 6 s, docs/performance.md); lock-step speed was the
-    # same either way (1.58 / 1.60 against 1.66 / 1.50x real time).
-    writer_cpu = cpu
+    # The writer process goes to another CPU than the pinned loop (`cpu`). On its loop's CPU
+    # it cut the real-time round trip's tail (it stalls the process it shares a CPU with:
+    # this kernel does not preempt system calls; docs/performance.md), but at SCHED_IDLE
+    # beside a SCHED_FIFO controller it fell behind and dropped records (a 30 s soak in CI,
+    # a 115 s soak here): nothing may be lost, so it stays on the other CPU.
+    n_cpu = os.cpu_count() or 1
+    writer_cpu = (cpu + 1) % n_cpu if cpu is not None and n_cpu > 1 else None
     return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu, live_port=live_port)
 
 

@@ -5,8 +5,8 @@ writer costs ~5 us per record in Python. As a thread of the control process it h
 GIL most of the time in a lock-step run, and every GIL re-acquisition of the loop thread
 (after the FMU step, a queue wait, a Zenoh put) waited for it: lock-step ran at ~0.7x real
 time with recording, ~1.2x without. In its own process the writer has its own GIL and
-runs at SCHED_IDLE on its process's CPU (hil.apps._common.open_recorder); the control
-process only packs records into a ring and ships its bytes.
+runs at SCHED_IDLE on another CPU (hil.apps._common.open_recorder); the control process
+only packs records into a ring and ships its bytes.
 
 Protocol on stdin (the `Recorder` writes it): messages of `u32 length, u8 codec, payload`,
 codec b"M" = `marshal`, b"P" = `pickle` (fallback for values marshal cannot carry). Each
