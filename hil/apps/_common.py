@@ -197,8 +197,8 @@ def open_recorder(path: Path | None, sc: Scenario, layout: Layout, args: argpars
     # The writer process goes to another CPU than the pinned loop (`cpu`). On its loop's CPU
     # it cut the real-time round trip's tail (it stalls the process it shares a CPU with:
     # this kernel does not preempt system calls; docs/performance.md), but at SCHED_IDLE
-    # beside a SCHED_FIFO controller it fell behind and dropped records (a 30 s soak in CI,
-    # a 115 s soak here): nothing may be lost, so it stays on the other CPU.
+    # beside a SCHED_FIFO controller it fell behind and dropped records (a 115 s soak; a 30 s
+    # soak in CI lacked 2 frames in the controller's file): nothing may be lost.
     n_cpu = os.cpu_count() or 1
     writer_cpu = (cpu + 1) % n_cpu if cpu is not None and n_cpu > 1 else None
     return Recorder(path, metadata=md, attachments=attachments, cpu=writer_cpu, live_port=live_port)
