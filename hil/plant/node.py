@@ -205,6 +205,7 @@ class PlantNode:
         # Zenoh that is one sample instead of two, and each sample costs a wake-up of the
         # other process. None: every reply is sent at once (outside `serve_ready`).
         self._outbox: dict[str, list[can.Message]] | None = None
+        self._box: dict[str, list[can.Message]] = {}  # the one dict `serve_ready` lends it
         # at_sync: the next sample's wire values, encoded after the step (`_precompute`).
         self._pre: tuple[Any, list[int], list[int], list[int]] | None = None
         # The cycle's records, packed into preallocated buffers (Recorder.vec_packed).
@@ -249,7 +250,7 @@ class PlantNode:
             step_ns = time.monotonic_ns() - s0
         ek: Any = None
         if self._y is None:
-            ek = environment_at(self.scenario.environment, max(self.k, 0) * self.period_ns * 1e-9)
+            ek = self._environment_now()
             self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
                                        ek.damping_n_s_m)
             self._y = self.plant.outputs()
@@ -262,7 +263,7 @@ class PlantNode:
         if stepping and at_sync:
             tau_nm = self.sensors.decode_command(torques)
         if ek is None:
-            ek = environment_at(self.scenario.environment, max(self.k, 0) * self.period_ns * 1e-9)
+            ek = self._environment_now()
         self.plant.set_environment(ek.surface_pos_m, ek.surface_vel_m_s, ek.stiffness_n_m,
                                    ek.damping_n_s_m)
         self._ta_wire = torques
@@ -274,6 +275,9 @@ class PlantNode:
             return
         if self.recorder is not None:
             self._record(t0, step_ns, y, torques, tau_nm, ek)
+
+    def _environment_now(self) -> Any:
+        return environment_at(self.scenario.environment, max(self.k, 0) * self.period_ns * 1e-9)
 
     def _send(self, bus_name: str, frames: list[can.Message]) -> None:
         if not frames:
@@ -296,7 +300,7 @@ class PlantNode:
     def serve_ready(self, bus_name: str, msg: can.Message) -> str | None:
         """`handle_frame` for `msg` and every frame already received behind it, their
         replies sent together at the end (see `_outbox`); returns as `handle_frame`."""
-        self._outbox = {}
+        self._outbox = self._box
         try:
             stop = self.handle_frame(bus_name, msg)
             while stop is None:
@@ -306,6 +310,7 @@ class PlantNode:
                 stop = self.handle_frame(*item)
             self._flush()
         finally:
+            self._box.clear()  # a stop or an error mid-batch: nothing left for the next one
             self._outbox = None
         return stop
 
