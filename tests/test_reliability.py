@@ -155,6 +155,21 @@ def test_short_soak_reports_memory_overruns_and_frame_loss(tmp_path: Path, arm_f
         assert res.faults_injected.get("drop", 0) > 0, res.faults_injected  # the plan ran
 
 
+def test_soak_verdict_needs_a_stop_the_plan_explains() -> None:
+    """A safe stop counts for the soak only when an injected fault kind leads to it: a
+    drive's heartbeat EMCY after drops of the master's rx is a false trip, not tolerance."""
+    from collections import Counter
+
+    drops = Counter({"drop": 3})
+    assert R._explained("cycle 9: feedback incomplete after 50 cycles (node 2)", drops)
+    assert not R._explained("EMCY 0x8130 from node 1", drops)
+    assert not R._explained("cycle 9: contact force 250.0 N exceeds safety.max_contact_force_n", drops)
+    both = Counter({"drop": 3, "corrupt": 1})
+    assert R._explained("cycle 9: contact force 250.0 N exceeds safety.max_contact_force_n", both)
+    assert not R._explained("cycle 9: drive states ['FAULT']", both)
+    assert not R._explained("cycle 9: feedback incomplete", Counter())
+
+
 # --- every other documented row (docs/reliability.md), one run each, no repeats ------------
 
 # The plant's idle timeout (the harness's 1 s, no SYNC yet) also covers the controller's

@@ -861,13 +861,30 @@ SOAK_PLAN_TEXT = ("controller rx: drop TPDOs at rate 1e-4, corrupt one byte of F
                   "rate 1e-5 (seed 11)")
 
 
+# What each fault kind of SOAK_PLAN can stop a run with: a dropped TPDO only the watchdog
+# of missed cycles; a corrupted F/T byte a force glitch (the force limit, the torque-rate
+# limit the law's reaction runs into, a malformed or out-of-sequence sensor frame). Any
+# other stop (a drive's EMCY, a heartbeat fault) is not the plan's doing: the verdict is then
+# "not ok", whatever came before it.
+SOAK_EXPLAINS = {
+    "drop": re.compile(r"feedback incomplete"),
+    "corrupt": re.compile(r"contact force|torque rate|malformed frame 0x02[56]|F/T|sample counter"),
+}
+
+
+def _explained(stop_reason: str, kinds: Counter[str]) -> bool:
+    """Whether a soak's safe stop is what one of the injected fault kinds leads to."""
+    return any(kind in SOAK_EXPLAINS and SOAK_EXPLAINS[kind].search(stop_reason)
+               for kind in kinds)
+
+
 SOAK_SURFACE = ("--set", "environment.stiffness_n_m=[1000.0]", "--set", "environment.stiffness_switch_s=[]")
 
 
 def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
     """One real-time 1 kHz run over Zenoh for `minutes` with `SOAK_PLAN`; bounded by
     `hil run --timeout`. Judged: completed with every fault tolerated, or a safe stop after
-    the first fault; nothing lost controller -> plant; plant -> controller loses only the
+    the first fault that an injected fault kind explains (`SOAK_EXPLAINS`); nothing lost controller -> plant; plant -> controller loses only the
     dropped frames; both recordings finished."""
     duration_s = minutes * 60.0
     out.mkdir(parents=True, exist_ok=True)
@@ -932,8 +949,11 @@ def soak(minutes: float, out: Path, watchdog_cycles: int = 50) -> SoakResult:
     if r.returncode == 0:
         verdict, good = "completed: every injected fault tolerated", True
     elif r.returncode == 3 and t_stop is not None and t_first_fault is not None \
-            and t_stop >= t_first_fault:
-        verdict, good = f"safe stop after the first fault: {stop_reason}", True
+            and t_stop >= t_first_fault and _explained(stop_reason, kinds):
+        verdict, good = f"safe stop explained by the injected faults: {stop_reason}", True
+    elif r.returncode == 3 and t_stop is not None:
+        verdict, good = (f"safe stop that the plan's faults ({', '.join(sorted(kinds)) or 'none'}) "
+                         f"do not explain: {stop_reason}"), False
     else:
         verdict, good = f"exit {r.returncode} without a fault to explain it: {stop_reason}", False
     if not lost_ok:
@@ -1113,13 +1133,15 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
                       f"{soak_result.stop_reason or soak_result.message}. The counts above are of "
                       "the part that ran.", ""]
         elif soak_result.returncode != 0:
-            parts += [f"The soak did not complete (exit {soak_result.returncode}) before any "
-                      "fault was injected: real-time mode on this machine, shared with other "
-                      "jobs, stopped the arm on a safety limit.", ""]
+            parts += [f"The soak did not complete (exit {soak_result.returncode}) and stopped "
+                      "before the plan injected any fault: "
+                      f"{soak_result.stop_reason or soak_result.message}.", ""]
     parts += ["The long soak (`python tools/reliability.py --soak 10`, 10 minutes at 1 kHz with "
               f"the fault plan: {SOAK_PLAN_TEXT}) runs outside CI; `tests/test_reliability.py` "
               "has a 30 s one (marker `slow`). Its verdict: completed with every fault "
-              "tolerated, or a safe stop after the first fault; nothing lost controller -> "
+              "tolerated, or a safe stop after the first fault that an injected fault kind "
+              "explains (a drop: the missed-cycle watchdog; a corrupt F/T byte: a force, "
+              "torque-rate or sensor-frame stop); nothing lost controller -> "
               "plant, plant -> controller only the dropped frames. Memory "
               "growth is the least-squares slope of each process's RSS after a 1 s warm-up "
               "(`hil.procstats`); frames lost compare the frame counts of the controller's and "
