@@ -98,6 +98,34 @@ def test_failed_runs_are_recorded_and_the_sweep_goes_on(tmp_path: Path) -> None:
     assert again.n_ran == 0 and again.n_failed == 2
 
 
+def test_resume_honours_keep(tmp_path: Path) -> None:
+    # keep is not part of the run key: a result stored with keep = "metrics" has no trace, so
+    # a rerun with keep = "traces" runs it again; one stored with traces serves a metrics rerun.
+    metrics = plan_sweep(spec_from_dict({
+        "sweep": {"scenarios": ["plane_4_1"], "controllers": ["iftc"], "set": {"scenario.duration_s": 0.1}},
+        "parameters": {"plant.payload_mass_kg": {"values": [0.0, 3.0]}}}))
+    traces = plan_sweep(spec_from_dict({
+        "sweep": {"scenarios": ["plane_4_1"], "controllers": ["iftc"], "keep": "traces",
+                  "set": {"scenario.duration_s": 0.1}},
+        "parameters": {"plant.payload_mass_kg": {"values": [0.0, 3.0]}}}))
+    assert metrics.tasks.keys() == traces.tasks.keys()  # same runs, same keys
+    first = run_plan(metrics, tmp_path, EngineOptions(engine="serial"), progress=False)
+    assert first.n_ran == 2 and first.n_rerun_keep == 0
+    assert not list((tmp_path / "runs").glob("*/trace.npz"))
+    second = run_plan(traces, tmp_path, EngineOptions(engine="serial"), progress=False)
+    assert second.n_ran == 2 and second.n_skipped == 0 and second.n_rerun_keep == 2
+    for row in second.rows:
+        assert (tmp_path / "runs" / row["run_key"] / "trace.npz").is_file()
+        assert row["artifacts"] == f"runs/{row['run_key']}/trace.npz"
+    assert json.loads((tmp_path / "sweep.json").read_text())["sessions"][-1]["rerun_for_keep"] == 2
+    third = run_plan(metrics, tmp_path, EngineOptions(engine="serial"), progress=False)
+    assert third.n_ran == 0 and third.n_skipped == 2 and third.n_rerun_keep == 0
+    # A trace deleted by hand is noticed too.
+    (tmp_path / "runs" / second.rows[0]["run_key"] / "trace.npz").unlink()
+    fourth = run_plan(traces, tmp_path, EngineOptions(engine="serial"), progress=False)
+    assert fourth.n_ran == 1 and fourth.n_rerun_keep == 1 and fourth.n_skipped == 1
+
+
 def test_checksum_of_a_worker_fmu_is_checked(tmp_path: Path, arm_fmu_path: Path) -> None:
     good = FmuRef(sha256=hashlib.sha256(arm_fmu_path.read_bytes()).hexdigest(), client_path=str(arm_fmu_path))
     assert resolve_fmu(good).read_bytes() == arm_fmu_path.read_bytes()

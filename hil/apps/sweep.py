@@ -76,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
     outcome = run_plan(plan, out, opts, fresh=args.fresh, progress=not args.no_progress)
     ran = (f"{outcome.n_ran} run(s) on {outcome.engine} in {outcome.wall_s:.1f} s" if outcome.n_ran
            else "nothing to run")
-    print(f"hil sweep: {ran}; {outcome.n_skipped} already done; {outcome.n_failed} of "
+    again = (f" ({outcome.n_rerun_keep} re-run for keep={spec.keep}: their stored results lacked it)"
+             if outcome.n_rerun_keep else "")
+    print(f"hil sweep: {ran}{again}; {outcome.n_skipped} already done; {outcome.n_failed} of "
           f"{outcome.n_planned} rows failed")
     for line in first_failures(outcome.rows):
         print(f"  failed: {line}")

@@ -13,7 +13,11 @@ Three ways to run a plan:
 The result store is a folder of one JSON file per run (`runs/<key>.json`, written
 atomically as each run returns), so a killed sweep loses only the runs in flight and a
 rerun skips every key already there. Kept artifacts (trace.npz, MCAP files) travel back
-to the client with the result and land in `runs/<key>/`. The table (`results.parquet`,
+to the client with the result and land in `runs/<key>/`. `keep` is not part of the key (the
+run is the same run whatever is kept), so a stored result counts as done only when it holds
+what the current `keep` asks for (`ResultStore.satisfies`): a sweep first run with
+keep = "metrics" and rerun with keep = "traces" runs its points again to get their traces,
+and says how many; the reverse reuses everything. The table (`results.parquet`,
 `results.csv`) has one row per planned run, joined to the stored results by key.
 """
 
@@ -37,6 +41,10 @@ from hil.sweep.runner import STATUS_FAILED, FmuRef, client_fmu_ref, execute_run
 from hil.sweep.spec import Plan, RunSpec, RunTask, toml_value
 
 ENGINES = ("local", "scheduler", "serial")
+# The files a run's result must hold for each `keep` (hil.sweep.runner.execute_run writes them;
+# a HIL run's plant.mcap is kept when the plant wrote one, so only controller.mcap is required).
+KEEP_ARTIFACTS: dict[str, tuple[str, ...]] = {"metrics": (), "traces": ("trace.npz",),
+                                              "mcap": ("controller.mcap",)}
 
 
 class ResultStore:
@@ -58,6 +66,19 @@ class ResultStore:
         except (OSError, ValueError):
             return None  # absent, or cut by a kill mid-write of an old version: run again
 
+    def satisfies(self, result: dict[str, Any], keep: str) -> bool:
+        """Whether a stored result holds what `keep` asks for. A failed run has no artifacts
+        to keep and stays done (rerun with --fresh to retry it)."""
+        if result.get("status") == STATUS_FAILED:
+            return True
+        have = set(result.get("artifacts", []) or [])
+        key = result.get("key", "")
+        for name in KEEP_ARTIFACTS.get(keep, ()):
+            rel = f"runs/{key}/{name}"
+            if rel not in have or not (self.dir / key / name).is_file():
+                return False
+        return True
+
     def put(self, result: dict[str, Any]) -> None:
         key = result["key"]
         artifacts: dict[str, bytes] = result.pop("artifacts", {}) or {}
@@ -78,8 +99,10 @@ class Progress:
     """One status line on stderr: done/total, failures, elapsed, remaining (a log gets a line
     per 10 % instead of redraws)."""
 
-    def __init__(self, total: int, skipped: int, enabled: bool = True) -> None:
+    def __init__(self, total: int, skipped: int, enabled: bool = True, rerun_keep: int = 0,
+                 keep: str = "metrics") -> None:
         self.total, self.skipped, self.enabled = total, skipped, enabled
+        self.rerun_keep, self.keep = rerun_keep, keep
         self.done = self.failed = 0
         self.t0 = time.perf_counter()
         self.tty = sys.stderr.isatty()
@@ -92,7 +115,8 @@ class Progress:
             return
         el = time.perf_counter() - self.t0
         eta = el / self.done * (self.total - self.done) if self.done else math.nan
-        line = (f"sweep: {self.done}/{self.total} runs ({self.failed} failed, {self.skipped} already done) "
+        again = f", {self.rerun_keep} re-run for keep={self.keep}" if self.rerun_keep else ""
+        line = (f"sweep: {self.done}/{self.total} runs ({self.failed} failed, {self.skipped} already done{again}) "
                 f"{el:6.1f} s, about {eta:5.0f} s left")
         if self.tty:
             fill = 30 * self.done // max(self.total, 1)
@@ -315,6 +339,7 @@ class SweepOutcome:
     n_skipped: int
     n_ran: int
     n_failed: int
+    n_rerun_keep: int  # stored results run again because they lacked what `keep` asks for
     wall_s: float
     engine: str
     parquet: Path
@@ -326,13 +351,16 @@ def run_plan(plan: Plan, out_dir: Path, opts: EngineOptions, *, fresh: bool = Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out_dir)
     todo: list[RunTask] = []
-    skipped = 0
+    skipped = rerun_keep = 0
+    keep = plan.spec.keep
     for key, task in plan.tasks.items():
-        if not fresh and store.get(key) is not None:
+        stored = None if fresh else store.get(key)
+        if stored is not None and store.satisfies(stored, keep):
             skipped += 1
         else:
+            rerun_keep += stored is not None
             todo.append(task)
-    bar = Progress(len(todo), skipped, enabled=progress)
+    bar = Progress(len(todo), skipped, enabled=progress, rerun_keep=rerun_keep, keep=keep)
 
     def on_result(res: dict[str, Any]) -> None:
         store.put(res)
@@ -349,12 +377,13 @@ def run_plan(plan: Plan, out_dir: Path, opts: EngineOptions, *, fresh: bool = Fa
     with contextlib.suppress(OSError, ValueError, AttributeError):  # none yet, or unreadable
         sessions = list(json.loads((out_dir / "sweep.json").read_text()).get("sessions", []))
     sessions.append({"finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "ran": len(todo),
-                     "skipped_already_done": skipped, "wall_s": wall, "engine": engine})
+                     "skipped_already_done": skipped, "rerun_for_keep": rerun_keep, "keep": keep,
+                     "wall_s": wall, "engine": engine})
     (out_dir / "sweep.json").write_text(json.dumps({
         "name": plan.spec.name, "runs_planned": len(plan.runs), "runs_unique": len(plan.tasks),
         "failed_rows": n_failed, "hil": plan.spec.hil, "sessions": sessions}, indent=1) + "\n")
     return SweepOutcome(tuple(rows), len(plan.runs), len(plan.tasks), skipped, len(todo), n_failed,
-                        wall, engine, pq_path, csv_path)
+                        rerun_keep, wall, engine, pq_path, csv_path)
 
 
 def describe_plan(plan: Plan) -> Iterable[str]:
