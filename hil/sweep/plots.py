@@ -5,10 +5,13 @@ Per study and scenario:
   plans) per controller as a line, the seeds' min..max as a shaded band; a value that
   never settled (inf) is drawn at the top edge as an "x", a diverged run as an open circle;
 - two varying parameters: for each metric, a heat map per controller of the seed median
-  (a grid), or a scatter coloured by the metric (random / Latin-hypercube samples);
+  (a grid; a cell without a finite value is grey, labelled "never" or "n/a" in black), or
+  a scatter coloured by the metric (random / Latin-hypercube samples; a point that never
+  settled is a red "x", one without a value a dark "x", both named in the legend);
 - more than two: no plot (the table has it all), said so in the index.
 One PNG per plot in `plots/`, and `index.html` beside the table listing them with the run
-counts per status. Failed runs have no metrics and appear only in the counts.
+counts per status. Failed runs have no metrics and appear only in the counts; a study
+whose runs all failed gets no section, only a mention at the end of the index.
 """
 
 from __future__ import annotations
@@ -56,6 +59,11 @@ def _value(r: dict[str, Any], col: str, absolute: bool) -> float:
         return math.nan
     v = float(v)
     return abs(v) if absolute else v
+
+
+def _has_values(rows: Sequence[dict[str, Any]]) -> bool:
+    """Whether any run of these rows has metrics (a failed run has none)."""
+    return any(r["status"] != "failed" for r in rows)
 
 
 def _line_plot(path: Path, st: StudySpec, scen: str, key: str, rows: Sequence[dict[str, Any]],
@@ -143,7 +151,7 @@ def overview_png(path: Path, rows: Sequence[dict[str, Any]], plan: Plan, scen: s
     for st in plan.spec.studies:
         rs = [r for r in rows if r["study"] == st.name and r["scenario"] == scen]
         keys = _varying(st, rs)
-        if len(keys) == 1:
+        if len(keys) == 1 and _has_values(rs):
             studies.append((st, keys[0], rs))
     if not studies:
         return False
@@ -163,8 +171,45 @@ def overview_png(path: Path, rows: Sequence[dict[str, Any]], plan: Plan, scen: s
     return True
 
 
-def _heat_plot(path: Path, st: StudySpec, scen: str, keys: Sequence[str], rows: Sequence[dict[str, Any]],
-               col: str, label: str, absolute: bool) -> bool:
+BAD_COLOR = "0.72"  # a heat-map cell with no finite value (never settled, or no value)
+NEVER_MARK = {"marker": "x", "color": "red", "s": 46, "linewidths": 1.6, "zorder": 3}
+NOVALUE_MARK = {"marker": "x", "color": "0.25", "s": 36, "linewidths": 1.2, "zorder": 3}
+
+
+def scatter_parts(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Masks of a scatter's points: finite (coloured by the metric), never settled (inf: a red
+    x), no value (NaN: failed or diverged; a dark x)."""
+    v = np.asarray(values, dtype=float)
+    return np.isfinite(v), np.isinf(v), np.isnan(v)
+
+
+def _draw_scatter(fig: Any, ax: Any, arr: np.ndarray) -> None:
+    fin, never, none = scatter_parts(arr[:, 2])
+    if fin.any():
+        sc = ax.scatter(arr[fin, 0], arr[fin, 1], c=arr[fin, 2], s=40)
+        fig.colorbar(sc, ax=ax, shrink=0.8)
+    if never.any():
+        ax.scatter(arr[never, 0], arr[never, 1], label=f"never settled ({int(never.sum())})", **NEVER_MARK)
+    if none.any():
+        ax.scatter(arr[none, 0], arr[none, 1], label=f"no value: failed / diverged ({int(none.sum())})",
+                   **NOVALUE_MARK)
+    if never.any() or none.any():
+        ax.legend(fontsize=6, loc="best")
+
+
+def _cell_label(v: float, had_rows: bool) -> str:
+    if v == math.inf:
+        return "never"
+    if np.isnan(v):
+        return "n/a" if had_rows else ""
+    return f"{v:.3g}"
+
+
+def heat_figure(st: StudySpec, scen: str, keys: Sequence[str], rows: Sequence[dict[str, Any]],
+                col: str, label: str, absolute: bool) -> tuple[Any, bool]:
+    """The figure of `_heat_plot`, unsaved (the caller closes it): a grid as a heat map whose
+    cells without a finite value are grey and labelled in black ("never" = never settled,
+    "n/a" = no value), or samples as a scatter with the non-finite points marked."""
     import matplotlib.pyplot as plt
 
     kx, ky = keys
@@ -178,9 +223,7 @@ def _heat_plot(path: Path, st: StudySpec, scen: str, keys: Sequence[str], rows: 
         if not pts:
             continue
         if sampled:
-            arr = np.array(pts)
-            sc = ax.scatter(arr[:, 0], arr[:, 1], c=np.where(np.isfinite(arr[:, 2]), arr[:, 2], np.nan), s=40)
-            fig.colorbar(sc, ax=ax, shrink=0.8)
+            _draw_scatter(fig, ax, np.array(pts))
             if _is_log(st, kx):
                 ax.set_xscale("log")
             if _is_log(st, ky):
@@ -195,12 +238,16 @@ def _heat_plot(path: Path, st: StudySpec, scen: str, keys: Sequence[str], rows: 
                 arr_v = np.array(vs)
                 arr_v = arr_v[~np.isnan(arr_v)]
                 grid[i, j] = float(np.median(arr_v)) if arr_v.size else np.nan
-            shown = np.where(np.isfinite(grid), grid, np.nan)
-            im = ax.imshow(shown, origin="lower", aspect="auto", cmap="viridis")
+            cmap = plt.get_cmap("viridis").with_extremes(bad=BAD_COLOR)
+            shown = np.ma.masked_invalid(grid)
+            im = ax.imshow(shown, origin="lower", aspect="auto", cmap=cmap)
             fig.colorbar(im, ax=ax, shrink=0.8)
+            norm = im.norm
             for (i, j), v in np.ndenumerate(grid):
-                ax.text(j, i, "never" if v == math.inf else ("" if np.isnan(v) else f"{v:.3g}"),
-                        ha="center", va="center", fontsize=7, color="w")
+                # Black on the grey of a bad cell and on viridis' light end, white elsewhere.
+                light = not math.isfinite(v) or (norm.vmax > norm.vmin and float(norm(v)) > 0.6)
+                ax.text(j, i, _cell_label(v, (i, j) in cells), ha="center", va="center", fontsize=7,
+                        color="k" if light else "w")
             ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs], fontsize=7)
             ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys], fontsize=7)
         ax.set_xlabel(kx, fontsize=8)
@@ -209,6 +256,14 @@ def _heat_plot(path: Path, st: StudySpec, scen: str, keys: Sequence[str], rows: 
         drew = True
     fig.suptitle(f"{scen}, study {st.name} (median over seeds)", fontsize=9)
     fig.tight_layout()
+    return fig, drew
+
+
+def _heat_plot(path: Path, st: StudySpec, scen: str, keys: Sequence[str], rows: Sequence[dict[str, Any]],
+               col: str, label: str, absolute: bool) -> bool:
+    import matplotlib.pyplot as plt
+
+    fig, drew = heat_figure(st, scen, keys, rows, col, label, absolute)
     if drew:
         fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -223,10 +278,14 @@ def write_plots(rows: Sequence[dict[str, Any]], plan: Plan, out_dir: Path) -> tu
     pdir.mkdir(parents=True, exist_ok=True)
     pngs: list[Path] = []
     sections: list[str] = []
+    unplotted: list[str] = []
     for st in plan.spec.studies:
         srows = [r for r in rows if r["study"] == st.name]
         for scen in sorted({r["scenario"] for r in srows}):
             rs = [r for r in srows if r["scenario"] == scen]
+            if not _has_values(rs):  # every run failed: nothing to plot, no section
+                unplotted.append(f"{html.escape(st.name)} / {html.escape(scen)} ({len(rs)} failed)")
+                continue
             keys = _varying(st, rs)
             counts: dict[str, int] = defaultdict(int)
             for r in rs:
@@ -251,6 +310,9 @@ def write_plots(rows: Sequence[dict[str, Any]], plan: Plan, out_dir: Path) -> tu
         if overview_png(pdir / name, rows, plan, scen):
             pngs.append(pdir / name)
             sections.insert(0, f"<h2>{html.escape(scen)}: overview</h2><img src='plots/{html.escape(name)}'>")
+    if unplotted:
+        sections.append("<p>Every run failed, nothing plotted (errors in results.csv): "
+                        + ", ".join(unplotted) + "</p>")
     index = out_dir / "index.html"
     index.write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>hil sweep: "
