@@ -170,14 +170,27 @@ def test_resume_after_a_killed_sweep(tmp_path: Path) -> None:
     assert len(rows) == 6 and {r["status"] for r in rows} == {"ok"}
 
 
+# The plan the LocalCluster and the external-scheduler tests both run: 2 controllers x
+# 2 payloads x 2 seeds, compared with the same plan run serially, bit for bit.
+CLUSTER_SEEDS = [1, 2]
+
+
+@pytest.fixture(scope="module")
+def serial_reference(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[Any, ...], dict[str, Any]]:
+    out = run_plan(_small(CLUSTER_SEEDS), tmp_path_factory.mktemp("serial"), EngineOptions(engine="serial"),
+                   progress=False)
+    assert out.n_ran == 8 and out.n_failed == 0
+    return _metrics_by_point(out.rows)
+
+
 @pytest.mark.slow
-def test_local_cluster_of_two_workers_on_loopback(tmp_path: Path) -> None:
-    plan = _small([1, 2])
-    serial = run_plan(plan, tmp_path / "serial", EngineOptions(engine="serial"), progress=False)
-    dask = run_plan(plan, tmp_path / "dask", EngineOptions(engine="local", n_workers=2), progress=False)
+def test_local_cluster_of_two_workers_on_loopback(
+        tmp_path: Path, serial_reference: dict[tuple[Any, ...], dict[str, Any]]) -> None:
+    dask = run_plan(_small(CLUSTER_SEEDS), tmp_path / "dask", EngineOptions(engine="local", n_workers=2),
+                    progress=False)
     assert dask.n_ran == 8 and dask.n_failed == 0 and "2 worker processes" in dask.engine
-    a, b = _metrics_by_point(serial.rows), _metrics_by_point(dask.rows)
-    assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    b = _metrics_by_point(dask.rows)
+    assert serial_reference.keys() == b.keys() and all(_same(serial_reference[k], b[k]) for k in b)
     assert len({r["worker"] for r in dask.rows}) == 2  # both workers took runs
 
 
@@ -218,43 +231,114 @@ def _dask_cli() -> str:
     return str(Path(sys.executable).with_name("dask"))
 
 
+def _stop(procs: list[subprocess.Popen[Any]]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+def _project_copy_without_fmu(dest: Path) -> Path:
+    """The project's packages without build/: plant_fmu.build.fmu_path() of a process that
+    imports them points to an FMU that is not there."""
+    import shutil
+
+    for pkg in ("hil", "controller", "plant_fmu"):
+        shutil.copytree(REPO / pkg, dest / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return dest
+
+
 @pytest.mark.slow
-def test_external_scheduler_and_two_workers(tmp_path: Path) -> None:
+def test_external_scheduler_and_two_workers_one_without_the_fmu(
+        tmp_path: Path, arm_fmu_path: Path, serial_reference: dict[tuple[Any, ...], dict[str, Any]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    import hil.sweep.engine as engine
+    from hil.sweep.runner import sha256_file
+
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    # Worker "bare" stands for another machine: its project copy has no build/ and its temp
+    # folder (the runner's cache of shipped FMUs) is empty, so it must take the client's bytes.
+    bare_src = _project_copy_without_fmu(tmp_path / "bare_src")
+    bare_tmp = tmp_path / "bare_tmp"
+    bare_tmp.mkdir()
+    bare_env = dict(os.environ, PYTHONPATH=str(bare_src), TMPDIR=str(bare_tmp))
+    sha = sha256_file(arm_fmu_path)
+    shipped = bare_tmp / "hil-sweep-fmu" / f"{sha[:32]}.fmu"
     sched_file = tmp_path / "scheduler.json"
-    procs = [subprocess.Popen([_dask_cli(), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                               "--no-dashboard", "--scheduler-file", str(sched_file)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs: list[subprocess.Popen[Any]] = [subprocess.Popen(
+        [_dask_cli(), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+         "--scheduler-file", str(sched_file)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         deadline = time.monotonic() + 60
         while not sched_file.is_file() and time.monotonic() < deadline:
+            assert procs[0].poll() is None, "dask scheduler exited"
             time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        for _ in range(2):
-            procs.append(subprocess.Popen(
-                [_dask_cli(), "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
-                 "--no-dashboard", "--no-nanny"], env=env, cwd=tmp_path,
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        worker_args = [_dask_cli(), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
+                       "--nworkers", "1", "--no-dashboard", "--no-nanny"]
+        procs.append(subprocess.Popen(worker_args, env=env, cwd=tmp_path,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        bare_cwd = tmp_path / "bare_cwd"
+        bare_cwd.mkdir()
+        bare = subprocess.Popen(worker_args, env=bare_env, cwd=bare_cwd,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs.append(bare)
         from distributed import Client
 
         with Client(address, timeout="30s") as c:
             c.wait_for_workers(2, timeout=90)
-        plan = _small([1])
-        out = run_plan(plan, tmp_path / "out", EngineOptions(engine="scheduler", scheduler=address),
-                       progress=False)
-        assert out.n_ran == 4 and out.n_failed == 0 and address in out.engine
-        serial = run_plan(plan, tmp_path / "serial", EngineOptions(engine="serial"), progress=False)
-        a, b = _metrics_by_point(serial.rows), _metrics_by_point(out.rows)
-        assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+            where = c.run(lambda: __import__("plant_fmu.build", fromlist=["fmu_path"]).fmu_path().is_file())
+            assert sorted(where.values()) == [False, True]  # one worker has the build, one has not
+        # The client's FMU is a copy that is gone once published: on one host the bare worker
+        # could otherwise read it at the client's path, which a worker elsewhere cannot.
+        client_copy = tmp_path / "client" / arm_fmu_path.name
+        client_copy.parent.mkdir()
+        shutil.copyfile(arm_fmu_path, client_copy)
+        monkeypatch.setattr(engine, "client_fmu_ref", lambda: FmuRef(sha, str(client_copy)))
+        real_submit = engine._submit_all
+
+        def submit_without_client_copy(*a: Any, **kw: Any) -> None:
+            client_copy.unlink()
+            real_submit(*a, **kw)
+
+        monkeypatch.setattr(engine, "_submit_all", submit_without_client_copy)
+        out = run_plan(_small(CLUSTER_SEEDS), tmp_path / "out",
+                       EngineOptions(engine="scheduler", scheduler=address), progress=False)
+        assert out.n_ran == 8 and out.n_failed == 0, [r["error"] for r in out.rows]
+        assert address in out.engine
+        # Same rows as the serial run of the same plan (and so as the LocalCluster's), bit for bit.
+        b = _metrics_by_point(out.rows)
+        assert serial_reference.keys() == b.keys() and all(_same(serial_reference[k], b[k]) for k in b)
+        # The bare worker ran FMU runs with the client's bytes, checked and written to its cache.
+        assert any(r["worker"].endswith(f":{bare.pid}") for r in out.rows)
+        assert shipped.is_file() and sha256_file(shipped) == sha
+        with Client(address, timeout="30s") as c:
+            assert not c.list_datasets()  # the sweep unpublished its FMU
+
+        # The same cluster through the CLI's --scheduler.
+        spec = tmp_path / "cli.toml"
+        spec.write_text('[sweep]\nscenarios = ["plane_4_1"]\ncontrollers = ["iftc", "ic"]\n'
+                        '[sweep.set]\n"scenario.duration_s" = 0.1\n')
+        proc = _cli(str(spec), "--scheduler", address, "--out", str(tmp_path / "cli"), "--no-plots",
+                    "--no-progress")
+        text, _ = proc.communicate(timeout=180)
+        assert proc.returncode == 0, text
+        assert re.search(rf"2 run\(s\) on Dask cluster at {re.escape(address)} .*; 0 already done; "
+                         r"0 of 2 rows failed", text), text
+        import pyarrow.parquet as pq
+
+        rows = pq.read_table(tmp_path / "cli" / "results.parquet").to_pylist()
+        assert sorted(r["controller"] for r in rows) == ["ic", "iftc"] and {r["status"] for r in rows} == {"ok"}
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop(procs)
 
 
 @pytest.mark.slow
