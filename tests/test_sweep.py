@@ -1,7 +1,9 @@
 """`hil sweep` end to end: per-run metrics equal lone runs bit for bit, failed runs recorded,
-resume after a kill, a LocalCluster of 2 workers, an external scheduler + 2 workers on
-127.0.0.1 started and stopped here, the FMU sent to a worker with its checksum checked, and
-HIL runs over Zenoh with one endpoint each. Runs are 0.1-0.3 s of simulated time."""
+resume after a kill (serial and LocalCluster) and with another `keep`, a LocalCluster of 2
+workers, an external scheduler + 2 workers on 127.0.0.1 started and stopped here running the
+same plan (rows equal bit for bit), one of them without the FMU so that it takes the
+client's checked bytes, the CLI's --serial / --scheduler / --hil, and HIL runs over Zenoh
+with one endpoint each. Runs are 0.1-1 s of simulated time."""
 
 from __future__ import annotations
 
@@ -192,6 +194,84 @@ def test_local_cluster_of_two_workers_on_loopback(
     b = _metrics_by_point(dask.rows)
     assert serial_reference.keys() == b.keys() and all(_same(serial_reference[k], b[k]) for k in b)
     assert len({r["worker"] for r in dask.rows}) == 2  # both workers took runs
+
+
+@pytest.mark.slow
+def test_resume_after_a_killed_local_cluster_sweep(tmp_path: Path) -> None:
+    import psutil
+
+    spec = tmp_path / "resume.toml"
+    spec.write_text('[sweep]\nscenarios = ["plane_4_1"]\ncontrollers = ["iftc", "ic"]\n'
+                    'noise_seeds = [1, 2, 3, 4]\n[sweep.set]\n"scenario.duration_s" = 1.0\n')
+    out = tmp_path / "out"
+    # Its own session: the kill takes the client, the nannies and the workers at once, as a
+    # crash of the machine's session would.
+    proc = _cli(str(spec), "--workers", "2", "--out", str(out), "--no-plots", start_new_session=True)
+    runs = out / "runs"
+    family: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and len(list(runs.glob("*.json"))) < 2:
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            time.sleep(0.02)
+        family = psutil.Process(proc.pid).children(recursive=True)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+        _, alive = psutil.wait_procs(family, timeout=20)
+        for p in alive:  # none expected: they were in the killed process group
+            p.kill()
+    assert not alive
+    assert len(family) >= 2  # the workers (and their nannies) were there and are gone
+    done_before = {p.name: p.stat().st_mtime_ns for p in runs.glob("*.json")}
+    assert 2 <= len(done_before) < 8
+    assert not (out / "results.parquet").exists()  # killed before the table
+    proc = _cli(str(spec), "--workers", "2", "--out", str(out), "--no-plots", "--no-progress")
+    try:
+        text, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, text
+    m = re.search(r"(\d+) run\(s\) on Dask LocalCluster, (\d) worker .*; (\d+) already done; 0 of 8 rows failed",
+                  text)
+    assert m, text
+    assert int(m.group(3)) == len(done_before) and int(m.group(1)) == 8 - len(done_before)
+    assert m.group(2) == str(min(2, 8 - len(done_before)))
+    assert {p.name: p.stat().st_mtime_ns for p in runs.glob("*.json") if p.name in done_before} == done_before
+    assert len(list(runs.glob("*.json"))) == 8 and not list(runs.glob("*.tmp"))
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    assert len(rows) == 8 and {r["status"] for r in rows} == {"ok"}
+    assert sorted((r["controller"], r["seed"]) for r in rows) == sorted(
+        (c, s) for c in ("iftc", "ic") for s in (1, 2, 3, 4))
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_cli_serial_hil_sweep(tmp_path: Path) -> None:
+    spec = tmp_path / "hil.toml"
+    spec.write_text('[sweep]\nscenarios = ["plane_4_1"]\ncontrollers = ["iftc"]\n'
+                    '[sweep.set]\n"scenario.duration_s" = 0.2\n')
+    proc = _cli(str(spec), "--serial", "--hil", "--out", str(tmp_path / "out"), "--no-plots", "--no-progress")
+    try:
+        text, _ = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, text
+    assert "HIL (two processes over Zenoh)" in text
+    assert re.search(r"1 run\(s\) on serial, in this process .*; 0 already done; 0 of 1 rows failed", text), text
+    import pyarrow.parquet as pq
+
+    [row] = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    assert row["status"] == "ok" and row["controller"] == "iftc" and math.isfinite(row["force_rms_error_n"])
+    assert json.loads((tmp_path / "out" / "sweep.json").read_text())["hil"] is True
 
 
 @pytest.mark.slow
