@@ -1,4 +1,4 @@
-"""The one progress display of the CLI (hil sim, hil run / demo, hil replay).
+"""The one progress display of the CLI (hil sim, hil run / demo, hil replay, hil sweep).
 
 In a terminal it is a tqdm bar on stderr (redrawn in place, at most 10 times a second). In
 a log (stderr not a terminal: CI, `> run.log 2>&1`) it writes one plain line per 25 %, no
@@ -34,13 +34,16 @@ class Progress:
             self._bar = tqdm(total=self.total or None, desc=label, unit=unit or "it", file=self.stream,
                              mininterval=0.1, dynamic_ncols=True, leave=True)
 
-    def update_to(self, done: int, total: int | None = None) -> None:
+    def update_to(self, done: int, total: int | None = None, note: str = "") -> None:
+        """`note`: a short status shown beside the count (a bar's postfix, the log line's tail)."""
         if total is not None and total != self.total:
             self.total = int(total)
             if self._bar is not None:
                 self._bar.total = self.total
         done = int(done)
         if self._bar is not None:
+            if note:
+                self._bar.set_postfix_str(note, refresh=False)
             self._bar.update(done - self._done)
             self._done = done
             return
@@ -52,8 +55,9 @@ class Progress:
             self._last_step = step
             el = time.perf_counter() - self.t0
             unit = f" {self.unit}" if self.unit else ""
+            tail = f", {note}" if note else ""
             self.stream.write(f"{self.label}: {done}/{self.total}{unit} "
-                              f"({min(100, step * self.step_pct)} %), {el:.1f} s\n")
+                              f"({min(100, step * self.step_pct)} %), {el:.1f} s{tail}\n")
             self.stream.flush()
 
     def __call__(self, done: int, total: int | None = None) -> None:

@@ -41,7 +41,7 @@ def test_shared_flags_mean_the_same() -> None:
                 seen.setdefault(opt, {})[name] = a
     assert set(seen["--to"]) == {"export"}
     assert all(a.dest == "quiet" for a in seen.get("-q", {}).values())
-    assert {"sim", "demo", "report", "replay"} <= set(seen["-q"])
+    assert {"sim", "demo", "report", "replay", "sweep"} <= set(seen["-q"])
     assert {"sim", "demo"} <= set(seen["--duration"])
     assert {"sim", "demo", "report", "run"} <= set(seen["--out"])
     assert {"run", "control", "plant", "demo"} <= set(seen["--live"])
@@ -82,3 +82,18 @@ def test_progress_in_a_terminal_is_a_tqdm_bar() -> None:
     with Progress("run", 100, stream=out) as bar:
         bar(100)
     assert "100/100" in out.getvalue() and "run" in out.getvalue()
+
+
+def test_sweep_progress_is_the_shared_display(capsys: pytest.CaptureFixture[str]) -> None:
+    """`hil sweep` reports through `hil.progress` (a line per 10 % in a log), with its
+    failed / already-done counts beside the run count."""
+    from hil.sweep.engine import Progress as SweepProgress
+
+    bar = SweepProgress(4, skipped=2)
+    for status in ("ok", "failed", "ok", "ok"):
+        bar.update({"status": status})
+    bar.close()
+    lines = capsys.readouterr().err.splitlines()
+    assert lines and all("\r" not in ln for ln in lines)
+    assert lines[-1].startswith("sweep: 4/4 runs (100 %)"), lines
+    assert lines[-1].endswith("1 failed, 2 already done"), lines

@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fresh", action="store_true", help="run everything again, ignoring stored results")
     parser.add_argument("--dry-run", action="store_true", help="list what would run and stop")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs and index.html")
-    parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    parser.add_argument("-q", "--quiet", "--no-progress", dest="quiet", action="store_true",
+                        help="no progress display on stderr (--no-progress: the same)")
     parser.add_argument("--strict", action="store_true", help="exit 1 when any run failed")
 
 
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                   f"faults={r.faults}  {dict(r.params)}{'  ' + r.error if r.error else ''}")
         return 0
     out = args.out or Path("out") / "sweeps" / spec.name
-    outcome = run_plan(plan, out, opts, fresh=args.fresh, progress=not args.no_progress)
+    outcome = run_plan(plan, out, opts, fresh=args.fresh, progress=not args.quiet)
     ran = (f"{outcome.n_ran} run(s) on {outcome.engine} in {outcome.wall_s:.1f} s" if outcome.n_ran
            else "nothing to run")
     again = (f" ({outcome.n_rerun_keep} re-run for keep={spec.keep}: their stored results lacked it)"

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil import progress as hil_progress
 from hil.errors import ConfigError
 from hil.sweep.runner import STATUS_FAILED, FmuRef, client_fmu_ref, execute_run
 from hil.sweep.spec import Plan, RunSpec, RunTask, toml_value
@@ -96,39 +97,30 @@ class ResultStore:
 
 
 class Progress:
-    """One status line on stderr: done/total, failures, elapsed, remaining (a log gets a line
-    per 10 % instead of redraws)."""
+    """The sweep's counts (done, failed, skipped, re-run for `keep`) on the CLI's one
+    progress display (`hil.progress`: a tqdm bar in a terminal, a line per 10 % in a log)."""
 
     def __init__(self, total: int, skipped: int, enabled: bool = True, rerun_keep: int = 0,
                  keep: str = "metrics") -> None:
         self.total, self.skipped, self.enabled = total, skipped, enabled
         self.rerun_keep, self.keep = rerun_keep, keep
         self.done = self.failed = 0
-        self.t0 = time.perf_counter()
-        self.tty = sys.stderr.isatty()
-        self.last_tenth = -1
+        self._display = hil_progress.Progress("sweep", total, unit="runs", step_pct=10) \
+            if enabled and total > 0 else None
+
+    def note(self) -> str:
+        again = f", {self.rerun_keep} re-run for keep={self.keep}" if self.rerun_keep else ""
+        return f"{self.failed} failed, {self.skipped} already done{again}"
 
     def update(self, result: dict[str, Any]) -> None:
         self.done += 1
         self.failed += result.get("status") == STATUS_FAILED
-        if not self.enabled:
-            return
-        el = time.perf_counter() - self.t0
-        eta = el / self.done * (self.total - self.done) if self.done else math.nan
-        again = f", {self.rerun_keep} re-run for keep={self.keep}" if self.rerun_keep else ""
-        line = (f"sweep: {self.done}/{self.total} runs ({self.failed} failed, {self.skipped} already done{again}) "
-                f"{el:6.1f} s, about {eta:5.0f} s left")
-        if self.tty:
-            fill = 30 * self.done // max(self.total, 1)
-            sys.stderr.write(f"\r[{'#' * fill}{'.' * (30 - fill)}] {line}")
-            if self.done == self.total:
-                sys.stderr.write("\n")
-        else:
-            tenth = 10 * self.done // max(self.total, 1)
-            if tenth > self.last_tenth:
-                self.last_tenth = tenth
-                sys.stderr.write(line + "\n")
-        sys.stderr.flush()
+        if self._display is not None:
+            self._display.update_to(self.done, note=self.note())
+
+    def close(self) -> None:
+        if self._display is not None:
+            self._display.close()
 
 
 @dataclass(frozen=True)
@@ -367,7 +359,10 @@ def run_plan(plan: Plan, out_dir: Path, opts: EngineOptions, *, fresh: bool = Fa
         bar.update(res)
 
     t0 = time.perf_counter()
-    engine = run_tasks(todo, opts, on_result)
+    try:
+        engine = run_tasks(todo, opts, on_result)
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     rows = table_rows(plan, store)
     pq_path, csv_path = write_table(rows, out_dir)
