@@ -88,5 +88,5 @@ def test_ros2_export_refuses_frame_only_options(tmp_path: Path) -> None:
     _record(src)
     p = argparse.ArgumentParser()
     ex.add_arguments(p)
-    with pytest.raises(ConfigError, match="--bus apply to frame formats only"):
+    with pytest.raises(ConfigError, match=r"--bus not used here \(--bus: a ROS 2 bag takes every bus"):
         ex.run(p.parse_args([str(src), "--to", str(tmp_path / "x.mcap"), "--bus", "can0"]))

@@ -249,6 +249,45 @@ def import_candump(src: str | Path, dst: str | Path, *, process: str = "candump"
 
 # --------------------------------------------------------------------------------- CLI
 
+# What each mode takes; any other flag given is refused (exit 2), not silently ignored.
+# flag -> why a mode does not use it.
+NOT_USED: dict[str, dict[str, str]] = {
+    "import": {
+        "--bus": "an import takes every bus of the log (filter when exporting it)",
+        "--direction": "an import takes each line's own direction (R/T)",
+        "--clock": "an import writes the candump timestamp as wall and mono time",
+        "--strict": "it applies to reading a recording; an import stops at the first bad line "
+                    "unless --skip-bad-lines",
+    },
+    "ros2": {
+        "--bus": "a ROS 2 bag takes every bus",
+        "--direction": "a ROS 2 bag takes both directions",
+        "--process": "a ROS 2 bag takes the frames of every process",
+        "--clock": "a ROS 2 bag is stamped with the application wall clock (only --clock wall)",
+        "--skip-bad-lines": "it applies to --from-candump only",
+    },
+    "frames": {
+        "--skip-bad-lines": "it applies to --from-candump only",
+    },
+}
+
+
+def _given(args: argparse.Namespace, mode: str) -> list[str]:
+    """The flags of `args` given on the command line that `mode` does not use."""
+    clock_used = args.clock is None or (mode == "ros2" and args.clock == "wall")
+    given = {"--bus": bool(args.bus), "--direction": args.direction is not None,
+             "--process": args.process is not None, "--clock": not clock_used,
+             "--strict": bool(args.strict), "--skip-bad-lines": bool(args.skip_bad_lines)}
+    return [f for f in NOT_USED[mode] if given[f]]
+
+
+def _refuse_unused(args: argparse.Namespace, mode: str, what: str) -> None:
+    refused = _given(args, mode)
+    if refused:
+        why = "; ".join(f"{f}: {NOT_USED[mode][f]}" for f in refused)
+        raise ConfigError(f"hil export {what}: {', '.join(refused)} not used here ({why})")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", nargs="?", type=Path, help="MCAP recording to export")
     parser.add_argument("--to", type=Path, required=True, metavar="FILE",
@@ -257,14 +296,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(sensor_msgs/JointState, geometry_msgs/WrenchStamped, can_msgs/Frame, "
                         "rcl_interfaces/Log); with --from-candump the .mcap to write")
     parser.add_argument("--from-candump", type=Path, metavar="LOG", help="import this candump -L log instead")
-    parser.add_argument("--bus", action="append", help="only this bus (repeatable; default all; frame formats)")
-    parser.add_argument("--direction", choices=["rx", "tx"], help="only frames received / sent")
-    parser.add_argument("--process", help="only frames seen by this process (export); "
+    parser.add_argument("--bus", action="append",
+                        help="only this bus (repeatable; default all; frame formats only)")
+    parser.add_argument("--direction", choices=["rx", "tx"],
+                        help="only frames received / sent (frame formats only)")
+    parser.add_argument("--process", help="only frames seen by this process (frame formats); "
                         "process name to record under (import, default 'candump')")
-    parser.add_argument("--clock", choices=["wall", "mono", "hw"], default="wall",
-                        help="timestamp to write (default wall; frame formats)")
+    parser.add_argument("--clock", choices=["wall", "mono", "hw"], default=None,
+                        help="timestamp to write (default wall; frame formats only, a ROS 2 bag "
+                        "is always wall)")
     parser.add_argument("--strict", action="store_true",
-                        help="refuse a truncated recording instead of exporting its readable part")
+                        help="refuse a truncated recording instead of exporting its readable part "
+                        "(export only)")
     parser.add_argument("--skip-bad-lines", action="store_true",
                         help="import: skip malformed lines instead of stopping at the first")
 
@@ -273,6 +316,10 @@ def run(args: argparse.Namespace) -> int:
     if args.from_candump is not None:
         if args.recording is not None:
             raise ConfigError("hil export: give either a recording or --from-candump, not both")
+        _refuse_unused(args, "import", "--from-candump")
+        if args.to.suffix.lower() != ROS2_SUFFIX:
+            raise ConfigError(f"hil export --from-candump: --to {args.to}: an import writes MCAP, "
+                              f"give a {ROS2_SUFFIX} file")
         res = import_candump(args.from_candump, args.to, process=args.process or "candump",
                              on_error="skip" if args.skip_bad_lines else "stop")
         print(f"imported {res.frames} frames from {args.from_candump} into {res.path}")
@@ -284,22 +331,16 @@ def run(args: argparse.Namespace) -> int:
     if args.to.suffix.lower() == ROS2_SUFFIX:
         from hil.recording.ros2 import export_ros2
 
-        refused = [f for f, v in (("--bus", args.bus), ("--direction", args.direction),
-                                  ("--process", args.process), ("--skip-bad-lines", args.skip_bad_lines))
-                   if v] + (["--clock"] if args.clock != "wall" else [])
-        if refused:
-            raise ConfigError(f"hil export --to {args.to}: {', '.join(refused)} apply to frame "
-                              "formats only; a ROS 2 bag takes every channel with wall-clock stamps")
+        _refuse_unused(args, "ros2", f"--to {args.to} (ROS 2 bag)")
         r2 = export_ros2(args.recording, args.to, strict=args.strict)
         if r2.source is not None and not r2.source.complete:
             print(f"warning: {r2.source.describe()}", file=sys.stderr)
         total = sum(r2.messages.values())
         print(f"wrote {total} messages on {len(r2.messages)} topics to {r2.path} (ROS 2, profile ros2)")
         return 0
-    if args.skip_bad_lines:
-        raise ConfigError("hil export: --skip-bad-lines applies to --from-candump only")
+    _refuse_unused(args, "frames", f"--to {args.to}")
     out = export_frames(args.recording, args.to, buses=args.bus, direction=args.direction,
-                        process=args.process, clock=args.clock, strict=args.strict)
+                        process=args.process, clock=args.clock or "wall", strict=args.strict)
     if not out.source.complete:
         print(f"warning: {out.source.describe()}", file=sys.stderr)
     numbers = "".join(f", {b} = channel {n}" for b, n in out.channel_numbers.items())

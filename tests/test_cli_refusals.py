@@ -1,0 +1,95 @@
+"""`hil export` refuses every flag its mode does not use (exit 2, a one-line message
+naming the flag and why, no output file), run through the CLI's main() as a user would.
+
+Modes: import (--from-candump), a ROS 2 bag (--to *.mcap), a python-can frame format
+(--to *.log/.asc/.blf/...). The table's accepted rows check that each mode still takes the
+flags it does use, so a refusal cannot pass by refusing everything."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from recording_samples import T0_WALL, sample_frames
+
+from hil.cli import main
+from hil.recording import Recorder
+
+CANDUMP = ("(1700000000.000100) can0 080#\n"
+           "(1700000000.000200) can0 181#0102030405060708 R\n"
+           "(1700000000.000300) can1 601#R4 T\n")
+
+# (name, argv after `hil export`, flags the message must name); {src} a recording,
+# {log} a candump log, {out} the output file (must not be written).
+REFUSED = [
+    ("import --bus", ["--from-candump", "{log}", "--to", "{out}.mcap", "--bus", "can9"], ["--bus"]),
+    ("import --direction", ["--from-candump", "{log}", "--to", "{out}.mcap", "--direction", "rx"],
+     ["--direction"]),
+    ("import --clock", ["--from-candump", "{log}", "--to", "{out}.mcap", "--clock", "hw"], ["--clock"]),
+    ("import --clock wall", ["--from-candump", "{log}", "--to", "{out}.mcap", "--clock", "wall"],
+     ["--clock"]),
+    ("import --strict", ["--from-candump", "{log}", "--to", "{out}.mcap", "--strict"], ["--strict"]),
+    ("import, the issue's four", ["--from-candump", "{log}", "--to", "{out}.mcap", "--bus", "can9",
+                                  "--direction", "rx", "--clock", "hw", "--strict"],
+     ["--bus", "--direction", "--clock", "--strict"]),
+    ("import to a frame format", ["--from-candump", "{log}", "--to", "{out}.log"], ["--to"]),
+    ("import and a recording", ["{src}", "--from-candump", "{log}", "--to", "{out}.mcap"],
+     ["--from-candump"]),
+    ("ros2 --bus", ["{src}", "--to", "{out}.mcap", "--bus", "can0"], ["--bus"]),
+    ("ros2 --direction", ["{src}", "--to", "{out}.mcap", "--direction", "tx"], ["--direction"]),
+    ("ros2 --process", ["{src}", "--to", "{out}.mcap", "--process", "controller"], ["--process"]),
+    ("ros2 --clock mono", ["{src}", "--to", "{out}.mcap", "--clock", "mono"], ["--clock"]),
+    ("ros2 --clock hw", ["{src}", "--to", "{out}.mcap", "--clock", "hw"], ["--clock"]),
+    ("ros2 --skip-bad-lines", ["{src}", "--to", "{out}.mcap", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("candump --skip-bad-lines", ["{src}", "--to", "{out}.log", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("asc --skip-bad-lines", ["{src}", "--to", "{out}.asc", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("blf --skip-bad-lines", ["{src}", "--to", "{out}.blf", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("trc --skip-bad-lines", ["{src}", "--to", "{out}.trc", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("csv --skip-bad-lines", ["{src}", "--to", "{out}.csv", "--skip-bad-lines"], ["--skip-bad-lines"]),
+    ("no source", ["--to", "{out}.log"], ["--from-candump"]),
+]
+
+ACCEPTED = [
+    ("import, its flags", ["--from-candump", "{log}", "--to", "{out}.mcap", "--process", "bench",
+                           "--skip-bad-lines"]),
+    ("ros2, its flags", ["{src}", "--to", "{out}.mcap", "--strict", "--clock", "wall"]),
+    ("candump, its flags", ["{src}", "--to", "{out}.log", "--bus", "can0", "--direction", "rx",
+                            "--process", "controller", "--clock", "mono", "--strict"]),
+    ("blf, its flags", ["{src}", "--to", "{out}.blf", "--bus", "can0", "--clock", "wall"]),
+]
+
+
+@pytest.fixture
+def files(tmp_path: Path) -> dict[str, str]:
+    src = tmp_path / "run.mcap"
+    with Recorder(src) as rec:
+        for i, m in enumerate(sample_frames()):
+            rec.frame(rec.frame_channel("can0", "rx" if i % 2 else "tx", "controller"), m, i,
+                      T0_WALL + i * 1000)
+    log = tmp_path / "c.log"
+    log.write_text(CANDUMP)
+    return {"src": str(src), "log": str(log), "out": str(tmp_path / "out")}
+
+
+def _argv(argv: list[str], files: dict[str, str]) -> list[str]:
+    return ["export", *(a.format(**files) for a in argv)]
+
+
+@pytest.mark.parametrize(("argv", "flags"), [(a, f) for _, a, f in REFUSED],
+                         ids=[n for n, _, _ in REFUSED])
+def test_export_refuses_a_flag_its_mode_does_not_use(
+        argv: list[str], flags: list[str], files: dict[str, str], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(_argv(argv, files)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hil export: error: hil export") and err.count("\n") == 1, err
+    for flag in flags:
+        assert flag in err, (flag, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.log", "run.mcap"]  # nothing written
+
+
+@pytest.mark.parametrize("argv", [a for _, a in ACCEPTED], ids=[n for n, _ in ACCEPTED])
+def test_export_takes_the_flags_its_mode_uses(argv: list[str], files: dict[str, str],
+                                              tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(_argv(argv, files)) == 0, capsys.readouterr().err
+    assert any(p.name.startswith("out.") for p in tmp_path.iterdir())
