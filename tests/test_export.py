@@ -85,8 +85,10 @@ def test_export_every_python_can_format(tmp_path: Path, suffix: str) -> None:
         try:
             import asammdf  # noqa: F401
         except ImportError:
-            with pytest.raises(ConfigError, match=r"cannot write \.mf4 here"):
+            with pytest.raises(ConfigError) as err:
                 ex.export_frames(src, dst)
+            assert str(err.value) == ex.MF4_NEEDS and "`pip install asammdf`" in ex.MF4_NEEDS
+            assert not dst.exists()
             return
     out = ex.export_frames(src, dst)
     base = suffix.removesuffix(".gz")

@@ -23,6 +23,7 @@ is still written, then the error is raised.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import io
 import logging
 import re
@@ -56,6 +57,10 @@ LIMITS = {
     ".db": "no CAN FD flags (is_fd, BRS, ESI)",
     ".txt": "python-can's Printer text (for reading, python-can reads no .txt back)",
 }
+
+
+MF4_NEEDS = ("export: .mf4 needs the asammdf package, which is not installed: `pip install asammdf` "
+             "(python-can's optional extra, also `pip install 'python-can[mf4]'`)")
 
 
 def _writable(suffix: str, m: can.Message) -> bool:
@@ -110,6 +115,8 @@ def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | No
     fmt = "candump" if suffix == ".log" else suffix.lstrip(".")
     if clock not in ("wall", "mono", "hw"):
         raise ConfigError(f"export: --clock {clock!r}: choose wall, mono or hw")
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise ConfigError(MF4_NEEDS)
     rec = open_recording(src, strict=strict)
     if not rec.report.complete:
         log.warning("%s", rec.report.describe())
@@ -124,6 +131,8 @@ def export_frames(src: str | Path, dst: str | Path, *, buses: Iterable[str] | No
     try:
         writer = can.Logger(dst)
     except (ImportError, NotImplementedError, ValueError) as exc:  # e.g. .mf4 without asammdf
+        if suffix == ".mf4" and "asammdf" in str(exc):
+            raise ConfigError(MF4_NEEDS) from exc
         raise ConfigError(f"export: python-can cannot write {suffix} here: {exc}") from exc
     try:
         for fr in frames:
@@ -292,7 +301,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", nargs="?", type=Path, help="MCAP recording to export")
     parser.add_argument("--to", type=Path, required=True, metavar="FILE",
                         help="output file, format by suffix: " + ", ".join(frame_formats())
-                        + " (python-can's can.Logger; .log = candump -L), or .mcap for a ROS 2 bag "
+                        + " (python-can's can.Logger; .log = candump -L; .mf4 needs `pip install asammdf`), "
+                        "or .mcap for a ROS 2 bag "
                         "(sensor_msgs/JointState, geometry_msgs/WrenchStamped, can_msgs/Frame, "
                         "rcl_interfaces/Log); with --from-candump the .mcap to write")
     parser.add_argument("--from-candump", type=Path, metavar="LOG", help="import this candump -L log instead")
