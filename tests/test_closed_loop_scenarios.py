@@ -90,20 +90,22 @@ def test_iftc_6d_task_from_q5_45deg(arm_fmu_path: Path, arm: ArmModel) -> None:
 
 
 def test_results_md_settling_ordering_and_steady_errors(arm_fmu_path: Path) -> None:
-    """docs/results.md, 4.2 slope (`hil sim` settings): IFTC settles in 0.25 s, AVIC in 0.40 s,
+    """docs/results.md, 4.2 slope, with the table's timing (`hil sim --set
+    plant.timing=after_step`; 4.2 ships with at_sync): IFTC settles in 0.25 s, AVIC in 0.40 s,
     IC's penetration in 1.55 s and IC's force never (IFTC < AVIC < IC); IFTC's steady force
     error is below 0.002 N; IC's steady force is the impedance offset K_d K_e / (K_d + K_e)
-    x 10 mm, so its error is that minus F_d. Tolerances: +-0.03 s / +-0.04 s / +-0.1 s on the
-    settling times (a change of the loop moves them by ms), the stated 0.002 N for IFTC."""
+    x 10 mm, so its error is that minus F_d. Tolerances: +-0.03 s / +-0.04 s / +-0.03 s on the
+    settling times (a change of the loop moves them by ms; at_sync gives IC 1.48 s, outside),
+    the stated 0.002 N for IFTC."""
     from hil.apps.sim import metrics_of, run_one
 
-    sc = load_scenario("slope_4_2")
+    sc = load_scenario("slope_4_2", parse_overrides(["plant.timing=after_step"]))
     m = {kind: metrics_of(sc, kind, run_one(sc, kind)) for kind in ("iftc", "avic", "ic")}
     (iftc,), (avic,), (ic,) = m["iftc"].segments, m["avic"].segments, m["ic"].segments
     assert iftc.settle_force_s == pytest.approx(0.25, abs=0.03)
     assert avic.settle_force_s == pytest.approx(0.40, abs=0.04)
     assert ic.settle_force_s is None  # "never": IC does not track force
-    assert ic.settle_pen_s == pytest.approx(1.55, abs=0.1)
+    assert ic.settle_pen_s == pytest.approx(1.55, abs=0.03)
     assert iftc.settle_force_s is not None and avic.settle_force_s is not None
     assert ic.settle_pen_s is not None and iftc.settle_pen_s is not None and avic.settle_pen_s is not None
     assert iftc.settle_force_s < avic.settle_force_s < ic.settle_pen_s
