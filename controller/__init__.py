@@ -1,6 +1,7 @@
 """Pure control laws of the paper: IFTC (impedance + finite-time TDE), and the baselines IC and AVIC.
 
-Depends on `hil/` only (the arm model and the config schema `hil.scenario.ControllerConfig`).
+Depends on `hil/` only for the arm model (`hil.model`), the shared types (`hil.types`: the
+config schema `ControllerConfig` and `Measurement`) and the error it raises (`hil.errors`).
 `make_controller(kind, cfg, arm, period_s)` returns an object with `update(Measurement) ->
 tau_nm` and `internals()`; see `controller/api.py` (docs/contracts.md §4).
 """

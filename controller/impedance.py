@@ -25,7 +25,7 @@ from controller.inner import FiniteTimeTdeInnerLoop
 from controller.outer import ImpedanceOuterLoop, OuterKind
 from hil.errors import ConfigError
 from hil.model import ArmModel
-from hil.scenario import CONTROLLER_KINDS, ControllerConfig
+from hil.types import CONTROLLER_KINDS, ControllerConfig
 
 
 class ImpedanceController:

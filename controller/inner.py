@@ -47,7 +47,7 @@ import pinocchio as pin
 from numpy.linalg import _umath_linalg
 
 from hil.model import ArmModel
-from hil.scenario import ControllerConfig
+from hil.types import ControllerConfig
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 # numpy.linalg.solve(a, b) for one right-hand side is this gufunc plus ~30k instructions of

@@ -37,7 +37,7 @@ from typing import Literal
 
 import numpy as np
 
-from hil.scenario import ControllerConfig
+from hil.types import ControllerConfig
 
 OuterKind = Literal["ic", "iftc", "avic"]
 

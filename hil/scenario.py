@@ -3,7 +3,8 @@
 A scenario fixes everything a closed-loop run depends on: the environment (surface
 position over time, its normal and the side the material is on, stiffness schedule,
 damping), the start pose, the desired force and reference depth, the controller gains
-(`ControllerConfig`, which `controller/` imports: `hil` owns the schema), the sensor and
+(`ControllerConfig`, defined in `hil/types.py` so that `controller/` imports the schema
+without this loader; re-exported here), the sensor and
 drive models, and the plant/model mismatch. Every field carries its unit in its name.
 `load_scenario(path, overrides)` reads a TOML file, applies `--set a.b=v` overrides
 (values parsed as TOML, so lists and strings work) and checks every key and type: an
@@ -24,98 +25,15 @@ from typing import Any, Literal
 from hil.config import bounds, build, read_toml
 from hil.errors import ConfigError
 from hil.transport.faults import FaultPlan
+from hil.types import CONTROLLER_KINDS, ControllerConfig, check_len
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-CONTROLLER_KINDS = ("ic", "avic", "iftc")
-
-# Fields of ControllerConfig the loader computes; a TOML file sets them through [task]/[environment].
-_DERIVED = {"derived": "set [task] desired_force_n / ref_depth_m and [environment] surface_* instead"}
 
 # Bounds on a run's length (a typo like duration_s = 1e12 must not start a run that cannot
 # end, nor allocate per-cycle arrays that do not fit in memory; period_s = 1e-300 is no period).
 MIN_PERIOD_S = 1e-5
 MAX_DURATION_S = 3600.0
 MAX_CYCLES = 2_000_000
-
-
-def _six(value: float) -> tuple[float, ...]:
-    return (value,) * 6
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """Gains and options of the paper's controllers (all three laws read this one schema).
-
-    Outer loop (eq. 14, per task axis; rotational axes use the same numbers):
-    `m_d_kg` M_d, `b_d_ns_m` B_d, `k_d_n_m` K_d. Inner loop (eqs. 19-22): `k_p` K_p
-    [m^(1-a1)/s^2], `k_b` K_b [(m/s)^(1-a2)/s], `alpha1` (alpha2 = 2 a1/(a1+1)).
-    """
-
-    task: Literal["3d", "6d"] = "3d"
-    m_d_kg: tuple[float, ...] = _six(1.0)
-    b_d_ns_m: tuple[float, ...] = _six(30.0)
-    k_d_n_m: tuple[float, ...] = _six(10.0)
-    k_p: tuple[float, ...] = _six(500.0)
-    k_b: tuple[float, ...] = _six(20.0)
-    # 0.5 limit-cycles at 1 ms (docs/design.md, Control); 0.7 is quiet.
-    alpha1: float = 0.7
-    use_sat: bool = True  # eq. 16 Sat() around both Sig terms
-    # "pos2": (q_k - 2q_{k-1} + q_{k-2})/L^2 (default, stable to Mbar/M ~ 2);
-    # "eq24": the paper's (q_{k-1} - 2q_{k-2} + q_{k-3})/L^2 (stable only below ~0.8);
-    # "vel1": (dq_k - dq_{k-1})/L from the drives' velocity.
-    accel_estimate: Literal["pos2", "eq24", "vel1"] = "pos2"
-    # Constant diagonal M-bar: explicit diagonal [kg m^2], or scale * diag M(q) at the first sample.
-    mbar_diag_kgm2: tuple[float, ...] = ()
-    mbar_scale: float = 0.5
-    # Both contact terms of eqs. 19 + 22 (+J^T F_e now, -(J^T F_e)_{t-L}); False = pure TDE.
-    contact_terms: bool = True
-    # Null-space joint damping of the 3-D task, qdd_null = -k dq [1/s].
-    nullspace_damping_1_s: float = 20.0
-    # World task axes (x y z rx ry rz) under force control: K_d = 0 and the force error drives X_c.
-    force_axes: tuple[bool, ...] = (False, True, False, False, False, False)
-    # K_d along force axes for the force-tracking laws (IFTC, AVIC). False: they take K_d = 0
-    # there whatever k_d_n_m says (the force error alone drives X_c: zero steady force error);
-    # IC always uses k_d_n_m on every axis. True: IFTC and AVIC use k_d_n_m there too, which
-    # leaves the steady force error F_d K_d / (K_e + K_d) against a wall of stiffness K_e.
-    # A per-axis list k_d_n_m with a non-zero entry on a force axis must say which (the loader
-    # refuses it otherwise); a scalar k_d_n_m (the paper's "K_d per axis") needs nothing.
-    k_d_on_force_axes: bool = False
-    # AVIC adaptation rate [1]: stable iff sigma / L < B_d / M_d (with an ideal inner loop).
-    sigma: float = 0.01
-    # Derived by the scenario loader from [task] and [environment] (not settable in [controller]):
-    f_d_w: tuple[float, ...] = field(default=(0.0, -10.0, 0.0, 0.0, 0.0, 0.0),
-                                     metadata=_DERIVED)  # desired F_e, world [N, N.m]
-    # X_d along each force axis: offset + rate t + amp sin(omega t); other axes hold X(0).
-    ref_offset_m: float = field(default=-0.140, metadata=_DERIVED)
-    ref_rate_m_s: float = field(default=0.0, metadata=_DERIVED)
-    ref_amp_m: float = field(default=0.0, metadata=_DERIVED)
-    ref_omega_rad_s: float = field(default=0.0, metadata=_DERIVED)
-
-    def __post_init__(self) -> None:
-        for name in ("m_d_kg", "b_d_ns_m", "k_d_n_m", "k_p", "k_b", "f_d_w"):
-            _check_len(f"controller.{name}", getattr(self, name), 6)
-        _check_len("controller.force_axes", self.force_axes, 6)
-        for name in ("m_d_kg", "b_d_ns_m", "k_p", "k_b"):
-            if any(not (v > 0.0 and math.isfinite(v)) for v in getattr(self, name)):
-                raise ConfigError(f"controller.{name} = {getattr(self, name)}: every entry must be > 0")
-        if any(not (v >= 0.0 and math.isfinite(v)) for v in self.k_d_n_m):
-            raise ConfigError(f"controller.k_d_n_m = {self.k_d_n_m}: every entry must be >= 0")
-        if not 0.0 < self.alpha1 <= 1.0:
-            raise ConfigError(f"controller.alpha1 = {self.alpha1}: must be in (0, 1] (the paper: 0 < alpha1 < 1)")
-        if self.mbar_diag_kgm2:
-            _check_len("controller.mbar_diag_kgm2", self.mbar_diag_kgm2, 6)
-            if any(v <= 0.0 for v in self.mbar_diag_kgm2):
-                raise ConfigError("controller.mbar_diag_kgm2: entries must be > 0 (or [] for mbar_scale)")
-        if not self.mbar_scale > 0.0:
-            raise ConfigError(f"controller.mbar_scale = {self.mbar_scale}: must be > 0 (0.5 is the default)")
-        if self.nullspace_damping_1_s < 0.0:
-            raise ConfigError("controller.nullspace_damping_1_s must be >= 0")
-        if self.sigma < 0.0:
-            raise ConfigError(f"controller.sigma = {self.sigma}: must be >= 0 (negative is always unstable)")
-
-    @property
-    def alpha2(self) -> float:
-        return 2.0 * self.alpha1 / (self.alpha1 + 1.0)
 
 
 @dataclass(frozen=True)
@@ -148,8 +66,8 @@ class StartConfig:
     dq_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        _check_len("start.q_rad", self.q_rad, 6)
-        _check_len("start.dq_rad_s", self.dq_rad_s, 6)
+        check_len("start.q_rad", self.q_rad, 6)
+        check_len("start.dq_rad_s", self.dq_rad_s, 6)
 
 
 @dataclass(frozen=True)
@@ -169,7 +87,7 @@ class EnvironmentConfig:
     no_pull: bool = True  # clamp F >= 0: a surface cannot pull (docs/design.md, control correction 7)
 
     def __post_init__(self) -> None:
-        _check_len("environment.normal", self.normal, 3)
+        check_len("environment.normal", self.normal, 3)
         if abs(math.sqrt(sum(v * v for v in self.normal)) - 1.0) > 1e-9:
             raise ConfigError(f"environment.normal = {self.normal}: must be a unit vector")
         if self.material_side not in (-1, 1):
@@ -275,11 +193,11 @@ class TorqueConfig:
 
     def __post_init__(self) -> None:
         if self.rated_nm:
-            _check_len("sensors.torque.rated_nm", self.rated_nm, 6)
+            check_len("sensors.torque.rated_nm", self.rated_nm, 6)
             if any(v <= 0.0 for v in self.rated_nm):
                 raise ConfigError("sensors.torque.rated_nm entries must be > 0")
         if self.max_permille:
-            _check_len("sensors.torque.max_permille", self.max_permille, 6)
+            check_len("sensors.torque.max_permille", self.max_permille, 6)
             if any(not 0 < v <= 32767 for v in self.max_permille):
                 raise ConfigError("sensors.torque.max_permille entries must be in 1..32767 (INT16)")
 
@@ -297,7 +215,7 @@ class FtConfig:
     seed: int = field(default=1, metadata=bounds(ge=0, le=2**63 - 1, why="a seed of numpy's generator"))
 
     def __post_init__(self) -> None:
-        _check_len("sensors.ft.bias", self.bias, 6)
+        check_len("sensors.ft.bias", self.bias, 6)
         if not 0 <= self.seed < 2**63:
             raise ConfigError(f"sensors.ft.seed = {self.seed}: must be in 0..2**63-1 (numpy's generator)")
         if not (self.counts_per_n > 0.0 and self.counts_per_nm > 0.0):
@@ -368,11 +286,6 @@ class Scenario:
         return (0.0, *self.environment.stiffness_switch_s)
 
 
-
-
-def _check_len(name: str, value: Sequence[Any], n: int) -> None:
-    if len(value) != n:
-        raise ConfigError(f"{name} has {len(value)} entries, needs {n}")
 
 
 def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:

@@ -33,6 +33,7 @@ import numpy as np
 from hil.errors import ConfigError
 from hil.model import ArmModel
 from hil.scenario import SensorConfig
+from hil.types import Measurement
 
 INT16_MAX = 32767
 INT32_MAX = 2**31 - 1
@@ -177,21 +178,6 @@ class FtSensorModel:
         if self.ideal:
             return _unbits(counts)
         return np.asarray(counts, dtype=np.float64) / self._arrays[2]
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What the controller gets each cycle (docs/contracts.md §4; `controller.Measurement` is this class).
-
-    Defined here, beside the decoder that produces it, so that the closed loop and the
-    controller process build it without importing `controller/`.
-    """
-
-    t_ns: int
-    q_rad: np.ndarray  # (6,) as the drives report (decoded counts)
-    dq_rad_s: np.ndarray  # (6,)
-    wrench_S: np.ndarray  # (6,) measured F_e (tool on environment), sensor frame, decoded
-    tau_prev_nm: np.ndarray  # (6,) torque the drives applied last cycle (decoded per-mille)
 
 
 @dataclass(frozen=True)

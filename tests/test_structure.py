@@ -129,16 +129,50 @@ def test_the_cycle_finder_finds_a_circle() -> None:
     assert _cycles({"a": {"b"}, "b": set()}) == []
 
 
-# What controller/ may use of hil/: the shared types, the arm model, the measurement it
-# is given, the scenario's controller configuration, and the error type it raises.
-CONTROLLER_MAY_IMPORT = {"hil.types", "hil.model", "hil.sensors", "hil.scenario", "hil.errors"}
+# What controller/ may use of hil/ (issue #17: "nothing from hil/ but types and model"):
+# the shared types (`Measurement`, the `ControllerConfig` schema), the arm model, and the
+# error tree. `hil.errors` is allowed because it is a types-level leaf: exception classes
+# only, importing nothing but the standard library (checked below), and the laws raise its
+# `ConfigError` so that the CLI's `HilError` handling covers them.
+CONTROLLER_MAY_IMPORT = {"hil.types", "hil.model", "hil.errors"}
 
 
-def test_controller_imports_only_types_model_and_config_from_hil() -> None:
+def _bad_controller_imports(base: Path) -> set[tuple[str, str]]:
     known = {_module_name(p) for p in _py_files(HIL)} | {"hil"}
-    bad = {(_module_name(p), i) for p in _py_files(ROOT / "controller")
-           for i in _imports(p, known) if (i == "hil" or i.startswith("hil.")) and i not in CONTROLLER_MAY_IMPORT}
+    return {(p.relative_to(base).as_posix(), i) for p in _py_files(base)
+            for i in _imports(p, known) if (i == "hil" or i.startswith("hil.")) and i not in CONTROLLER_MAY_IMPORT}
+
+
+def test_controller_imports_only_types_model_and_errors_from_hil() -> None:
+    bad = _bad_controller_imports(ROOT / "controller")
     assert not bad, f"controller/ imports from hil/ beyond {sorted(CONTROLLER_MAY_IMPORT)}: {sorted(bad)}"
+
+
+def test_the_controller_import_check_can_fail(tmp_path: Path) -> None:
+    (tmp_path / "m.py").write_text('"""doc."""\nfrom hil.scenario import ControllerConfig\nfrom hil.types import Measurement\n')
+    assert {i for _, i in _bad_controller_imports(tmp_path)} == {"hil.scenario"}
+
+
+def test_what_controller_may_import_is_a_leaf() -> None:
+    """`hil.errors` imports nothing; `hil.types` and `hil.model` only `hil.errors` (of hil/),
+    so allowing them does not let the rest of hil/ in through the back door."""
+    known = {_module_name(p) for p in _py_files(HIL)} | {"hil"}
+    for mod in CONTROLLER_MAY_IMPORT:
+        path = ROOT / (mod.replace(".", "/") + ".py")
+        deps = {i for i in _imports(path, known) if i == "hil" or i.startswith("hil.")}
+        assert deps <= {"hil.errors"} - {mod}, (mod, deps)
+
+
+def test_import_controller_loads_no_bus_no_scenario_and_no_transport() -> None:
+    """In a fresh interpreter: `import controller` pulls in neither python-can, Zenoh, the
+    scenario loader nor hil.transport (the laws stay pure and quick to load)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, controller; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] "
+            "in ('can', 'zenoh') or m == 'hil.scenario' or m.startswith(('hil.transport', 'hil.config')))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [], out.stdout
 
 
 def test_no_module_of_hil_outside_apps_imports_controller_at_module_level() -> None:
