@@ -192,6 +192,44 @@ def test_the_module_level_check_sees_a_top_level_import(tmp_path: Path) -> None:
     assert _imports(f, set(), module_level_only=True) == set()
 
 
+# --------------------------------------------------------------- declared, not sniffed
+
+_BATCH_NAMES = {"send_batch", "recv_batch", "wait_for_peer"}
+
+
+def _sniffs(path: Path) -> list[str]:
+    """`getattr(x, "send_batch" | "recv_batch" | "wait_for_peer", ...)`, the same with
+    `hasattr(`, and any `._filters` (python-can's private attribute) in `path`."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+                and node.func.id in ("getattr", "hasattr") and len(node.args) >= 2 \
+                and isinstance(node.args[1], ast.Constant) and node.args[1].value in _BATCH_NAMES:
+            out.append(f"{path.name}:{node.lineno} {node.func.id}(..., {node.args[1].value!r})")
+        elif isinstance(node, ast.Attribute) and node.attr == "_filters":
+            out.append(f"{path.name}:{node.lineno} ._filters")
+    return out
+
+
+def test_the_batch_interface_is_declared_not_sniffed_outside_hil_transport() -> None:
+    """Outside hil/transport the batch interface is reached through `hil.transport.batch`
+    (`send_batch`, `recv_batch`, `wait_for_peer`, chosen by the declared `BatchBus` type),
+    never by looking for attributes, and nothing reads python-can's private `_filters`."""
+    files = [p for base in ("hil", "controller", "plant_fmu", "tools", "bench", "tests")
+             for p in _py_files(ROOT / base) if (HIL / "transport") not in p.parents]
+    bad = [f"{p.relative_to(ROOT).as_posix()}: {s}" for p in files for s in _sniffs(p)]
+    assert not bad, bad
+
+
+def test_the_sniff_check_can_fail(tmp_path: Path) -> None:
+    f = tmp_path / "m.py"
+    f.write_text('"""doc."""\n\n\ndef f(bus):\n    w = getattr(bus, "wait_for_peer", None)\n'
+                 '    if hasattr(bus, "send_batch"):\n        pass\n    return bus._filters\n')
+    assert len(_sniffs(f)) == 3
+    f.write_text('"""doc."""\n\n\ndef f(bus):\n    return getattr(bus, "channel_info", None)\n')
+    assert _sniffs(f) == []
+
+
 # ----------------------------------------------------------------------- docs in the code
 
 

@@ -25,6 +25,7 @@ from hil.errors import ConfigError
 from hil.fieldbus.checks import joint_scaling
 from hil.fieldbus.profile import EDS_PATH
 from hil.fieldbus.scan import ScanReport, format_report, scan_bus
+from hil.transport.batch import wait_for_peer
 from hil.transport.buses import TRANSPORTS, ZENOH_TRANSPORTS, open_layout_buses
 
 
@@ -80,9 +81,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         for b in layout.buses:
             bus = raw[b.name]
-            wait = getattr(bus, "wait_for_peer", None)  # Zenoh: the plant's buses matched
-            if wait is not None:
-                wait(args.peer_timeout)
+            wait_for_peer(bus, args.peer_timeout)  # Zenoh: the plant's buses matched
             scaling = {nid: joint_scaling(sensors, j) for j, nid in zip(b.joints, b.node_ids, strict=True)}
             nodes, ft = scan_bus(bus, b, scaling, consumer_ms=consumer_ms,
                                  sdo_timeout_s=args.sdo_timeout, listen_s=args.listen,
