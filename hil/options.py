@@ -1,14 +1,17 @@
 """Run options of the HIL's processes: one typed, frozen `RunOptions` (units in the names),
 its command-line flags defined once, and one validator.
 
-`hil run`, `hil control`, `hil plant` and `hil demo` all add their flags with
-`add_option_flags(parser, role)` (role "control", "plant", or "run" for both) and read
-them back with `RunOptions.from_args`; `hil run` hands them to its two processes with
-`to_argv(role)`, so the supervisor and the processes cannot disagree on a flag's name,
-default or meaning. `RunOptions.__post_init__` is the validator: a bad value is a
-`ConfigError` naming the flag, and a flag that would have no effect in the chosen mode
-(e.g. `--fifo` in lock-step) is refused rather than ignored. The scenario, fault plan and
-layout have loaders of their own (`hil.scenario`, `hil.transport.faults`, `hil.fieldbus.layout`).
+`hil run`, `hil control`, `hil plant`, `hil demo` and `hil scan` all add their flags with
+`add_option_flags(parser, role)` (role "control", "plant", "run" for both, or "scan": the
+set-up flags `hil scan` shares with `hil control`) and read them back with
+`RunOptions.from_args`; `hil run` hands them to its two processes with `to_argv(role)`, so
+the supervisor and the processes cannot disagree on a flag's name, default or meaning (the
+one default that differs on purpose is `SCAN_DEFAULTS`'). `RunOptions.__post_init__` is the
+validator: a bad value is a `ConfigError` naming the flag, and a flag that would have no
+effect in the chosen mode (e.g. `--fifo` in lock-step) is refused rather than ignored. The
+scenario, fault plan and layout are not run options: they are files, read by the typed
+loader of `hil.config` (`read_toml`, `build`) through `hil.scenario`, `hil.transport.faults`
+and `hil.fieldbus.layout`.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from hil.errors import ConfigError
 
 Mode = Literal["lockstep", "realtime"]
 BusTiming = Literal["instant", "model"]
-Role = Literal["control", "plant", "run"]
+Role = Literal["control", "plant", "run", "scan"]
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,7 @@ class _Flag:
 
 
 _C, _P, _B = ("control",), ("plant",), ("control", "plant")
+_CS = ("control", "scan")  # the drive set-up flags `hil scan` checks against, as hil control
 FLAGS: dict[str, _Flag] = {
     "mode": _Flag("--mode", _C, "lockstep: next cycle when the feedback is in (deterministic); "
                   "realtime: absolute deadlines at the scenario period", choices=("lockstep", "realtime")),
@@ -128,13 +132,13 @@ FLAGS: dict[str, _Flag] = {
     "boot_timeout_s": _Flag("--boot-timeout", _C, "how long to wait for every drive's boot-up and "
                             "then for OPERATION ENABLED, s (drives whose firmware boots slowly, or an "
                             "emulated plant that starts slowly, need more)", float),
-    "sdo_timeout_s": _Flag("--sdo-timeout", _C, "SDO answer timeout during set-up, s (real drives "
+    "sdo_timeout_s": _Flag("--sdo-timeout", _CS, "SDO answer timeout during set-up, s (real drives "
                            "answer in ms, an emulated plant on a loaded machine can take longer)", float),
     "watchdog_cycles": _Flag("--watchdog-cycles", _C, "real time: safe stop after this many cycles of "
                              "missing feedback (default: the scenario's safety.watchdog_cycles)", int),
-    "heartbeat_ms": _Flag("--heartbeat-ms", _C, "the master's CANopen heartbeat period (node 0x7F), "
+    "heartbeat_ms": _Flag("--heartbeat-ms", _CS, "the master's CANopen heartbeat period (node 0x7F), "
                           "ms (0: none)", int),
-    "consumer_heartbeat_ms": _Flag("--consumer-heartbeat-ms", _C, "written to every drive's 0x1016: "
+    "consumer_heartbeat_ms": _Flag("--consumer-heartbeat-ms", _CS, "written to every drive's 0x1016: "
                                    "it faults (EMCY 0x8130) when the master's heartbeat is missing "
                                    "this long, ms; a drive without 0x1016 is refused (0: not "
                                    "written, such drives accepted; needs --heartbeat-ms > 0)", int),
@@ -161,10 +165,21 @@ FLAGS: dict[str, _Flag] = {
 }
 
 
+# `hil scan`'s own defaults where they differ from a run's. --sdo-timeout: scan asks every
+# layout node and every `--probe` id over SDO, and each silent id costs one timeout
+# (`--probe 1-127` at the run's 2 s would take four minutes); it writes nothing, so an
+# answer slower than 0.5 s is reported as a refusal to look into, not a failed set-up.
+# The heartbeat flags keep hil control's defaults: scan reports what hil control would do.
+SCAN_DEFAULTS: dict[str, object] = {"sdo_timeout_s": 0.5}
+
+
 def add_option_flags(parser: argparse.ArgumentParser, role: Role) -> None:
     """Add the flags of the options that act on `role` ("run": both processes; its own
-    placement flag --cpus replaces the per-process --cpu)."""
+    placement flag --cpus replaces the per-process --cpu; "scan": `hil scan`'s set-up
+    flags, with `SCAN_DEFAULTS`)."""
     defaults = {f.name: f.default for f in fields(RunOptions)}
+    if role == "scan":
+        defaults.update(SCAN_DEFAULTS)
     for name, spec in FLAGS.items():
         if role == "run" and name == "cpu":
             continue

@@ -1,6 +1,6 @@
 """Run options (hil/options.py): one typed frozen config, its flags defined once and shared
-by `hil run`, `hil control`, `hil plant` and `hil demo`, one validator, and no flag that is
-accepted and then ignored."""
+by `hil run`, `hil control`, `hil plant`, `hil demo` and `hil scan`, one validator, and no
+flag that is accepted and then ignored."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ from hil.apps import control as control_app
 from hil.apps import demo as demo_app
 from hil.apps import plant as plant_app
 from hil.apps import run as run_app
+from hil.apps import scan as scan_app
 from hil.errors import ConfigError
-from hil.options import FLAGS, RunOptions
+from hil.options import FLAGS, SCAN_DEFAULTS, RunOptions
 
 
 def _parser(app: object) -> argparse.ArgumentParser:
@@ -30,13 +31,19 @@ def _option_actions(p: argparse.ArgumentParser) -> dict[str, argparse.Action]:
 def test_every_field_has_one_flag_and_the_apps_share_it() -> None:
     assert set(FLAGS) == {f.name for f in dataclasses.fields(RunOptions)}
     parsers = {name: _parser(app) for name, app in
-               (("run", run_app), ("control", control_app), ("plant", plant_app), ("demo", demo_app))}
+               (("run", run_app), ("control", control_app), ("plant", plant_app), ("demo", demo_app),
+                ("scan", scan_app))}
     seen: dict[str, tuple[object, str | None]] = {}
     for name, p in parsers.items():
         for dest, action in _option_actions(p).items():
-            # Same flag, default and help wherever the option appears.
+            # Same flag, default and help wherever the option appears (hil scan's
+            # SCAN_DEFAULTS aside: its own default, the same help up to "(default ...)").
             assert action.option_strings == [FLAGS[dest].flag], (name, dest)
             key = (action.default, action.help)
+            if name == "scan" and dest in SCAN_DEFAULTS:
+                assert action.default == SCAN_DEFAULTS[dest], dest
+                assert action.help == f"{FLAGS[dest].help} (default {SCAN_DEFAULTS[dest]})", dest
+                continue
             seen.setdefault(dest, key)
             assert seen[dest] == key, (name, dest)
     control = set(_option_actions(parsers["control"]))
@@ -44,6 +51,20 @@ def test_every_field_has_one_flag_and_the_apps_share_it() -> None:
     assert {"mode", "feedback_timeout_s", "watchdog_cycles", "fifo_priority"} <= control - plant
     assert {"bus_timing", "idle_timeout_s", "fmu"} <= plant - control
     assert set(_option_actions(parsers["run"])) == set(FLAGS) - {"cpu"}  # hil run places with --cpus
+    assert set(_option_actions(parsers["scan"])) == {"heartbeat_ms", "consumer_heartbeat_ms", "sdo_timeout_s"}
+    assert set(SCAN_DEFAULTS) <= set(_option_actions(parsers["scan"]))
+
+
+def test_no_app_defines_an_option_flag_of_its_own() -> None:
+    """Every app's flag spelled like a run option is the shared one (dest = the field),
+    not a second definition with another dest, default or help (`hil run`'s hidden
+    `refused_*` flags, which only refuse a per-process flag with what to use, aside)."""
+    flags = {spec.flag: name for name, spec in FLAGS.items()}
+    for app in (run_app, control_app, plant_app, demo_app, scan_app):
+        for action in _parser(app)._actions:
+            for opt in action.option_strings:
+                if opt in flags and not action.dest.startswith("refused_"):
+                    assert action.dest == flags[opt], (app.__name__, opt, action.dest)
 
 
 def test_one_validator_names_the_flag() -> None:

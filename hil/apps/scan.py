@@ -25,6 +25,7 @@ from hil.errors import ConfigError
 from hil.fieldbus.checks import joint_scaling
 from hil.fieldbus.profile import EDS_PATH
 from hil.fieldbus.scan import ScanReport, format_report, scan_bus
+from hil.options import RunOptions, add_option_flags
 from hil.transport.batch import wait_for_peer
 from hil.transport.buses import TRANSPORTS, ZENOH_TRANSPORTS, open_layout_buses
 
@@ -47,12 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="socketcan: layout bus -> interface, e.g. can0=can0,can1=can1")
     p.add_argument("--bus-config", default=None,
                    help="transport 'config': TOML with [buses.<name>] python-can settings per bus")
-    p.add_argument("--heartbeat-ms", type=int, default=50,
-                   help="as hil control: 0 means no master heartbeat, so no consumer heartbeat")
-    p.add_argument("--consumer-heartbeat-ms", type=int, default=500,
-                   help="as hil control: > 0 needs 0x1016 on every drive (0: not written)")
-    p.add_argument("--sdo-timeout", type=float, default=0.5,
-                   help="per SDO transfer and for the F/T sensor's answer, s (default 0.5)")
+    # --heartbeat-ms, --consumer-heartbeat-ms, --sdo-timeout: defined once, as for hil control
+    # (hil/options.py; scan's own --sdo-timeout default is options.SCAN_DEFAULTS, said why there).
+    add_option_flags(p, "scan")
     p.add_argument("--listen", type=float, default=0.3,
                    help="how long to listen for boot-up / heartbeat frames per bus, s (default 0.3)")
     p.add_argument("--probe", default=None, metavar="IDS",
@@ -66,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
-    for flag, value in (("--sdo-timeout", args.sdo_timeout), ("--listen", args.listen),
-                        ("--peer-timeout", args.peer_timeout)):
+    opts = RunOptions.from_args(args)  # the one validator of the shared flags
+    for flag, value in (("--listen", args.listen), ("--peer-timeout", args.peer_timeout)):
         if not value > 0:
             raise ConfigError(f"{flag} {value:g}: must be > 0 s")
     probe = _probe_ids(args.probe)
@@ -75,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     layout = layout_of(args, sc)
     arm, _ = load_arms(sc)
     sensors = sensors_of(sc, arm)
-    consumer_ms = args.consumer_heartbeat_ms if args.heartbeat_ms > 0 else 0
+    consumer_ms = opts.consumer_heartbeat_ms if opts.heartbeat_ms > 0 else 0
     raw, release = open_layout_buses(layout, transport_of(args), "controller")
     report = ScanReport([], [])
     try:
@@ -84,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             wait_for_peer(bus, args.peer_timeout)  # Zenoh: the plant's buses matched
             scaling = {nid: joint_scaling(sensors, j) for j, nid in zip(b.joints, b.node_ids, strict=True)}
             nodes, ft = scan_bus(bus, b, scaling, consumer_ms=consumer_ms,
-                                 sdo_timeout_s=args.sdo_timeout, listen_s=args.listen,
+                                 sdo_timeout_s=opts.sdo_timeout_s, listen_s=args.listen,
                                  eds_path=EDS_PATH, probe=probe)
             report.nodes += nodes
             report.ft += ft
