@@ -1,4 +1,4 @@
-"""One typed loader for every TOML file of the project: scenarios, fault plans, layouts.
+"""One typed loader for every TOML file of the project: scenarios, fault plans, layouts, sweep specs.
 
 `read_toml(path, what)` reads a file as strict UTF-8 and parses it; a missing file, bytes
 that are not UTF-8 (the message gives the byte offset) or invalid TOML (line and column)
@@ -6,7 +6,7 @@ raise `ConfigError` naming the file. `build(cls, table, path)` turns a TOML tabl
 frozen dataclass `cls`, checking every key against the annotations: an unknown key is
 refused naming its dotted path (`faults.rule[0].brust`) and the valid keys; `bool`, `int`,
 `float` (finite only), `str`, `Literal[...]`, `X | None`, `tuple[X, ...]` and nested
-dataclasses are checked and converted. A field's `metadata` may bound it (`bounds(ge=0)`,
+dataclasses are checked and converted (`Any` is taken as it is). A field's `metadata` may bound it (`bounds(ge=0)`,
 `le`, `gt`, `lt`), checked before the dataclass's own `__post_init__` runs, and a field
 with `metadata={"derived": "message"}` is refused from files, and one with
 `metadata={"loader": f}` is built by `f(table, dotted_path)` (a fault plan's own format). Errors are `ConfigError`,
@@ -87,6 +87,8 @@ def convert(path: str, value: Any, tp: Any, default: Any = None,
             scalar_fill: int | None = None) -> Any:
     """Check one TOML value against the annotation `tp`; return it in the field's type."""
     origin = typing.get_origin(tp)
+    if tp is Any:  # a field of any TOML value (a sweep parameter's `values`)
+        return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{path} must be a table, got {type(value).__name__} {value!r}")
@@ -115,7 +117,7 @@ def convert(path: str, value: Any, tp: Any, default: Any = None,
             elif item_tp is float:
                 value = [value] * 6
         if not isinstance(value, list | tuple):
-            name = getattr(item_tp, "__name__", str(item_tp))
+            name = "values" if item_tp is Any else getattr(item_tp, "__name__", str(item_tp))
             raise ConfigError(f"{path} must be a list of {name}, got {value!r}")
         return tuple(convert(f"{path}[{i}]", v, item_tp) for i, v in enumerate(value))
     if tp is bool:
@@ -150,8 +152,8 @@ def build(cls: type[T], data: Mapping[str, Any], path: str = "") -> T:
     for key, value in data.items():
         full = f"{path}.{key}" if path else key
         if key not in fields or key.startswith("_"):
-            raise ConfigError(f"unknown key {full!r}; valid keys here: "
-                              f"{sorted(k for k in fields if not k.startswith('_'))}")
+            valid = sorted(k for k, f in fields.items() if not k.startswith("_") and "derived" not in f.metadata)
+            raise ConfigError(f"unknown key {full!r}; valid keys here: {valid}")
         f = fields[key]
         if "derived" in f.metadata:
             raise ConfigError(f"{full} is derived: {f.metadata['derived']}")

@@ -35,10 +35,10 @@ def _spec(extra: dict[str, object]) -> dict[str, object]:
 
 
 @pytest.mark.parametrize(("extra", "needle"), [
-    ({"sweep": {"controlers": ["iftc"]}}, "unknown key sweep.'controlers'"),
+    ({"sweep": {"controlers": ["iftc"]}}, "unknown key 'sweep.controlers'"),
     ({"bogus": {}}, "unknown table 'bogus'"),
     ({"parameters": {"plant.payload_kg": {"values": [1.0]}}}, "'plant.payload_kg' is not a scenario field"),
-    ({"parameters": {"plant.payload_mass_kg": {"valeus": [1.0]}}}, "'valeus'"),
+    ({"parameters": {"plant.payload_mass_kg": {"valeus": [1.0]}}}, "unknown key 'parameters.\"plant.payload_mass_kg\".valeus'"),
     ({"parameters": {"plant.payload_mass_kg": {"values": [1.0], "linear": [0.0, 1.0], "num": 2}}},
      "exactly one of"),
     ({"parameters": {"controller.mbar_scale": {"log": [0.0, 1.0], "num": 3}}}, "positive ends"),
@@ -51,7 +51,14 @@ def _spec(extra: dict[str, object]) -> dict[str, object]:
     ({"sweep": {"controllers": ["pid"]}}, "choose from"),
     ({"sweep": {"noise_seeds": [1.5]}}, "sweep.noise_seeds[0] must be an integer"),
     ({"sweep": {"set": {"plant.nope": 1}}}, "'plant.nope' is not a scenario field"),
-    ({"study": [{"name": "a", "paramters": {}}]}, "unknown key study[0].'paramters'"),
+    ({"study": [{"name": "a", "paramters": {}}]}, "unknown key 'study[0].paramters'"),
+    # hil.config's loader: a range is a list (not a scalar filled out to six), derived
+    # fields are refused from the file, a study's table of the wrong type is named.
+    ({"parameters": {"controller.mbar_scale": {"linear": 0.5, "num": 2}}},
+     'parameters."controller.mbar_scale".linear must be two numbers'),
+    ({"sweep": {"studies": []}}, "sweep.studies is derived"),
+    ({"study": [{"name": "a", "sample": 3}]}, "study[0].sample must be a table"),
+    ({"sweep": {"hil_timeout_s": float("nan")}}, "sweep.hil_timeout_s must be finite"),
 ])
 def test_bad_specs_are_refused_with_the_field_named(extra: dict[str, object], needle: str) -> None:
     with pytest.raises(ConfigError) as exc:
@@ -64,7 +71,7 @@ def test_cli_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture
     spec.write_text('[sweep]\nscenarios = ["plane_4_1"]\nkep = "traces"\n')
     assert main(["sweep", str(spec), "--serial"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "unknown key sweep.'kep'" in err[0] and "Traceback" not in err[0]
+    assert len(err) == 1 and "unknown key 'sweep.kep'" in err[0] and "Traceback" not in err[0]
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
 
 

@@ -7,8 +7,9 @@ explicit `values`, `linear`/`log` ranges (`[start, stop]` with `num` points), or
 range drawn jointly by the study's `[sample]` table (seeded uniform `random`, or a seeded
 Latin hypercube `lhs`). Grid parameters combine as a Cartesian product; the sampled points
 are crossed with that grid; every point runs for every scenario x controller x seed x fault
-plan. Loading checks every key and type like the scenario loader does (frozen dataclasses,
-an unknown key refused with its full name, `ConfigError` -> exit 2 with one line), and
+plan. Loading checks every key and type with the scenario loader's machinery (`hil.config`:
+frozen dataclasses, an unknown key refused with its full name, `ConfigError` -> exit 2
+with one line), and
 checks that each parameter key names a scenario field. A value that the scenario loader
 refuses for one point only (e.g. alpha1 = 1.2 at the end of a range) is not a spec error:
 that run is recorded as failed and the others go on.
@@ -25,7 +26,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +34,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hil.config import build, read_toml
 from hil.errors import ConfigError
 from hil.scenario import CONTROLLER_KINDS, Scenario, load_scenario
 
@@ -126,12 +127,19 @@ class SampleSpec:
             raise ConfigError(f"sample.num = {self.num}: must be >= 1")
 
 
+# Tables with a format of their own, read by `hil.config.build` through these loaders
+# (`parameters` keyed by scenario field, `set` as "section.key" = value).
+_PARAMETERS = {"loader": lambda table, path: _parameters(path, table)}
+_SET = {"loader": lambda table, path: _overrides(path, table)}
+
+
 @dataclass(frozen=True)
 class StudySpec:
     name: str
-    parameters: tuple[ParameterSpec, ...] = ()
+    parameters: tuple[ParameterSpec, ...] = field(default=(), metadata=_PARAMETERS)
     sample: SampleSpec | None = None
-    set: tuple[tuple[str, Any], ...] = ()  # fixed overrides of this study (after the sweep's)
+    # fixed overrides of this study (after the sweep's)
+    set: tuple[tuple[str, Any], ...] = field(default=(), metadata=_SET)
     scenarios: tuple[str, ...] = ()  # () = the sweep's
     controllers: tuple[str, ...] = ()
 
@@ -172,14 +180,17 @@ class SweepSpec:
     scenarios: tuple[str, ...]
     controllers: tuple[str, ...] = CONTROLLER_KINDS
     noise_seeds: tuple[int, ...] = ()  # () = each scenario's own sensors.ft.seed
-    set: tuple[tuple[str, Any], ...] = ()
+    set: tuple[tuple[str, Any], ...] = field(default=(), metadata=_SET)
     faults: tuple[str, ...] = ()  # fault plan files (relative to the spec) or "none"; needs hil
     keep: Literal["metrics", "traces", "mcap"] = "metrics"
     hil: bool = False  # each run the two-process lock-step run over Zenoh (hil run)
     plant: Literal["fmu", "py"] = "fmu"
     hil_timeout_s: float = 0.0  # per HIL run; 0 = hil run's default (120 + 40 x duration)
-    studies: tuple[StudySpec, ...] = ()
-    base_dir: Path = Path(".")  # the spec file's folder: relative paths are read from there
+    studies: tuple[StudySpec, ...] = field(default=(), metadata={
+        "derived": "give studies as [[study]] tables (or top-level [parameters])"})
+    # the spec file's folder: relative paths are read from there
+    base_dir: Path = field(default=Path("."), metadata={
+        "derived": "relative paths are read from the spec file's folder"})
 
     def __post_init__(self) -> None:
         if not self.scenarios:
@@ -245,52 +256,11 @@ class RunTask:
 # --- loading -------------------------------------------------------------------------
 
 _TOP_TABLES = ("parameters", "sample", "study", "sweep")
-_STUDY_KEYS = {"name", "parameters", "sample", "set", "scenarios", "controllers"}
+_RANGES = ("linear", "log", "sample")
 
 
-def _convert(path: str, value: Any, tp: Any) -> Any:
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        choices = typing.get_args(tp)
-        if value not in choices:
-            raise ConfigError(f"{path} = {value!r}: choose one of {list(choices)}")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        item = args[0]
-        if not isinstance(value, list):
-            raise ConfigError(f"{path} must be a list, got {value!r}")
-        if item is Any:
-            return tuple(value)
-        return tuple(_convert(f"{path}[{i}]", v, item) for i, v in enumerate(value))
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ConfigError(f"{path} must be a finite number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"{path}: unsupported type {tp}")  # pragma: no cover - schema bug
-
-
-def _build(cls: Any, data: Mapping[str, Any], path: str, skip: frozenset[str] | set[str] = frozenset()) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)} - skip
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in names:
-            raise ConfigError(f"unknown key {path}{key!r}; valid keys here: {sorted(names)}")
-        out[key] = _convert(f"{path}{key}", value, hints[key])
-    return out
+def _at(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
 
 
 def _resolve(dotted: str) -> Any:
@@ -353,11 +323,16 @@ def _parameters(where: str, table: Any) -> tuple[ParameterSpec, ...]:
         _check_key(f"{where}", key)
         if key == SEED_KEY:
             raise ConfigError(f"{where}: sweep {SEED_KEY} with sweep.noise_seeds = [..]")
+        path = f'{where}."{key}"'
         if not isinstance(body, Mapping):
-            raise ConfigError(f"{where}.{key!r} must be a table such as {{ values = [1, 2] }} or "
+            raise ConfigError(f"{path} must be a table such as {{ values = [1, 2] }} or "
                               "{ linear = [0, 5], num = 6 }")
-        kwargs = _build(ParameterSpec, body, f"{where}.{key!r}.", skip={"key"})
-        out.append(ParameterSpec(key=key, **kwargs))
+        if "key" in body:
+            raise ConfigError(f"{path}.key: a parameter's key is its name in [parameters]")
+        for r in _RANGES:  # not a scalar filled out to a vector, as a scenario's gains are
+            if r in body and not isinstance(body[r], list):
+                raise ConfigError(f"{path}.{r} must be two numbers [start, stop], got {body[r]!r}")
+        out.append(build(ParameterSpec, {**body, "key": key}, path))
     keys = [p.key for p in out]
     if len(set(keys)) != len(keys):
         raise ConfigError(f"{where}: a key is given twice")
@@ -365,25 +340,12 @@ def _parameters(where: str, table: Any) -> tuple[ParameterSpec, ...]:
 
 
 def _study(where: str, data: Mapping[str, Any], default_name: str) -> StudySpec:
-    for k in data:
-        if k not in _STUDY_KEYS:
-            raise ConfigError(f"unknown key {where}.{k!r}; valid keys here: {sorted(_STUDY_KEYS)}")
-    name = data.get("name", default_name)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{where}.name must be a non-empty string")
-    sample = None
-    if "sample" in data:
-        if not isinstance(data["sample"], Mapping):
-            raise ConfigError(f"{where}.sample must be a table (method, num, seed)")
-        sample = SampleSpec(**_build(SampleSpec, data["sample"], f"{where}.sample."))
-    scen = _convert(f"{where}.scenarios", data.get("scenarios", []), tuple[str, ...])
-    ctrls = _convert(f"{where}.controllers", data.get("controllers", []), tuple[str, ...])
-    bad = [c for c in ctrls if c not in CONTROLLER_KINDS]
+    st = build(StudySpec, {"name": default_name, **data}, where)
+    if not st.name:
+        raise ConfigError(f"{_at(where, 'name')} must be a non-empty string")
+    bad = [c for c in st.controllers if c not in CONTROLLER_KINDS]
     if bad:
-        raise ConfigError(f"{where}.controllers: unknown {bad}; choose from {list(CONTROLLER_KINDS)}")
-    st = StudySpec(name=name, parameters=_parameters(f"{where}.parameters", data.get("parameters", {})),
-                   sample=sample, set=_overrides(f"{where}.set", data.get("set", {})),
-                   scenarios=scen, controllers=ctrls)
+        raise ConfigError(f"{_at(where, 'controllers')}: unknown {bad}; choose from {list(CONTROLLER_KINDS)}")
     st.points()  # sample/parameter consistency, integer casts
     return st
 
@@ -395,10 +357,7 @@ def spec_from_dict(data: Mapping[str, Any], base_dir: Path = Path("."), default_
     sw = data.get("sweep")
     if not isinstance(sw, Mapping):
         raise ConfigError("the spec needs a [sweep] table with at least scenarios = [..]")
-    sw = dict(sw)
-    set_table = sw.pop("set", {})
-    kwargs = _build(SweepSpec, sw, "sweep.", skip={"studies", "base_dir", "set"})
-    kwargs.setdefault("name", default_name)
+    spec = build(SweepSpec, {"name": default_name, **sw}, "sweep")
     studies = []
     if "parameters" in data or "sample" in data or "study" not in data:
         studies.append(_study("", {k: data[k] for k in ("parameters", "sample") if k in data} |
@@ -413,8 +372,7 @@ def spec_from_dict(data: Mapping[str, Any], base_dir: Path = Path("."), default_
     names = [s.name for s in studies]
     if len(set(names)) != len(names):
         raise ConfigError(f"study names must be unique, got {names}")
-    spec = SweepSpec(**kwargs, set=_overrides("sweep.set", set_table), studies=tuple(studies),
-                     base_dir=base_dir)
+    spec = dataclasses.replace(spec, studies=tuple(studies), base_dir=base_dir)
     if SEED_KEY in dict(spec.set):
         raise ConfigError(f"sweep.set: set {SEED_KEY} through sweep.noise_seeds")
     return spec
@@ -422,12 +380,7 @@ def spec_from_dict(data: Mapping[str, Any], base_dir: Path = Path("."), default_
 
 def load_spec(path: str | Path) -> SweepSpec:
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"sweep spec {p}: no such file")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    data = read_toml(p, "sweep spec")
     try:
         return spec_from_dict(data, p.resolve().parent, default_name=p.stem)
     except ConfigError as exc:
