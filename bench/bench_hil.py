@@ -86,7 +86,7 @@ def _cycle_stats(mcap: Path) -> tuple[LatencyStats, LatencyStats]:
 
 
 def run(quick: bool = False) -> BenchReport:
-    from hil.apps.sim import run_one
+    from hil.apps._simulate import run_one
     from hil.scenario import load_scenario
 
     dur_ls = 1.0 if quick else 4.0

@@ -125,8 +125,8 @@ def _closed_loop() -> Callable[[], None]:
     import numpy as np
 
     from controller import make_controller
-    from hil.apps.sim import make_plant
     from hil.model import load_arm
+    from hil.plant.factory import make_plant
     from hil.scenario import load_scenario
     from hil.sensors import SensorSuite
     from hil.sim.closed_loop import environment_at

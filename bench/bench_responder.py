@@ -62,7 +62,7 @@ HALF_CYCLES = 1000
 def feedback_table(period_s: float, half: int = HALF_CYCLES) -> dict[str, np.ndarray]:
     """Wire values per cycle, 2 * `half` cycles: the closed loop's trajectory (plant timing
     at_sync), forward then backward with velocities negated (no position jump on repeat)."""
-    from hil.apps.sim import run_one
+    from hil.apps._simulate import run_one
     from hil.model import load_arm
     from hil.scenario import load_scenario
     from hil.sensors import SensorSuite

@@ -2,7 +2,7 @@
 
 In one process and one run of this script:
 - *alone*: runs of scenario 4.1 with IFTC at 1 kHz (8 s of simulated time each; 1 s with
-  --quick), one after the other through `hil.apps.sim.run_one` + `metrics_of`, exactly
+  --quick), one after the other through `hil.apps._simulate.run_one` + `metrics_of`, exactly
   what `hil sim` does: the median wall time per run, and its inverse, runs per second;
 - *1 worker* and *2 workers*: runs of the same scenario (other noise seeds) through the
   sweep engine on two embedded LocalClusters, timed from submission to the last result,
@@ -69,7 +69,7 @@ def _batch(client: Any, tasks: list[Any]) -> tuple[float, list[tuple[float, floa
 def run(quick: bool = False) -> BenchReport:
     from distributed import Client
 
-    from hil.apps.sim import metrics_of, run_one
+    from hil.apps._simulate import metrics_of, run_one
     from hil.model import load_arm
     from hil.sweep.engine import local_cluster
     from hil.sweep.runner import warm_worker
@@ -146,7 +146,7 @@ def run(quick: bool = False) -> BenchReport:
     notes = (
         f"{rounds} rounds; each: {per} runs alone, {per} on 1 worker, {2 * per} on 2 workers, "
         f"{2 * per} on 1 worker; {duration_s:g} s of simulated time per run (scenario plane_4_1, "
-        "IFTC, a new noise seed each run so no result is reused); alone = hil.apps.sim.run_one + "
+        "IFTC, a new noise seed each run so no result is reused); alone = hil.apps._simulate.run_one + "
         "metrics_of in this process; the clusters are up and warm before the timing.",
         "per-round overheads: " + ", ".join(f"{100 * o:+.0f} %" for o in overheads)
         + "; per-round speed-ups: " + ", ".join(f"{s:.2f}x" for s in speedups) + ".",

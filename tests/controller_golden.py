@@ -73,7 +73,7 @@ def scenario_config(stream: str) -> object:
 def record_stream(stream: str, arm: ArmModel) -> dict[str, np.ndarray]:
     """The measurements IFTC saw in a closed loop with the FMU plant (N_CYCLES cycles)."""
     from controller import make_controller
-    from hil.apps.sim import make_plant
+    from hil.plant.factory import make_plant
     from hil.sensors import SensorSuite
     from hil.sim.closed_loop import run_closed_loop
 

@@ -95,7 +95,7 @@ def test_results_md_settling_ordering_and_steady_errors(arm_fmu_path: Path) -> N
     error is below 0.002 N; IC's steady force is the impedance offset K_d K_e / (K_d + K_e)
     x 10 mm, so its error is that minus F_d. Tolerances: +-0.03 s / +-0.04 s / +-0.1 s on the
     settling times (a change of the loop moves them by ms), the stated 0.002 N for IFTC."""
-    from hil.apps.sim import metrics_of, run_one
+    from hil.apps._simulate import metrics_of, run_one
 
     sc = load_scenario("slope_4_2")
     m = {kind: metrics_of(sc, kind, run_one(sc, kind)) for kind in ("iftc", "avic", "ic")}

@@ -20,7 +20,7 @@ import pytest
 
 from hil.analysis.wirelog import control_view, wire_cycles
 from hil.apps import run as run_app
-from hil.apps.sim import run_one
+from hil.apps._simulate import run_one
 from hil.fieldbus.layout import load_layout
 from hil.model import load_arm
 from hil.recording.reader import open_recording

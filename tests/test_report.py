@@ -175,8 +175,8 @@ def test_report_controller_only(zenoh_run: Path, tmp_path: Path) -> None:
     # The metrics against the in-process closed loop (bit-exact with this HIL run), computed
     # here with numpy from its controller internals: F = side n . F_e_W, error F - F_d.
     from controller import make_controller
-    from hil.apps.sim import make_plant
     from hil.model import load_arm
+    from hil.plant.factory import make_plant
     from hil.scenario import load_scenario
     from hil.sensors import SensorSuite
     from hil.sim.closed_loop import run_closed_loop

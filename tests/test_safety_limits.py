@@ -307,7 +307,7 @@ def test_from_config_maps_the_scenario(arm: Any) -> None:
 
 @pytest.fixture(scope="module")
 def reference(arm_fmu_path: Path) -> tuple[Trace, SensorSuite]:
-    from hil.apps.sim import run_one
+    from hil.apps._simulate import run_one
     from hil.model import load_arm
 
     sc = load_scenario(SCENARIO, [("scenario.duration_s", str(DURATION_S))])
@@ -467,8 +467,8 @@ def test_non_finite_command_stops_the_hil(reference: tuple[Trace, SensorSuite], 
 def test_closed_loop_stops_on_a_non_finite_command(arm: Any) -> None:
     """The in-process loop refuses a NaN torque too (the only [safety] check it applies today)."""
     from controller import make_controller
-    from hil.apps.sim import make_plant
     from hil.errors import SafetyStop
+    from hil.plant.factory import make_plant
     from hil.sim.closed_loop import run_closed_loop
 
     sc = load_scenario(SCENARIO, [("scenario.duration_s", "0.02")])

@@ -230,6 +230,47 @@ def test_the_sniff_check_can_fail(tmp_path: Path) -> None:
     assert _sniffs(f) == []
 
 
+def _app_imports(path: Path, apps: set[str]) -> set[str]:
+    """The app modules (`hil.apps.<name>`, name not starting with `_`) that `path` imports,
+    at any depth, also through `importlib.import_module("hil.apps.<name>")`."""
+    out = {i for i in _imports(path, apps) if i in apps}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.func, (ast.Attribute, ast.Name)) \
+                and (node.func.attr if isinstance(node.func, ast.Attribute) else node.func.id) == "import_module" \
+                and node.args[0].value in apps:
+            out.add(node.args[0].value)
+    return out
+
+
+def _app_modules() -> set[str]:
+    return {_module_name(p) for p in (HIL / "apps").glob("*.py")
+            if not p.name.startswith("_")}
+
+
+def test_no_app_imports_another_app() -> None:
+    """A program of hil/apps imports no other program; what two of them share lives in a
+    helper module of hil/apps whose name starts with `_` (`_supervisor`, `_simulate`, ...).
+    Nor do the helpers, or the rest of hil/, import a program (hil/cli.py, which dispatches
+    to them by name, aside)."""
+    apps = _app_modules()
+    bad = [(_module_name(p), sorted(_app_imports(p, apps) - {_module_name(p)}))
+           for p in _py_files(HIL) if p.name != "cli.py"]
+    bad = [b for b in bad if b[1]]
+    assert not bad, bad
+
+
+def test_the_app_import_check_can_fail(tmp_path: Path) -> None:
+    apps = {"hil.apps.run", "hil.apps.sim", "hil.apps.report"}
+    f = tmp_path / "m.py"
+    f.write_text('"""doc."""\nimport importlib\n\nfrom hil.apps import _common\n\n\ndef f():\n'
+                 '    from hil.apps import run as run_app\n    from hil.apps.sim import run_one\n'
+                 '    return importlib.import_module("hil.apps.report")\n')
+    assert _app_imports(f, apps) == apps
+    f.write_text('"""doc."""\nfrom hil.apps._common import setup_logging\n')
+    assert _app_imports(f, apps) == set()
+
+
 # ----------------------------------------------------------------------- docs in the code
 
 

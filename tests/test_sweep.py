@@ -51,7 +51,7 @@ def _same(a: dict[str, Any], b: dict[str, Any]) -> bool:
 
 
 def test_serial_sweep_rows_equal_lone_runs_bit_for_bit(tmp_path: Path) -> None:
-    from hil.apps.sim import metrics_of, run_one
+    from hil.apps._simulate import metrics_of, run_one
     from hil.sweep.runner import _peak_force
 
     plan = _small([3], keep="traces")

@@ -5,7 +5,7 @@ module-scoped fixture runs one lock-step HIL scenario as two processes (`hil pla
 `hil control`, as `hil run` starts them) while can-utils' `candump -L` (and for the
 classical layout `canbusload`) listen on the same vcan interfaces. The tests then check:
 
-- canfd_1bus over vcan0 is bit-for-bit the in-process closed loop (`hil.apps.sim.run_one`):
+- canfd_1bus over vcan0 is bit-for-bit the in-process closed loop (`hil.apps._simulate.run_one`):
   every torque command and every joint position count (determinism over vcan);
 - its frames are CAN FD with bit-rate switch (24-byte command, 12-byte TPDOs);
 - classical_3bus over vcan0..vcan2 equals the same layout over Zenoh in the same VM;
@@ -289,7 +289,7 @@ def classical_zenoh_run() -> HilRun:
 @pytest.fixture(scope="module")
 def reference() -> Iterator[tuple[Scenario, Trace]]:
     """The in-process closed loop on the same FMU (no bus): the bit-exact reference."""
-    from hil.apps.sim import run_one
+    from hil.apps._simulate import run_one
     from hil.scenario import load_scenario, parse_overrides
 
     sc = load_scenario(SCENARIO, parse_overrides(list(OVERRIDES)))
@@ -310,7 +310,7 @@ def fd_after_step_run() -> HilRun:
 
 @pytest.fixture(scope="module")
 def after_step_reference() -> Iterator[tuple[Scenario, Trace]]:
-    from hil.apps.sim import run_one
+    from hil.apps._simulate import run_one
     from hil.scenario import load_scenario, parse_overrides
 
     sc = load_scenario(SCENARIO, parse_overrides([*OVERRIDES, AFTER_STEP]))

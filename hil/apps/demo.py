@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from hil.apps._common import add_live_argument
+from hil.apps._supervisor import add_arguments as add_run_arguments
+from hil.apps._supervisor import execute, print_summary
 from hil.errors import HilError
 from hil.options import RunOptions, add_option_flags
 
@@ -44,10 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_args(args: argparse.Namespace) -> argparse.Namespace:
-    from hil.apps import run as run_app
-
     p = argparse.ArgumentParser()
-    run_app.add_arguments(p)
+    add_run_arguments(p)
     argv = [args.scenario, "--controller", args.controller, "--transport", args.transport,
             "--layout", args.layout, "--out", str(args.out)] + ([] if args.quiet else ["--progress"])
     for o in args.overrides:
@@ -65,8 +65,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.analysis.metrics import markdown_table
     from hil.analysis.sim_plots import plot_scenario
     from hil.analysis.wirelog import control_view, wire_cycles
-    from hil.apps import run as run_app
-    from hil.apps.sim import metrics_of, run_one
+    from hil.apps._simulate import metrics_of, run_one
     from hil.fieldbus.layout import load_layout
     from hil.model import load_arm
     from hil.recording.reader import open_recording
@@ -78,12 +77,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"hil demo: {sc.scenario.name} ({sc.scenario.duration_s:g} s at {sc.scenario.period_s * 1e3:g} ms), "
           f"{args.controller.upper()}, plant and controller processes over {args.transport}, "
           f"layout {args.layout}, {rargs.mode}", file=sys.stderr)
-    outcome = run_app.execute(rargs, show_progress=not args.quiet)
+    outcome = execute(rargs, show_progress=not args.quiet)
     if outcome.returncode != 0:
         print(f"hil demo: the HIL run failed: {outcome.message}", file=sys.stderr)
         return outcome.returncode
     print("\n## HIL run", flush=True)
-    run_app.print_summary(outcome)
+    print_summary(outcome)
 
     print("\nreference: the same scenario in the in-process closed loop ...", file=sys.stderr)
     t0 = time.perf_counter()
@@ -118,16 +117,11 @@ def run(args: argparse.Namespace) -> int:
                          desired_force_n=sc.task.desired_force_n, events_s=sc.events_s())
     report_note = ""
     try:
-        import importlib
-
-        report_app = importlib.import_module("hil.apps.report")
-
-        rp = argparse.ArgumentParser()
-        report_app.add_arguments(rp)
-        rc = report_app.run(rp.parse_args([str(outcome.out_dir / "controller.mcap"), "--out",
-                                           str(outcome.out_dir / "report")] + (["-q"] if args.quiet else [])))
-        report_note = f"; report: {outcome.out_dir / 'report'}" if rc == 0 else "; report failed"
+        from hil.apps._report import report_recording
     except ImportError:
         report_note = ""
+    else:
+        report_recording(outcome.out_dir / "controller.mcap", outcome.out_dir / "report", quiet=args.quiet)
+        report_note = f"; report: {outcome.out_dir / 'report'}"
     print(f"\nwrote {len(pngs)} plot(s) and the MCAP recordings to {outcome.out_dir}{report_note}")
     return 0 if (same_cmd and same_q) else 1

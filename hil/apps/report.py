@@ -10,11 +10,9 @@ to stdout, progress to stderr; the plots, report.json and report.html to `--out`
 from __future__ import annotations
 
 import argparse
-import sys
-import time
 from pathlib import Path
 
-from hil.analysis.report import build_report, text_summary, write_report
+from hil.apps._report import report_recording
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,17 +30,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    t0 = time.perf_counter()
-
-    def progress(msg: str) -> None:
-        if not args.quiet:
-            print(f"hil report: {msg} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-
-    rep = build_report(args.recording, plant_path=args.plant, find_plant=not args.no_plant,
-                       controller=args.controller, progress=progress)
-    out = args.out or args.recording.with_name(f"{args.recording.stem}_report")
-    files = write_report(rep, out, plots=not args.no_plots, progress=progress)
-    print(text_summary(rep))
-    page = next(p for p in files if p.suffix == ".html")
-    print(f"\nreport: {page} ({len(files)} files, {time.perf_counter() - t0:.1f} s)")
+    report_recording(args.recording, args.out, plant=args.plant, find_plant=not args.no_plant,
+                     controller=args.controller, plots=not args.no_plots, quiet=args.quiet)
     return 0

@@ -4,7 +4,8 @@ The composition root of the simulation: it loads each scenario (TOML, with `--se
 overrides), builds the plant (the FMU through `hil.plant.fmu.ArmFmu`, the reference; or the
 pure-Python `hil.plant.pyplant.PyArmPlant` with `--plant py`), the sensor models and, for each
 controller kind, the controller on its own arm model (payload mismatch is a scenario
-field), and runs `hil.sim.closed_loop.run_closed_loop`. It writes `metrics.md`, `metrics.csv`
+field), and runs `hil.sim.closed_loop.run_closed_loop` (one run: `hil.apps._simulate.run_one`,
+shared with `hil demo` and `hil sweep`). It writes `metrics.md`, `metrics.csv`
 and per-scenario PNGs (`<scenario>_{position,error,force,torques,overview}.png`) into the
 output directory (default `out/sim/`), with a progress bar on stderr.
 """
@@ -16,20 +17,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from hil.analysis.metrics import RunMetrics, compute_metrics, csv_text, markdown_table
+from hil.analysis.metrics import RunMetrics, csv_text, markdown_table
+from hil.apps._simulate import metrics_of, run_one
 from hil.errors import ConfigError
-from hil.model import ArmModel, load_arm
-from hil.plant.factory import make_plant
-from hil.progress import Progress
-from hil.scenario import (
-    CONTROLLER_KINDS,
-    Scenario,
-    load_scenario,
-    parse_overrides,
-    shipped_scenarios,
-)
-from hil.sensors import SensorSuite
-from hil.sim.closed_loop import Trace, run_closed_loop
+from hil.model import load_arm
+from hil.scenario import CONTROLLER_KINDS, load_scenario, parse_overrides, shipped_scenarios
+from hil.types import Trace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,32 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds of every scenario (= --set scenario.duration_s=S; "
                              "default: each scenario's own)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
-
-
-def run_one(sc: Scenario, kind: str, *, plant_kind: str = "fmu", arm: ArmModel | None = None,
-            progress: bool = False) -> Trace:
-    """One scenario with one controller, on a fresh plant."""
-    from controller import make_controller
-
-    arm = arm or load_arm()
-    ctrl_arm = load_arm(payload_mass_kg=sc.controller_model.payload_mass_kg)
-    controller = make_controller(kind, sc.controller, ctrl_arm, sc.scenario.period_s)
-    sensors = SensorSuite.from_config(sc.sensors, arm)
-    plant = make_plant(sc, arm, plant_kind)
-    bar = Progress(f"{sc.scenario.name} / {kind}", sc.n_steps, unit="steps") if progress else None
-    try:
-        return run_closed_loop(plant, controller, sensors, sc.environment, sc.scenario.period_s,  # type: ignore[arg-type]
-                               sc.n_steps, progress=bar, timing=sc.plant.timing)
-    finally:
-        if bar is not None:
-            bar.close()
-        plant.close()  # type: ignore[attr-defined]
-
-
-def metrics_of(sc: Scenario, kind: str, trace: Trace) -> RunMetrics:
-    return compute_metrics(trace, scenario=sc.scenario.name, controller=kind, events_s=sc.events_s(),
-                           desired_force_n=sc.task.desired_force_n, normal=sc.environment.normal,
-                           side=sc.environment.material_side)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,8 +4,8 @@
 safety stop, a crashed process all come back as a result with status "failed" and the
 error text, so one bad point cannot stop a sweep. The closed loop is what `hil sim` runs
 (the same plant, controller, sensors and `hil.sim.closed_loop.run_closed_loop`, metrics by
-`hil.apps.sim.metrics_of`), so a sweep's row equals a lone run's metrics bit for bit. With
-`task.hil` the run is `hil run`'s two processes in lock-step over Zenoh (`hil.apps.run.
+`hil.apps._simulate.metrics_of`), so a sweep's row equals a lone run's metrics bit for bit. With
+`task.hil` the run is `hil run`'s two processes in lock-step over Zenoh (`hil.apps._supervisor.
 execute`) on a Unix socket of its own in a fresh temporary folder and a key prefix of its
 own, unpinned (parallel runs must not pile onto one CPU); its metrics come from the
 controller's recording, as `hil report` computes them.
@@ -98,7 +98,7 @@ def warm_worker() -> str:
     """Import what a run needs (client.run on every worker: benchmarks keep imports out of
     the timed part)."""
     import controller  # noqa: F401
-    import hil.apps.sim  # noqa: F401
+    import hil.apps._simulate  # noqa: F401
     from hil.model import load_arm
 
     load_arm()
@@ -158,7 +158,7 @@ def trace_npz(trace: Trace) -> bytes:
 
 
 def closed_loop_trace(task: RunTask, fmu_path: Path | None) -> Trace:
-    """The run `hil sim` makes for this scenario and controller (hil.apps.sim.run_one), with
+    """The run `hil sim` makes for this scenario and controller (hil.apps._simulate.run_one), with
     the FMU file given instead of the project's build folder."""
     from controller import make_controller
     from hil.model import load_arm
@@ -192,7 +192,7 @@ def closed_loop_trace(task: RunTask, fmu_path: Path | None) -> Trace:
 
 def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[str, bytes]]:
     from hil.analysis.control import read_control_signals, trace_from_signals
-    from hil.apps import run as run_app
+    from hil.apps import _supervisor
     from hil.model import load_arm
     from hil.recording.reader import open_recording
     from hil.sensors import SensorSuite
@@ -213,8 +213,8 @@ def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[s
     if task.hil_timeout_s:
         argv += ["--timeout", str(task.hil_timeout_s)]
     p = argparse.ArgumentParser()
-    run_app.add_arguments(p)
-    outcome = run_app.execute(p.parse_args(argv))
+    _supervisor.add_arguments(p)
+    outcome = _supervisor.execute(p.parse_args(argv))
     if outcome.returncode != 0:
         raise HilError(f"hil run exit {outcome.returncode}: {outcome.message.strip()}")
     rec = open_recording(outcome.out_dir / "controller.mcap")
@@ -251,7 +251,7 @@ def execute_run(task: RunTask, fmu: FmuRef | None) -> dict[str, Any]:
             else:
                 trace = closed_loop_trace(task, fmu_path)
                 kept = {}
-                from hil.apps.sim import metrics_of
+                from hil.apps._simulate import metrics_of
 
                 metrics = metrics_of(task.scenario, task.controller, trace)
             result["metrics"] = flat_metrics(metrics, _peak_force(trace, task))
