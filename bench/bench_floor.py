@@ -172,7 +172,7 @@ def _ctx() -> Any:
 
 def zenoh_rtt(p: Placement, n: int, warmup: int) -> tuple[np.ndarray, str]:
     """Raw Zenoh round trips [us] for one placement, and what PM QoS did."""
-    from hil.control.rt import hold_cpu_dma_latency, release_cpu_dma_latency
+    from hil.control.process_rt import hold_cpu_dma_latency, release_cpu_dma_latency
     from hil.transport.zenoh_config import free_tcp_port
 
     qos = "not requested"

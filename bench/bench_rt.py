@@ -37,7 +37,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hil.benchreport import BenchReport, BenchRow, LatencyStats  # noqa: E402
-from hil.control.rt import FixedPeriodLoop, RtConfig, apply_process_rt, get_timer_slack_ns  # noqa: E402
+from hil.control.pacing import FixedPeriodLoop, RtConfig  # noqa: E402
+from hil.control.process_rt import apply_process_rt, get_timer_slack_ns  # noqa: E402
 from hil.procstats import RssSampler, read_status  # noqa: E402
 
 KERNEL_DEFAULT_SLACK_NS = 50_000

@@ -4,7 +4,7 @@ Every HIL cycle blocks at least once (the controller waits for feedback, the pla
 SYNC). This runs the IFTC update, pinned to CPU 0, back to back and after each kind of
 gap of the size a lock-step cycle has: a 500 us spin on the clock (no kernel), a short
 system call burst, a pipe round trip, a 50 us and a 500 us sleep, and the 500 us sleep
-with PM QoS 0 us held (`hil.control.rt.hold_cpu_dma_latency`: idle CPUs poll instead of halting).
+with PM QoS 0 us held (`hil.control.process_rt.hold_cpu_dma_latency`: idle CPUs poll instead of halting).
 Baseline: the same update back to back. On the 2-vCPU VM the update after any sleep took
 1.5-4.5x its back-to-back time, PM QoS or not; a spin of the same length did not: the cost
 comes with going idle and waking up (the hypervisor's work on the vCPU), not with the wait.
@@ -61,7 +61,7 @@ def _time_after(gap: Callable[[], None] | None, n: int) -> LatencyStats:
 
 def run(quick: bool = False) -> BenchReport:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from hil.control import rt
+    from hil.control import process_rt
 
     n = 500 if quick else 3000
     with contextlib.suppress(OSError):
@@ -85,10 +85,10 @@ def run(quick: bool = False) -> BenchReport:
         ("after a 500 us sleep", lambda: time.sleep(500e-6)),
     ]
     stats = [(name, _time_after(gap, n)) for name, gap in cases]
-    step = rt.hold_cpu_dma_latency(0)
+    step = process_rt.hold_cpu_dma_latency(0)
     if step.status == "applied":
         stats.append(("after a 500 us sleep, PM QoS 0 us", _time_after(lambda: time.sleep(500e-6), n)))
-        rt.release_cpu_dma_latency()
+        process_rt.release_cpu_dma_latency()
     os.close(r)
     os.close(w)
     base = stats[0][1]

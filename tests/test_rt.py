@@ -1,4 +1,4 @@
-"""Tests of hil.control.rt: the loop's scheduling logic on a fake clock, and the real-time setup.
+"""Tests of real time (hil.control.pacing, process_rt, gc_pause): the loop's scheduling logic on a fake clock, and the real-time setup.
 
 Timing on this VM is noisy, so the logic (deadline grid, overrun detection and skipping,
 no drift, stats) is checked on an injected fake clock with exact expected values; the only
@@ -19,16 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.control.rt import (
-    CycleTiming,
-    FixedPeriodLoop,
-    GcPause,
-    LoopStats,
-    RtConfig,
-    apply_process_rt,
-    get_timer_slack_ns,
-    make_sleep_until,
-)
+from hil.control.gc_pause import GcPause
+from hil.control.pacing import CycleTiming, FixedPeriodLoop, LoopStats, RtConfig, make_sleep_until
+from hil.control.process_rt import apply_process_rt, get_timer_slack_ns
 from hil.errors import ConfigError
 
 P = 1_000_000  # 1 ms period, ns
@@ -330,7 +323,8 @@ def test_timer_slack_applies_in_this_thread() -> None:
 
 _CHILD = textwrap.dedent("""
     import json, os, resource, sys
-    from hil.control.rt import RtConfig, RtSetupError, apply_process_rt, get_timer_slack_ns
+    from hil.control.pacing import RtConfig, RtSetupError
+    from hil.control.process_rt import apply_process_rt, get_timer_slack_ns
     from hil.procstats import read_status
     drop = sys.argv[1] == "drop"
     if drop:
@@ -395,19 +389,19 @@ def test_privileged_setup_applies_every_step_as_root() -> None:
 def test_pm_qos_request_is_written_held_and_refused_clearly(tmp_path: Path) -> None:
     """The PM QoS request is the int32 cyclictest writes; a device that cannot be opened is
     reported (not raised) with what to do."""
-    from hil.control import rt
+    from hil.control import process_rt
 
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
-    step = rt.hold_cpu_dma_latency(0, path=dev)
+    step = process_rt.hold_cpu_dma_latency(0, path=dev)
     assert step.status == "applied", step.message
     assert dev.read_bytes() == (0).to_bytes(4, "little")
-    assert len(rt._PM_QOS_FD) == 1  # held open: closing it would drop the request
-    missing = rt.hold_cpu_dma_latency(0, path=tmp_path / "nope")
+    assert len(process_rt._PM_QOS_FD) == 1  # held open: closing it would drop the request
+    missing = process_rt.hold_cpu_dma_latency(0, path=tmp_path / "nope")
     assert missing.status == "failed" and "PM QoS" in missing.message
     with pytest.raises(ConfigError):
         RtConfig(cpu_dma_latency_us=-1)
-    rt.release_cpu_dma_latency()
+    process_rt.release_cpu_dma_latency()
 
 
 class _Cycle:

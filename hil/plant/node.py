@@ -44,7 +44,8 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.control.rt import GC_MODES, GcMode, GcPause, make_sleep_until
+from hil.control.gc_pause import GC_MODES, GcMode, GcPause
+from hil.control.pacing import make_sleep_until
 from hil.errors import ConfigError, HilTimeoutError
 from hil.fieldbus import pdo
 from hil.fieldbus.cia402 import State
@@ -158,7 +159,7 @@ class PlantNode:
         self.recorder = recorder
         self.period_s = scenario.scenario.period_s
         self.period_ns = round(self.period_s * 1e9)
-        # The cyclic GC stays out of the serve loop (hil.control.rt.GcPause), as in the controller.
+        # The cyclic GC stays out of the serve loop (hil.control.gc_pause.GcPause), as in the controller.
         self.gc = GcPause(enabled=gc_mode == "pause")
         cfgs = drive_configs(layout, sensors, rpdo_timeout_syncs=rpdo_timeout_syncs,
                              sync_timeout_ms=sync_timeout_ms)
