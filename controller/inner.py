@@ -228,12 +228,35 @@ class FiniteTimeTdeInnerLoop:
         """`command` with X_c, X_c', X_c'' as lists (the outer loop's own state).
 
         `map(sub, a, b)` is a - b element-wise without a Python frame per entry; maps and
-        zips stop at the shorter argument, which cuts 6-vectors to the task's m entries."""
+        zips stop at the shorter argument, which cuts 6-vectors to the task's m entries.
+        The three parts: the task-space feedback u (eq. 20), the joint acceleration it asks
+        for (eq. 19), and the time-delay estimate of H (eqs. 21-22)."""
+        jtf = _dot(self.kin.J.T, self.f_w).tolist()
+        u = self._task_accel(dq, x_c, xd_c, xdd_c)
+        qdd_ref = self._reference_accel(dq, u)
+        ql, dql = q.tolist(), dq.tolist()
+        h_hat = self._estimate_h(q, ql, dql, tau_prev, jtf)
+        tau = list(map(add, map(mul, self._mbar, qdd_ref), h_hat))  # Mbar qdd_ref + H_hat [+ J^T F_e]
+        if self.contact_terms:
+            tau = list(map(add, tau, jtf))
+        self._tau = tau
+        # Shift histories (q_{k-3} <- q_{k-2} <- q_{k-1} <- q_k).
+        hist = self._q_hist
+        self._q_hist = [ql, hist[0], hist[1]]
+        self._dq_prev = dql
+        self._jtf = jtf
+        self._jtf_prev = jtf
+        self.n_samples += 1
+        self._spaced += 1
+        self._gap = 1
+        return np.array(tau)
+
+    def _task_accel(self, dq: np.ndarray, x_c: Sequence[float], xd_c: Sequence[float],
+                    xdd_c: Sequence[float]) -> list[float]:
+        """u = Xc'' - K_p Sat(Sig(e)) - K_b Sat(Sig(e')), e = X - X_c (eq. 20)."""
         kin = self.kin
-        J = kin.J
         m = self.m
-        jtf = _dot(J.T, self.f_w).tolist()
-        xdot = _dot(J, dq)
+        xdot = _dot(kin.J, dq)
         self.xd = xdot
         # z = [e, e_dot]; one pass of Sig / Sat over both with per-entry exponent and gain.
         p0, p1, p2 = kin.p.tolist()
@@ -251,10 +274,16 @@ class FiniteTimeTdeInnerLoop:
             g = [(1.0 if f > 1.0 else (-1.0 if f < -1.0 else f)) * k for f, k in zip(sig, self._gains)]
         else:
             g = list(map(mul, sig, self._gains))
-        jd = kin.jdqd.tolist()
         u = list(map(sub, map(sub, xdd_c, g[:m]), g[m:]))  # Xc'' - K_p Sat(Sig(e)) - K_b Sat(Sig(e'))
         self._u = u
-        Jt = J[:m]
+        return u
+
+    def _reference_accel(self, dq: np.ndarray, u: list[float]) -> list[float]:
+        """qdd_ref: the least-norm joint acceleration with J qdd + J' dq = u (eq. 19), plus
+        the null-space damping of the 3-D task."""
+        kin = self.kin
+        jd = kin.jdqd.tolist()
+        Jt = kin.J[:self.m]
         A = _dot(Jt, Jt.T)
         if self.k_null:
             # qdd = J* (rhs - J v) + v = J* rhs + (I - J* J) v, v = -k dq.
@@ -265,33 +294,22 @@ class FiniteTimeTdeInnerLoop:
             rhs = np.array(list(map(sub, u, jd)))
             qdd_ref = _dot(Jt.T, _solve(A, rhs)).tolist()
         self._qdd_ref = qdd_ref
-        # Time-delay estimate of H (eqs. 21-22).
-        ql, dql = q.tolist(), dq.tolist()
-        mbar = self._mbar
+        return qdd_ref
+
+    def _estimate_h(self, q: np.ndarray, ql: list[float], dql: list[float], tau_prev: np.ndarray,
+                    jtf: list[float]) -> list[float]:
+        """Time-delay estimate of H (eqs. 21-22): gravity at the first sample, then
+        tau_{t-L} - Mbar qdd_{t-L} [- (J^T F_e)_{t-L}]."""
         if self.n_samples == 0:
             self._qdd_est = [0.0] * 6
-            h_hat = pin.computeGeneralizedGravity(self.arm.model, kin.data, q).tolist()
+            h_hat = pin.computeGeneralizedGravity(self.arm.model, self.kin.data, q).tolist()
             if not self.contact_terms:
                 h_hat = list(map(add, h_hat, jtf))
         else:
             qdd_est = self._accel_estimate(ql, dql)
             self._qdd_est = qdd_est
-            # tau_{t-L} - Mbar qdd_{t-L} [- (J^T F_e)_{t-L}]
-            h_hat = list(map(sub, tau_prev.tolist(), map(mul, mbar, qdd_est)))
+            h_hat = list(map(sub, tau_prev.tolist(), map(mul, self._mbar, qdd_est)))
             if self.contact_terms:
                 h_hat = list(map(sub, h_hat, self._jtf_prev))
         self._h_hat = h_hat
-        tau = list(map(add, map(mul, mbar, qdd_ref), h_hat))  # Mbar qdd_ref + H_hat [+ J^T F_e]
-        if self.contact_terms:
-            tau = list(map(add, tau, jtf))
-        self._tau = tau
-        # Shift histories (q_{k-3} <- q_{k-2} <- q_{k-1} <- q_k).
-        hist = self._q_hist
-        self._q_hist = [ql, hist[0], hist[1]]
-        self._dq_prev = dql
-        self._jtf = jtf
-        self._jtf_prev = jtf
-        self.n_samples += 1
-        self._spaced += 1
-        self._gap = 1
-        return np.array(tau)
+        return h_hat

@@ -300,8 +300,9 @@ def _long_without_reason(path: Path) -> list[str]:
     return out
 
 
-def test_no_long_function_in_hil_without_a_reason_next_to_it() -> None:
-    bad = [f for p in _py_files(HIL) for f in _long_without_reason(p)]
+def test_no_long_function_in_hil_controller_or_plant_fmu_without_a_reason_next_to_it() -> None:
+    bad = [f for base in (HIL, ROOT / "controller", ROOT / "plant_fmu")
+           for p in _py_files(base) for f in _long_without_reason(p)]
     assert not bad, f"split these or say why next to them ({REASON} ...): {bad}"
 
 
