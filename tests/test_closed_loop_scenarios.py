@@ -97,7 +97,7 @@ def test_results_md_settling_ordering_and_steady_errors(arm_fmu_path: Path) -> N
     x 10 mm, so its error is that minus F_d. Tolerances: +-0.03 s / +-0.04 s / +-0.03 s on the
     settling times (a change of the loop moves them by ms; at_sync gives IC 1.48 s, outside),
     the stated 0.002 N for IFTC."""
-    from hil.apps.sim import metrics_of, run_one
+    from hil.apps._simulate import metrics_of, run_one
 
     sc = load_scenario("slope_4_2", parse_overrides(["plant.timing=after_step"]))
     m = {kind: metrics_of(sc, kind, run_one(sc, kind)) for kind in ("iftc", "avic", "ic")}

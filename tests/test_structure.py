@@ -129,16 +129,50 @@ def test_the_cycle_finder_finds_a_circle() -> None:
     assert _cycles({"a": {"b"}, "b": set()}) == []
 
 
-# What controller/ may use of hil/: the shared types, the arm model, the measurement it
-# is given, the scenario's controller configuration, and the error type it raises.
-CONTROLLER_MAY_IMPORT = {"hil.types", "hil.model", "hil.sensors", "hil.scenario", "hil.errors"}
+# What controller/ may use of hil/ (issue #17: "nothing from hil/ but types and model"):
+# the shared types (`Measurement`, the `ControllerConfig` schema), the arm model, and the
+# error tree. `hil.errors` is allowed because it is a types-level leaf: exception classes
+# only, importing nothing but the standard library (checked below), and the laws raise its
+# `ConfigError` so that the CLI's `HilError` handling covers them.
+CONTROLLER_MAY_IMPORT = {"hil.types", "hil.model", "hil.errors"}
 
 
-def test_controller_imports_only_types_model_and_config_from_hil() -> None:
+def _bad_controller_imports(base: Path) -> set[tuple[str, str]]:
     known = {_module_name(p) for p in _py_files(HIL)} | {"hil"}
-    bad = {(_module_name(p), i) for p in _py_files(ROOT / "controller")
-           for i in _imports(p, known) if (i == "hil" or i.startswith("hil.")) and i not in CONTROLLER_MAY_IMPORT}
+    return {(p.relative_to(base).as_posix(), i) for p in _py_files(base)
+            for i in _imports(p, known) if (i == "hil" or i.startswith("hil.")) and i not in CONTROLLER_MAY_IMPORT}
+
+
+def test_controller_imports_only_types_model_and_errors_from_hil() -> None:
+    bad = _bad_controller_imports(ROOT / "controller")
     assert not bad, f"controller/ imports from hil/ beyond {sorted(CONTROLLER_MAY_IMPORT)}: {sorted(bad)}"
+
+
+def test_the_controller_import_check_can_fail(tmp_path: Path) -> None:
+    (tmp_path / "m.py").write_text('"""doc."""\nfrom hil.scenario import ControllerConfig\nfrom hil.types import Measurement\n')
+    assert {i for _, i in _bad_controller_imports(tmp_path)} == {"hil.scenario"}
+
+
+def test_what_controller_may_import_is_a_leaf() -> None:
+    """`hil.errors` imports nothing; `hil.types` and `hil.model` only `hil.errors` (of hil/),
+    so allowing them does not let the rest of hil/ in through the back door."""
+    known = {_module_name(p) for p in _py_files(HIL)} | {"hil"}
+    for mod in CONTROLLER_MAY_IMPORT:
+        path = ROOT / (mod.replace(".", "/") + ".py")
+        deps = {i for i in _imports(path, known) if i == "hil" or i.startswith("hil.")}
+        assert deps <= {"hil.errors"} - {mod}, (mod, deps)
+
+
+def test_import_controller_loads_no_bus_no_scenario_and_no_transport() -> None:
+    """In a fresh interpreter: `import controller` pulls in neither python-can, Zenoh, the
+    scenario loader nor hil.transport (the laws stay pure and quick to load)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, controller; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] "
+            "in ('can', 'zenoh') or m == 'hil.scenario' or m.startswith(('hil.transport', 'hil.config')))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [], out.stdout
 
 
 def test_no_module_of_hil_outside_apps_imports_controller_at_module_level() -> None:
@@ -156,6 +190,85 @@ def test_the_module_level_check_sees_a_top_level_import(tmp_path: Path) -> None:
     assert _imports(f, set(), module_level_only=True) == {"controller"}
     f.write_text('"""doc."""\n\n\ndef g():\n    from controller import x\n')
     assert _imports(f, set(), module_level_only=True) == set()
+
+
+# --------------------------------------------------------------- declared, not sniffed
+
+_BATCH_NAMES = {"send_batch", "recv_batch", "wait_for_peer"}
+
+
+def _sniffs(path: Path) -> list[str]:
+    """`getattr(x, "send_batch" | "recv_batch" | "wait_for_peer", ...)`, the same with
+    `hasattr(`, and any `._filters` (python-can's private attribute) in `path`."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+                and node.func.id in ("getattr", "hasattr") and len(node.args) >= 2 \
+                and isinstance(node.args[1], ast.Constant) and node.args[1].value in _BATCH_NAMES:
+            out.append(f"{path.name}:{node.lineno} {node.func.id}(..., {node.args[1].value!r})")
+        elif isinstance(node, ast.Attribute) and node.attr == "_filters":
+            out.append(f"{path.name}:{node.lineno} ._filters")
+    return out
+
+
+def test_the_batch_interface_is_declared_not_sniffed_outside_hil_transport() -> None:
+    """Outside hil/transport the batch interface is reached through `hil.transport.batch`
+    (`send_batch`, `recv_batch`, `wait_for_peer`, chosen by the declared `BatchBus` type),
+    never by looking for attributes, and nothing reads python-can's private `_filters`."""
+    files = [p for base in ("hil", "controller", "plant_fmu", "tools", "bench", "tests")
+             for p in _py_files(ROOT / base) if (HIL / "transport") not in p.parents]
+    bad = [f"{p.relative_to(ROOT).as_posix()}: {s}" for p in files for s in _sniffs(p)]
+    assert not bad, bad
+
+
+def test_the_sniff_check_can_fail(tmp_path: Path) -> None:
+    f = tmp_path / "m.py"
+    f.write_text('"""doc."""\n\n\ndef f(bus):\n    w = getattr(bus, "wait_for_peer", None)\n'
+                 '    if hasattr(bus, "send_batch"):\n        pass\n    return bus._filters\n')
+    assert len(_sniffs(f)) == 3
+    f.write_text('"""doc."""\n\n\ndef f(bus):\n    return getattr(bus, "channel_info", None)\n')
+    assert _sniffs(f) == []
+
+
+def _app_imports(path: Path, apps: set[str]) -> set[str]:
+    """The app modules (`hil.apps.<name>`, name not starting with `_`) that `path` imports,
+    at any depth, also through `importlib.import_module("hil.apps.<name>")`."""
+    out = {i for i in _imports(path, apps) if i in apps}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.func, (ast.Attribute, ast.Name)) \
+                and (node.func.attr if isinstance(node.func, ast.Attribute) else node.func.id) == "import_module" \
+                and node.args[0].value in apps:
+            out.add(node.args[0].value)
+    return out
+
+
+def _app_modules() -> set[str]:
+    return {_module_name(p) for p in (HIL / "apps").glob("*.py")
+            if not p.name.startswith("_")}
+
+
+def test_no_app_imports_another_app() -> None:
+    """A program of hil/apps imports no other program; what two of them share lives in a
+    helper module of hil/apps whose name starts with `_` (`_supervisor`, `_simulate`, ...).
+    Nor do the helpers, or the rest of hil/, import a program (hil/cli.py, which dispatches
+    to them by name, aside)."""
+    apps = _app_modules()
+    bad = [(_module_name(p), sorted(_app_imports(p, apps) - {_module_name(p)}))
+           for p in _py_files(HIL) if p.name != "cli.py"]
+    bad = [b for b in bad if b[1]]
+    assert not bad, bad
+
+
+def test_the_app_import_check_can_fail(tmp_path: Path) -> None:
+    apps = {"hil.apps.run", "hil.apps.sim", "hil.apps.report"}
+    f = tmp_path / "m.py"
+    f.write_text('"""doc."""\nimport importlib\n\nfrom hil.apps import _common\n\n\ndef f():\n'
+                 '    from hil.apps import run as run_app\n    from hil.apps.sim import run_one\n'
+                 '    return importlib.import_module("hil.apps.report")\n')
+    assert _app_imports(f, apps) == apps
+    f.write_text('"""doc."""\nfrom hil.apps._common import setup_logging\n')
+    assert _app_imports(f, apps) == set()
 
 
 # ----------------------------------------------------------------------- docs in the code
@@ -187,8 +300,9 @@ def _long_without_reason(path: Path) -> list[str]:
     return out
 
 
-def test_no_long_function_in_hil_without_a_reason_next_to_it() -> None:
-    bad = [f for p in _py_files(HIL) for f in _long_without_reason(p)]
+def test_no_long_function_in_hil_controller_or_plant_fmu_without_a_reason_next_to_it() -> None:
+    bad = [f for base in (HIL, ROOT / "controller", ROOT / "plant_fmu")
+           for p in _py_files(base) for f in _long_without_reason(p)]
     assert not bad, f"split these or say why next to them ({REASON} ...): {bad}"
 
 
