@@ -93,3 +93,46 @@ def test_export_takes_the_flags_its_mode_uses(argv: list[str], files: dict[str, 
                                               tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(_argv(argv, files)) == 0, capsys.readouterr().err
     assert any(p.name.startswith("out.") for p in tmp_path.iterdir())
+
+
+# `hil run`: a transport flag for another transport, or two flags that pick the same thing,
+# exit 2 before anything starts (the run's folder is not created).
+RUN_REFUSED = [
+    ("virtual --zenoh-tcp", ["--transport", "virtual", "--zenoh-tcp"], ["--zenoh-tcp"]),
+    ("virtual --endpoint", ["--transport", "virtual", "--endpoint", "tcp/127.0.0.1:9999"], ["--endpoint"]),
+    ("virtual --key-prefix", ["--transport", "virtual", "--key-prefix", "foo/bar"], ["--key-prefix"]),
+    ("virtual --zenoh-config", ["--transport", "virtual", "--zenoh-config", "x.json5"], ["--zenoh-config"]),
+    ("socketcan --key-prefix", ["--transport", "socketcan", "--key-prefix", "foo"], ["--key-prefix"]),
+    ("socketcan --endpoint", ["--transport", "socketcan", "--endpoint", "tcp/127.0.0.1:9999"], ["--endpoint"]),
+    ("socketcan --zenoh-tcp", ["--transport", "socketcan", "--zenoh-tcp"], ["--zenoh-tcp"]),
+    ("zenoh --zenoh-tcp --endpoint", ["--zenoh-tcp", "--endpoint", "tcp/127.0.0.1:9999"], ["--zenoh-tcp", "--endpoint"]),
+    ("zenoh --channels", ["--channels", "can0=vcan0"], ["--channels"]),
+    ("--record", ["--record", "x.mcap"], ["--record"]),
+    ("--cpu", ["--cpu", "0"], ["--cpu"]),
+]
+
+
+@pytest.mark.parametrize(("argv", "flags"), [(a, f) for _, a, f in RUN_REFUSED],
+                         ids=[n for n, _, _ in RUN_REFUSED])
+def test_run_refuses_a_flag_it_would_ignore(argv: list[str], flags: list[str], tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["run", "plane_4_1", "--set", "scenario.duration_s=0.1", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert "ConfigError" in err and "Traceback" not in err, err
+    for flag in flags:
+        assert flag in err, (flag, err)
+    assert not out.exists()  # nothing started, nothing written
+
+
+def test_run_without_recording_says_so(tmp_path: Path, arm_fmu_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """`--no-record` prints no folder as "recordings" (it would name old files, if any)."""
+    del arm_fmu_path
+    out = tmp_path / "run"
+    assert main(["run", "plane_4_1", "--transport", "virtual", "--set", "scenario.duration_s=0.05",
+                 "--out", str(out), "--no-record"]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("recordings"))
+    assert line.split(None, 1)[1] == "none (--no-record)", line
+    assert not list(out.glob("*.mcap"))

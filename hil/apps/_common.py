@@ -57,7 +57,8 @@ def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -
                    help="Zenoh endpoint: the plant listens, the controller connects (loopback; "
                         f"`hil run`: a unix socket in a private run directory, else {DEFAULT_TCP_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, help="your own Zenoh json5 config (routers, TLS)")
-    p.add_argument("--key-prefix", default="hil/can", help="Zenoh key prefix of the buses")
+    p.add_argument("--key-prefix", default=None,
+                   help="Zenoh key prefix of the buses (default hil/can; `hil run`: hil/can/run<pid>)")
     p.add_argument("--zenoh-transport", choices=ZENOH_TRANSPORTS, default=None,
                    help="Zenoh unicast transport: 'lowlatency' (default without --zenoh-config: "
                         "put() writes to the socket itself, 1.2x faster lock-step here) or "
@@ -133,12 +134,13 @@ def transport_of(args: argparse.Namespace) -> TransportConfig:
     unused = [flag for flag, value, kinds in (
         ("--channels", args.channels, ("socketcan",)), ("--bus-config", args.bus_config, ("config",)),
         ("--zenoh-config", args.zenoh_config, ("zenoh",)),
-        ("--zenoh-transport", args.zenoh_transport, ("zenoh",))) if value is not None and args.transport not in kinds]
+        ("--zenoh-transport", args.zenoh_transport, ("zenoh",)), ("--endpoint", args.endpoint, ("zenoh",)),
+        ("--key-prefix", args.key_prefix, ("zenoh",))) if value is not None and args.transport not in kinds]
     if unused:
         raise ConfigError(f"{', '.join(unused)}: not for --transport {args.transport}")
     zt = args.zenoh_transport
     return TransportConfig(kind=args.transport, zenoh_endpoint=args.endpoint or DEFAULT_TCP_ENDPOINT,
-                           zenoh_config=args.zenoh_config, key_prefix=args.key_prefix,
+                           zenoh_config=args.zenoh_config, key_prefix=args.key_prefix or "hil/can",
                            zenoh_lowlatency=None if zt is None else zt == "lowlatency",
                            socketcan_channels=parse_channel_map(args.channels),
                            bus_config=args.bus_config)

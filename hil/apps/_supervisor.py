@@ -51,6 +51,7 @@ class RunOutcome:
     summary: dict[str, object]
     out_dir: Path
     message: str
+    recorded: bool = True  # whether out_dir holds this run's MCAP files (not with --no-record)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -139,8 +140,9 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
     argv = [str(args.scenario)]
     for o in args.overrides:
         argv += ["--set", o]
-    argv += ["--layout", args.layout, "--transport", args.transport, "--endpoint", endpoint,
-             "--key-prefix", key_prefix]
+    argv += ["--layout", args.layout, "--transport", args.transport]
+    if args.transport == "zenoh":
+        argv += ["--endpoint", endpoint, "--key-prefix", key_prefix]
     if args.zenoh_config:
         argv += ["--zenoh-config", args.zenoh_config]
     if args.zenoh_transport:
@@ -292,13 +294,25 @@ def _zenoh_endpoint(args: argparse.Namespace, run_dir: Path) -> str:
 def preflight(args: argparse.Namespace) -> Any:
     """Everything that can be refused is checked here, before any process starts: the
     scenario, the layout at its period, the fault plan, the sensors, the transport."""
-    from hil.apps._common import fault_plan_of, layout_of, load_arms, scenario_of, sensors_of
+    from hil.apps._common import (
+        fault_plan_of,
+        layout_of,
+        load_arms,
+        scenario_of,
+        sensors_of,
+        transport_of,
+    )
 
+    transport_of(args)  # flags of another transport: refused, not ignored
     sc = scenario_of(args)
     layout_of(args, sc)
     fault_plan_of(args.faults, sc)
     arm, _ = load_arms(sc)
     sensors_of(sc, arm)
+    if args.zenoh_tcp and (args.transport != "zenoh" or args.endpoint is not None):
+        raise ConfigError("--zenoh-tcp picks a free TCP loopback port for --transport zenoh; "
+                          + ("--endpoint already names one" if args.endpoint is not None
+                             else f"not for --transport {args.transport}"))
     if args.endpoint is not None:
         from hil.transport.zenoh_config import check_endpoint, is_loopback_endpoint
 
@@ -344,7 +358,7 @@ def _supervise(args: argparse.Namespace, sc: Any, out: Path, run_dir: Path,
                show_progress: bool) -> RunOutcome:
     out.mkdir(parents=True, exist_ok=True)
     endpoint = _zenoh_endpoint(args, run_dir)
-    key_prefix = args.key_prefix if args.key_prefix != "hil/can" else f"hil/can/run{os.getpid()}"
+    key_prefix = args.key_prefix if args.key_prefix is not None else f"hil/can/run{os.getpid()}"
     cpu_p, cpu_c, pm_qos_us = placement(args)
     common = _common_argv(args, endpoint, key_prefix, pm_qos_us)
     # The run options, each process its own (placement is --cpus / PM QoS above).
@@ -511,20 +525,20 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     layout = layout_of(args, sc)
     arm, ctrl_arm = load_arms(sc)
     sensors = sensors_of(sc, arm)
-    out = args.out or Path("out") / f"{sc.scenario.name}_{args.controller}_virtual"
-    out.mkdir(parents=True, exist_ok=True)
     tc = transport_of(args)
     tc = type(tc)(kind="virtual", virtual_prefix=f"run{time.monotonic_ns()}")
     opts = options_of(args)
     plan = fault_plan_of(args.faults, sc)
     threads = {"--fifo": opts.fifo_priority is not None, "--mlockall": opts.mlockall,
                "--cpus": args.cpus != "auto", "--cpu-dma-latency-us": opts.cpu_dma_latency_us is not None,
-               "--timeout": args.timeout is not None}
+               "--timeout": args.timeout is not None, "--zenoh-tcp": args.zenoh_tcp}
     if any(threads.values()):
         raise ConfigError(f"{', '.join(f for f, on in threads.items() if on)}: not for --transport "
                           "virtual, which runs both nodes as threads of this process (use zenoh)")
-    plant = make_fmu_plant(sc, arm, opts.fmu)
+    out = args.out or Path("out") / f"{sc.scenario.name}_{args.controller}_virtual"
     live_c, live_p = live_ports(args)
+    out.mkdir(parents=True, exist_ok=True)
+    plant = make_fmu_plant(sc, arm, opts.fmu)
     rec_p = None if args.no_record else open_recorder(out / "plant.mcap", sc, layout, args, "plant",
                                                       live_port=live_p)
     rec_c = None if args.no_record else open_recorder(out / "controller.mcap", sc, layout, args,
@@ -585,10 +599,12 @@ def execute(args: argparse.Namespace, show_progress: bool = False) -> RunOutcome
     """Run and supervise; configuration errors come back as an outcome with exit code 2."""
     try:
         if args.transport == "virtual":
-            return run_in_process(args)
-        return run_processes(args, show_progress=show_progress)
+            outcome = run_in_process(args)
+        else:
+            outcome = run_processes(args, show_progress=show_progress)
     except HilError as exc:
-        return RunOutcome(2, {}, args.out or Path("out"), f"{type(exc).__name__}: {exc}")
+        return RunOutcome(2, {}, args.out or Path("out"), f"{type(exc).__name__}: {exc}", recorded=False)
+    return dataclasses.replace(outcome, recorded=not args.no_record)
 
 
 def print_summary(outcome: RunOutcome, stream: TextIO | None = None) -> None:
@@ -597,5 +613,6 @@ def print_summary(outcome: RunOutcome, stream: TextIO | None = None) -> None:
     width = max((len(k) for k, _ in rows), default=0)
     for k, v in rows:
         print(f"  {k:<{width}}  {v}", file=stream or sys.stdout)
-    print(f"  {'recordings':<{width}}  {outcome.out_dir}", file=stream or sys.stdout)
+    where = outcome.out_dir if outcome.recorded else "none (--no-record)"
+    print(f"  {'recordings':<{width}}  {where}", file=stream or sys.stdout)
 
