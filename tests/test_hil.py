@@ -171,14 +171,15 @@ def test_three_bus_layout_same_over_virtual_and_zenoh(tmp_path: Path, arm_fmu_pa
 def test_bus_timing_model_delays_feedback_by_the_bus_time(reference: Trace, tmp_path: Path) -> None:
     """--bus-timing model: the plant releases each reply when the layout's bus would have
     delivered it, so every cycle's SYNC -> feedback latency is at least the bus time of one
-    cycle (747 us on canfd_1bus at 1/5 Mbit/s); the results stay bit for bit the same."""
+    cycle (812.2 us on canfd_1bus at 1/5 Mbit/s, the F/T request included); the results stay
+    bit for bit the same."""
     from hil.analysis.timing import controller_timing
 
     outcome = _run(tmp_path, "--transport", "virtual", "--bus-timing", "model")
     assert outcome.returncode == 0, outcome.message
     _assert_same_as_reference(tmp_path, reference)
     bus_ns = load_layout("canfd_1bus").buses[0].cycle_time_ns()
-    assert bus_ns > 700_000
+    assert bus_ns == pytest.approx(812_200)  # the figure the docstring quotes
     t = controller_timing(open_recording(tmp_path / "controller.mcap").controller_cycles(), 1_000_000)
     assert t.latency_ns.size == reference.tau_cmd_wire.shape[0] - 1
     assert t.latency_ns.min() >= bus_ns, (t.latency_ns.min(), bus_ns)

@@ -10,6 +10,12 @@ traffic is the planned one and differ by exactly the extra frames otherwise (hea
 EMCY, a retransmission a real adapter recorded). A frame seen in both directions in one
 cycle (receive-own-messages echo) is counted once. Error frames take no data-frame time
 and are counted apart. Without a layout the frame counts are still reported.
+
+The max load is what a real bus at the control period would need in the worst cycle: its
+cyclic frames plus the acyclic frames of the busiest period-long window inside it (a
+lock-step cycle lasts several periods of wall time, and the heartbeats sent meanwhile
+would be spread over as many periods on a real bus). Heartbeats of drives on one shared
+grid land in one window and push it over the period; each drive at its own phase does not.
 """
 
 from __future__ import annotations
@@ -38,10 +44,17 @@ class BusLoadStats:
     time_per_cycle_median_ns: float | None  # None without a layout entry for this bus
     time_per_cycle_max_ns: float | None
     load_median: float | None  # time per cycle / period
-    # The largest share of its time any cycle's frames took: bus time / the cycle's length,
-    # at least the period. A cycle that lasted longer (lock-step waiting on a slow step, a
-    # stall) had that much bus time: the heartbeats sent meanwhile are not one period's load.
+    # What a real bus at the period would need in the worst cycle, over the period: the
+    # cycle's cyclic frames (the layout's `cycle_frames` IDs) plus the acyclic frames
+    # (heartbeats, EMCY, NMT, SDO) of the busiest period-long window inside the cycle
+    # (`time_per_period_max_ns` / period). A lock-step cycle lasts 2-4 periods here and a
+    # stall more: the time-driven frames sent meanwhile would be spread over as many
+    # periods on a real bus, so the raw `time_per_cycle_max_ns` over the period overstates
+    # the load; the share of the cycle's own length (`load_max_of_cycle`) understates it.
     load_max: float | None
+    time_per_period_max_ns: float | None
+    # bus time / max(period, the cycle's length): the share of its wall time the bus took.
+    load_max_of_cycle: float | None
     utilization: float | None  # bus time in the window / window length (real-time meaning)
     layout_cycle_time_ns: float | None  # what hil.fieldbus.layout computes for this bus
     layout_frames_per_cycle: int | None
@@ -79,7 +92,20 @@ def _timer(bus: BusConfig | None) -> Callable[[FrameRecord], float] | None:
     return t
 
 
-def _load_max(starts: np.ndarray, times: np.ndarray, period_ns: int) -> float:
+def _window_max(stamps: list[int], times: list[float], window_ns: int) -> float:
+    """Largest sum of `times` whose `stamps` (sorted) lie in one window of `window_ns`."""
+    best = cur = 0.0
+    lo = 0
+    for hi, t in enumerate(times):
+        cur += t
+        while stamps[hi] - stamps[lo] >= window_ns:
+            cur -= times[lo]
+            lo += 1
+        best = max(best, cur)
+    return best
+
+
+def _load_max_of_cycle(starts: np.ndarray, times: np.ndarray, period_ns: int) -> float:
     """max over cycles of bus time / max(period, cycle length); the last cycle: the period."""
     length = np.full(times.shape, float(period_ns))
     if starts.size > 1:
@@ -96,9 +122,13 @@ def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, pe
     starts: list[int] = []
     counts: list[int] = []
     times: list[float] = []
+    period_times: list[float] = []  # cyclic frames + the busiest period-long acyclic window
+    cyclic_ids = {s.can_id for s in bus.cycle_frames()} if bus is not None else set()
     errors = 0
     cur_n = 0
-    cur_t = 0.0
+    cur_t = cur_cyc = 0.0
+    acyc_at: list[int] = []
+    acyc_t: list[float] = []
     seen: dict[tuple[int, bytes], str] = {}
     for fr in frames:
         m = fr.msg
@@ -109,8 +139,10 @@ def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, pe
             if starts:
                 counts.append(cur_n)
                 times.append(cur_t)
+                period_times.append(cur_cyc + _window_max(acyc_at, acyc_t, period_ns))
             starts.append(fr.mono_ns)
-            cur_n, cur_t = 0, 0.0
+            cur_n, cur_t, cur_cyc = 0, 0.0, 0.0
+            acyc_at, acyc_t = [], []
             seen = {}
         if not starts:
             continue
@@ -121,20 +153,28 @@ def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, pe
         seen[key] = fr.direction
         cur_n += 1
         if timer is not None:
-            cur_t += timer(fr)
+            ft = timer(fr)
+            cur_t += ft
+            if m.arbitration_id in cyclic_ids and not m.is_extended_id:
+                cur_cyc += ft
+            else:
+                acyc_at.append(fr.mono_ns)
+                acyc_t.append(ft)
     if starts:
         counts.append(cur_n)
         times.append(cur_t)
+        period_times.append(cur_cyc + _window_max(acyc_at, acyc_t, period_ns))
     st = np.asarray(starts, dtype=np.int64)
     ct = np.asarray(times, dtype=np.float64)
+    cp = np.asarray(period_times, dtype=np.float64)
     cf = np.asarray(counts, dtype=np.int64)
     if window_ns is not None and st.size:
         lo, hi = window_ns
         sel = (st >= lo) & (st <= hi)
         # The last group of a run is cut by the end of the recording: never a full cycle.
-        st, ct, cf = st[sel], ct[sel], cf[sel]
+        st, ct, cp, cf = st[sel], ct[sel], cp[sel], cf[sel]
     elif st.size > 2:
-        st, ct, cf = st[1:-1], ct[1:-1], cf[1:-1]
+        st, ct, cp, cf = st[1:-1], ct[1:-1], cp[1:-1], cf[1:-1]
     has_t = timer is not None and cf.size > 0
     util: float | None = None
     if has_t and st.size > 1:
@@ -148,7 +188,9 @@ def bus_load(frames: list[FrameRecord], bus_name: str, bus: BusConfig | None, pe
         time_per_cycle_median_ns=float(np.median(ct)) if has_t else None,
         time_per_cycle_max_ns=float(ct.max()) if has_t else None,
         load_median=float(np.median(ct)) / period_ns if has_t else None,
-        load_max=_load_max(st, ct, period_ns) if has_t else None,
+        load_max=float(cp.max()) / period_ns if has_t else None,
+        time_per_period_max_ns=float(cp.max()) if has_t else None,
+        load_max_of_cycle=_load_max_of_cycle(st, ct, period_ns) if has_t else None,
         utilization=util,
         layout_cycle_time_ns=bus.cycle_time_ns() if bus is not None else None,
         layout_frames_per_cycle=len(bus.cycle_frames()) if bus is not None else None,

@@ -49,7 +49,8 @@ def _table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
 
 
 TIMING_HEAD = ("[us]", "n", "median", "p99", "p99.9", "max")
-BUS_HEAD = ("bus", "frames/cycle", "layout", "time/cycle [us]", "layout [us]", "load", "max load")
+BUS_HEAD = ("bus", "frames/cycle", "layout", "time/cycle [us]", "layout [us]", "load",
+            "max/period [us]", "max load")
 
 
 def round_trip_split(r: Report) -> str | None:
@@ -85,7 +86,7 @@ def bus_rows(r: Report) -> list[tuple[str, ...]]:
     return [(b.bus, f"{b.frames_per_cycle_median:g} ({b.frames_per_cycle_min}-{b.frames_per_cycle_max})",
              "-" if b.layout_frames_per_cycle is None else str(b.layout_frames_per_cycle),
              us(b.time_per_cycle_median_ns), us(b.layout_cycle_time_ns), pct(b.load_median),
-             pct(b.load_max)) for b in r.buses]
+             us(b.time_per_period_max_ns), pct(b.load_max)) for b in r.buses]
 
 
 def _metric_values(m: RunMetrics) -> list[str]:
