@@ -598,3 +598,78 @@ def test_a_lost_sdo_request_is_sent_again_within_the_timeout(channel: str) -> No
         t.join(2.0)
         peer.shutdown()
         bus.shutdown()
+
+
+def _fd_drive(node_id: int, **change: Any) -> tuple[EmulatedDrive, dict[str, Any]]:
+    """Drive `node_id` as the canfd_1bus layout's profile has it (command frame 0x110 = SYNC)."""
+    from hil.fieldbus.layout import load_layout
+
+    (b,) = load_layout("canfd_1bus").buses
+    profile = b.drive_profile(node_id)
+    return EmulatedDrive(DriveConfig(node_id=node_id, **{**profile, **change})), profile
+
+
+def test_an_fd_packed_drive_passes_the_sync_cob_id_check(channel: str) -> None:
+    """The emulated drive serves 0x1005 = the command frame's ID on fd_packed (0x080 otherwise)."""
+    from hil.fieldbus.layout import load_layout
+
+    d, profile = _fd_drive(3)
+    srv = _served(channel, d, EmulatedDrive(DriveConfig(node_id=4)))
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        sync = load_layout("canfd_1bus").buses[0].drive_sync_cob_id
+        assert sync == pdo.FD_COMMAND_ID == 0x110
+        infos = configure_drives(bus, [3], sync_cob_id=sync,
+                                 pdo_config={3: pdo_objects(3, **profile)})
+        assert infos[3].mode_display == 10
+        net = canopen.Network(bus)
+        net.notifier = can.Notifier(bus, net.listeners, 0.05)
+        try:
+            for nid, want in ((3, 0x110), (4, 0x080)):
+                node = net.add_node(nid, str(EDS_PATH))
+                assert node.sdo[0x1005].raw == want
+                with pytest.raises(SdoAbortedError):  # fixed by the profile: read-only
+                    node.sdo[0x1005].raw = 0x123
+        finally:
+            net.notifier.stop(0.5)
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_a_drive_whose_sync_cob_id_is_not_the_fd_command_frame_is_refused(channel: str) -> None:
+    """A standard drive (SYNC 0x080) on an fd_packed layout never applies a command: refused
+    before anything is written, naming 0x1005, the value needed and the value it has."""
+    std = EmulatedDrive(DriveConfig(node_id=2, max_torque_permille=700))
+    absent, _ = _fd_drive(5)
+    del absent._node.object_dictionary[0x1005]
+    srv = _served(channel, std, absent)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ConfigError) as info:
+            configure_drives(bus, [2], sync_cob_id=0x110, max_torque_permille={2: 1000},
+                             consumer_heartbeat=(0x7F, 500))
+        assert str(info.value) == (
+            "node 2: has SYNC COB-ID 0x1005 = 0x00000080; the fd_packed layout needs 0x1005 = "
+            "0x00000110 (CiA 301 COB-ID SYNC): the CAN FD command frame 0x110 is every drive's "
+            "SYNC on that profile. Set the drive's 0x1005 to that value (a drive that cannot "
+            "treat the command frame as its SYNC does not fit fd_packed), or use a classical "
+            "layout (SYNC 0x080)")
+        assert std.max_torque_permille == 700 and std.master_heartbeat_ms == 0  # nothing written
+        with pytest.raises(ConfigError, match=r"^node 5: has no SYNC COB-ID object 0x1005; "
+                           r"the fd_packed layout needs 0x1005 = 0x00000110"):
+            configure_drives(bus, [5], sync_cob_id=0x110)
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_sync_cob_id_bits_30_and_29_are_refused_bit_31_is_not() -> None:
+    from hil.fieldbus.master import sync_cob_id_problem
+
+    assert sync_cob_id_problem(1, 0x110, 0x110) is None
+    assert sync_cob_id_problem(1, 0x8000_0110, 0x110) is None  # bit 31: don't care (CiA 301)
+    gen = sync_cob_id_problem(1, 0x4000_0110, 0x110)
+    assert gen is not None and "0x1005 = 0x40000110 (bit 30: it generates SYNC)" in gen
+    ext = sync_cob_id_problem(1, 0x2000_0110, 0x110)
+    assert ext is not None and "(bit 29: a 29-bit ID)" in ext

@@ -27,9 +27,12 @@ from hil.sensors import SensorSuite
 
 
 def _scan(change: dict[int, dict[str, object]], consumer_ms: int = 500,
-          drop_1016: tuple[int, ...] = ()) -> tuple[ScanReport, list[EmulatedDrive]]:
-    layout = load_layout("classical_3bus")
-    b = layout.buses[1]  # can1: nodes 3, 4 (joints 3, 4)
+          drop_1016: tuple[int, ...] = (), layout_name: str = "classical_3bus", bus_index: int = 1,
+          sync_ids: dict[int, int] | None = None) -> tuple[ScanReport, list[EmulatedDrive]]:
+    """Scan one bus of a layout (default classical_3bus can1: nodes 3, 4, joints 3, 4);
+    `sync_ids`: node id -> the frame that drive takes as SYNC (and serves as 0x1005)."""
+    layout = load_layout(layout_name)
+    b = layout.buses[bus_index]
     sensors = SensorSuite.from_config(load_scenario("plane_4_1").sensors, load_arm())
     cfgs = drive_configs(layout, sensors)
     drives = []
@@ -38,6 +41,8 @@ def _scan(change: dict[int, dict[str, object]], consumer_ms: int = 500,
         drives.append(EmulatedDrive(dataclasses.replace(c, **change.get(c.node_id, {}))))  # type: ignore[arg-type]
         if c.node_id in drop_1016:
             del drives[-1]._node.object_dictionary[0x1016]
+        if sync_ids and c.node_id in sync_ids:
+            drives[-1].sync_id = sync_ids[c.node_id]
     channel = f"hil-scan-{uuid.uuid4().hex}"
     srv = DriveServer(channel, drives)
     bus = can.Bus(interface="virtual", channel=channel)
@@ -80,6 +85,24 @@ def test_a_drive_that_does_not_fit_is_refused_with_the_reasons() -> None:
     assert "0x1801:1 TPDO2 COB-ID (not valid) is 0x00000284" in text
     assert text.endswith("hil control would REFUSE this bus set-up (see REFUSE above)")
     assert drives[1].max_torque_permille == 900  # scan wrote nothing
+
+
+def test_fd_packed_drives_are_checked_for_the_sync_cob_id_0x1005() -> None:
+    """canfd_1bus: the command frame 0x110 is every drive's SYNC. The emulated drives accept;
+    one whose 0x1005 is the standard 0x080 is refused, as hil control refuses it."""
+    rep, _ = _scan({}, layout_name="canfd_1bus", bus_index=0, sync_ids={4: 0x080})
+    text = format_report(rep)
+    by_node = {n.node_id: n for n in rep.nodes}
+    assert [n.node_id for n in rep.nodes] == [1, 2, 3, 4, 5, 6]
+    assert "accept  node 1: SYNC COB-ID 0x1005 = 0x00000110: takes the command frame 0x110 as its " \
+           "SYNC (fd_packed)" in text
+    assert "REFUSE  node 4: has SYNC COB-ID 0x1005 = 0x00000080; the fd_packed layout needs " \
+           "0x1005 = 0x00000110" in text
+    assert [n.node_id for n in rep.nodes if n.refused] == [4]
+    assert [f.kind for f in by_node[4].findings if f.level == "refuse"] == ["sync_cob_id"]
+    # A classical bus does not read 0x1005.
+    classical, _ = _scan({})
+    assert not any(f.kind == "sync_cob_id" for n in classical.nodes for f in n.findings)
 
 
 def test_a_silent_node_is_refused_within_the_timeout() -> None:

@@ -253,7 +253,8 @@ class CanopenMaster:
             scaling = {nid: joint_scaling(self.sensors, j) for j, nid in zip(c.joints, c.node_ids, strict=True)}
             infos = configure_drives(self.buses.bus(c.name), c.node_ids, eds_path=self.eds_path,
                                      consumer_heartbeat=consumer, sdo_timeout_s=self.sdo_timeout_s,
-                                     pdo_config=pdos, max_torque_permille={
+                                     pdo_config=pdos, sync_cob_id=bus_cfg[c.name].drive_sync_cob_id,
+                                     max_torque_permille={
                                          n: s.max_torque_permille for n, s in scaling.items()})
             self.drive_infos.update(infos)
             # The checks `hil scan` prints too (hil.fieldbus.checks): refuse stops, warn goes on.

@@ -42,6 +42,10 @@ per shaft revolution) and 0x6092 feed constant (position units per shaft revolut
 position unit of 0x6064 is one count of the scenario's encoder, so 0x6092 is what the
 master checks; 0x606C is in position units per second, so the velocity factor 0x6096 equals
 the position factor (increments per position unit; 0x6093 in DSP402 v2 drives).
+
+The SYNC COB-ID 0x1005 (CiA 301) reads the frame this drive takes as its SYNC: 0x080, or on
+the CAN FD packed profile the command frame (0x110), which the master checks there; it is
+read-only, as the layout profile fixes it.
 """
 
 from __future__ import annotations
@@ -282,6 +286,8 @@ class EmulatedDrive:
         for index in c.factor_objects:
             for sub, value in enumerate(factors[index], start=1):
                 self._store(index, sub, value)
+        if 0x1005 in self._node.object_dictionary:  # a user's EDS may lack it
+            self._store(0x1005, 0, self.sync_id)  # COB-ID SYNC: 0x080, or the FD command frame
         if 0x1016 in self._node.object_dictionary:  # a test may take it away, as drives lack it
             self._store(0x1016, 1, consumer_heartbeat_entry(c.master_node_id, c.master_heartbeat_ms))
         for e in self.pdo_config:

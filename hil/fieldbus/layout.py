@@ -124,6 +124,13 @@ class BusConfig:
     def fd_packed(self) -> bool:
         return self.profile == "fd_packed"
 
+    @property
+    def drive_sync_cob_id(self) -> int | None:
+        """The SYNC COB-ID (CiA 301 0x1005) a drive of this bus must have where the profile
+        relies on it: on fd_packed the broadcast command frame is every drive's SYNC. None on
+        a classical bus (SYNC 0x080, every drive's default, is not checked)."""
+        return self.fd_command_id if self.fd_packed else None
+
     def cycle_frames(self) -> list[FrameSpec]:
         """Every frame of one control cycle on this bus, in send order."""
         frames: list[FrameSpec] = []

@@ -8,7 +8,7 @@ returning, so the cyclic loop can `bus.recv()` directly afterwards.
 
 Sequence of the controller process, per bus:
 
-    infos = configure_drives(bus, node_ids)          # 0x1000, 0x6072, 0x1016, PDOs, 0x6060 = 10,
+    infos = configure_drives(bus, node_ids)          # 0x1000, (0x1005), 0x6072, 0x1016, PDOs, 0x6060 = 10,
                                                      # then read_drive_info (hil scan reads it too)
     nmt_start(bus)                                   # all nodes OPERATIONAL
     codec = CyclicCodec(node_ids, fd_packed=..., velocity_tpdo=...)
@@ -256,6 +256,34 @@ def read_drive_info(node: canopen.RemoteNode, *, mode: int = MODE_CST) -> DriveI
     )
 
 
+SYNC_COB_ID_GENERATE = 0x4000_0000  # 0x1005 bit 30: the node produces the SYNC
+SYNC_COB_ID_EXTENDED = 0x2000_0000  # 0x1005 bit 29: 29-bit CAN-ID
+
+
+def read_sync_cob_id(node: canopen.RemoteNode) -> int | None:
+    """The drive's SYNC COB-ID 0x1005 (CiA 301), or None when it has no such object."""
+    return _read_optional(node, 0x1005, 0)
+
+
+def sync_cob_id_problem(node_id: int, got: int | None, expected: int) -> str | None:
+    """Why a drive whose 0x1005 reads `got` (None: no such object) cannot run the fd_packed
+    profile, whose command frame `expected` is every drive's SYNC; None when it can. Bit 31
+    is "don't care" (CiA 301); bit 30 (the drive generates SYNC) and bit 29 (29-bit ID) set,
+    or another CAN-ID, mean the drive would not take the command frame as its SYNC, so it
+    would never apply a command (TPDOs and RPDOs are synchronous, transmission type 1)."""
+    if got is not None and got & ~COB_ID_INVALID == expected:
+        return None
+    have = ("has no SYNC COB-ID object 0x1005" if got is None else
+            f"has SYNC COB-ID 0x1005 = 0x{got:08X}" + (
+                " (bit 30: it generates SYNC)" if got & SYNC_COB_ID_GENERATE else "")
+            + (" (bit 29: a 29-bit ID)" if got & SYNC_COB_ID_EXTENDED else ""))
+    return (f"node {node_id}: {have}; the fd_packed layout needs 0x1005 = 0x{expected:08X} "
+            f"(CiA 301 COB-ID SYNC): the CAN FD command frame 0x{expected:03X} is every "
+            "drive's SYNC on that profile. Set the drive's 0x1005 to that value (a drive "
+            "that cannot treat the command frame as its SYNC does not fit fd_packed), or use "
+            "a classical layout (SYNC 0x080)")
+
+
 def check_device_type(node_id: int, device_type: int) -> None:
     if device_type & 0xFFFF != DEVICE_TYPE & 0xFFFF:
         raise ProtocolError(
@@ -273,6 +301,7 @@ def configure_drives(
     max_torque_permille: Mapping[int, int] | None = None,
     consumer_heartbeat: tuple[int, int] | None = None,
     pdo_config: Mapping[int, Sequence[PdoEntry]] | None = None,
+    sync_cob_id: int | None = None,
 ) -> dict[int, DriveInfo]:
     """SDO setup of each drive: check 0x1000, write 0x6072 / 0x1016 / the PDOs / 0x6060 = 10,
     check 0x6061, then read what the controller needs (`read_drive_info`).
@@ -289,6 +318,12 @@ def configure_drives(
     stops for that long; a drive without 0x1016 is refused (ConfigError naming the object
     and --consumer-heartbeat-ms 0), since it would keep its torque on when the master dies.
 
+    `sync_cob_id` (`BusConfig.drive_sync_cob_id`: the fd_packed command frame's ID) is read
+    from each drive's 0x1005 before anything is written; a drive whose SYNC COB-ID differs,
+    or that has none, is refused (ConfigError: `sync_cob_id_problem`). It is not written:
+    a drive that does not already take the command frame as its SYNC does not speak the
+    project's packed profile.
+
     Every SDO transfer gives up after `sdo_timeout_s` (HilTimeoutError naming node, step
     and object); an abort raises ProtocolError naming node, step, object (index:sub and
     EDS name) and the abort code's text.
@@ -301,6 +336,11 @@ def configure_drives(
             step = "read device type"
             try:
                 check_device_type(node_id, _u(sdo_upload(node, 0x1000, 0)))
+                if sync_cob_id is not None:
+                    step = "read SYNC COB-ID 0x1005"
+                    problem = sync_cob_id_problem(node_id, read_sync_cob_id(node), sync_cob_id)
+                    if problem is not None:
+                        raise ConfigError(problem)
                 written = True
                 if max_torque_permille and node_id in max_torque_permille:
                     step = "write max torque 0x6072 from the scenario"

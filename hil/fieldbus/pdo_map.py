@@ -14,7 +14,8 @@ SYNC) and mapping (0x1600 / 0x1A00: sub 0 = number of entries, then (index << 16
   frame (a drive may answer a longer RPDO than mapped with EMCY 0x8220); TPDO1 ->
   statusword, position, velocity, torque actual (12 bytes); TPDO2 not valid. The command
   frame also stands in for SYNC, which a standard drive does not do (its SYNC COB-ID 0x1005
-  would have to be the same frame): the profile is the project's own.
+  would have to be the same frame; the master checks it, `master.sync_cob_id_problem`):
+  the profile is the project's own.
 The master checks these over SDO before it enables a drive (`hil.fieldbus.master`); the
 emulated drive serves the same values (`hil.fieldbus.drive`), so both sides come from
 this one list.

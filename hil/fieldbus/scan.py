@@ -4,7 +4,8 @@ Read-only and bounded: per bus it listens `listen_s` for boot-up and heartbeat f
 (CiA 301 NMT error control, 0x700 + node id), then asks every node of the layout for its
 identity over SDO (0x1000 device type, 0x1018) and reads what the controller's set-up needs
 (0x6502 supported modes, 0x6060 / 0x6061, 0x6071, 0x6072, 0x6076, the factor group,
-0x607E, 0x1016 and the PDO configuration of the layout). Each SDO transfer gives up after
+0x607E, 0x1016, the PDO configuration of the layout and, on an fd_packed bus, the SYNC
+COB-ID 0x1005). Each SDO transfer gives up after
 `sdo_timeout_s`. Nothing is written, no NMT command and no SYNC is sent, so nothing moves.
 The verdicts come from the same code `hil control` runs after its set-up
 (`hil.fieldbus.checks`, `hil.fieldbus.master.read_drive_info` / `read_pdo_differences`),
@@ -33,7 +34,9 @@ from hil.fieldbus.master import (
     open_setup,
     read_drive_info,
     read_pdo_differences,
+    read_sync_cob_id,
     sdo_upload,
+    sync_cob_id_problem,
 )
 from hil.fieldbus.pdo_map import pdo_objects
 from hil.fieldbus.profile import EDS_PATH, MODE_CST
@@ -104,6 +107,13 @@ def _scan_drive(node: canopen.RemoteNode, rep: NodeReport, bus_cfg: BusConfig,
             _optional(node, 0x1018, s) or 0 for s in (2, 3, 4)]  # only the vendor-ID is mandatory
         rep.identity = (f"device type 0x{device_type:08X}, vendor 0x{ident[0]:08X}, product "
                         f"0x{ident[1]:08X}, revision 0x{ident[2]:08X}, serial {ident[3]}")
+        if bus_cfg.drive_sync_cob_id is not None:
+            step = "read SYNC COB-ID 0x1005"
+            sync = read_sync_cob_id(node)
+            problem = sync_cob_id_problem(nid, sync, bus_cfg.drive_sync_cob_id)
+            rep.findings.append(Finding(nid, "refuse", "sync_cob_id", problem) if problem else Finding(
+                nid, "ok", "sync_cob_id", f"node {nid}: SYNC COB-ID 0x1005 = 0x{sync or 0:08X}: takes "
+                f"the command frame 0x{bus_cfg.drive_sync_cob_id:03X} as its SYNC (fd_packed)"))
         step = "read supported drive modes 0x6502"
         modes = _optional(node, 0x6502, 0)
         if modes is None:
