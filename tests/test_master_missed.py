@@ -309,3 +309,34 @@ def test_a_late_partial_reply_ends_the_silent_wait(rt_hw: tuple[Any, dict[str, c
     # Ordering, not timing: the read returned with the partial reply, long before the
     # silent wait's 0.4 s limit would have (that limit raises SafetyStop, not None).
     assert waited_s < 0.4
+
+
+# --- the F/T sample counter: one step per request ------------------------------------------
+
+
+def test_the_ft_sample_counter_must_step_by_one_per_request(hw: Any) -> None:
+    """What the master assumes of the F/T sensor's sample counter (docs/fieldbus.md, "What
+    the controller assumes"): it goes up by exactly 1 per request (per SYNC on
+    `sync_stream`), wrapping at 0x10000. Such a sensor runs clean through the wrap; one that
+    counts its own internal samples instead (here 7 per 1 ms cycle, a 7 kHz sensor) gets a
+    `sample_counter_jump` on every set that is never confirmed, and once its counter has run
+    half the range (0x8000) ahead, every set reads as an earlier SYNC's and is discarded."""
+    hw._ft_expected = 0xFFF0  # the wrap comes 16 cycles in
+    for k in range(1, 40):
+        hw.write(CMD)
+        feed(hw, reply_set((0xFFF0 + k) & 0xFFFF, k))
+        assert used(hw).position_counts.tolist() == [k] * 6
+    assert hw.anomalies == {}
+
+    hw._ft_expected = 0
+    first_stale = None
+    for k in range(1, 6000):
+        hw.write(CMD)
+        feed(hw, reply_set((7 * k) & 0xFFFF, k))
+        if "stale_feedback" in hw.anomalies:
+            first_stale = k
+            break
+        assert used(hw) is not None
+    assert first_stale == 5462  # 6 x 5462 >= 0x8000: the counter reads half the range behind
+    assert hw.anomalies["sample_counter_jump"] == first_stale - 1  # every set, never resynced
+    assert not hw._feedback_complete()  # the discarded set: the cycle is missed at its deadline
