@@ -34,6 +34,17 @@ from hil.transport.busset import BusSet
 
 LAYOUT = "classical_3bus"
 OVERRIDES = [("sensors.ft.counts_per_n", "50"), ("scenario.duration_s", "0.03")]
+# Host runs: the controller's defaults but for a 50 ms master heartbeat.
+HOST_OPTIONS = {"heartbeat_ms": 50, "sdo_timeout_s": 2.0, "boot_timeout_s": 20.0}
+# In the emulated VM, tests/test_vcan_hil.py's sizes and reasons (CI, 2026-12-16): an SDO
+# answer once came after the 2 s default (guest speed ~1 % to ~0.2 % of real time), hence
+# 30 s; the boot wait 240 s (there the plant's start-up took 38 s once; here the slaves
+# start in this process first, so it is only a bound); heartbeat and consumer supervision
+# run on the wall clock while a lock-step cycle takes ~100 ms of it, hence 1000 / 60000 ms;
+# and the controller's feedback timeout 60 s, as its `--feedback-timeout 60` there.
+VM_OPTIONS = {"heartbeat_ms": 1000, "sdo_timeout_s": 30.0, "boot_timeout_s": 240.0,
+              "feedback_timeout_s": 60.0}
+VM_CONSUMER_MS = 60_000
 
 
 @contextmanager
@@ -60,7 +71,8 @@ def _slaves(layout: Layout, tc: TransportConfig) -> Iterator[list[IndependentSla
         release()
 
 
-def _controller(layout: Layout, tc: TransportConfig, consumer_ms: int) -> tuple[ControllerNode, BusSet]:
+def _controller(layout: Layout, tc: TransportConfig, consumer_ms: int,
+                vm: bool = False) -> tuple[ControllerNode, BusSet]:
     from controller import make_controller
 
     sc = load_scenario("plane_4_1", OVERRIDES)
@@ -68,8 +80,8 @@ def _controller(layout: Layout, tc: TransportConfig, consumer_ms: int) -> tuple[
     raw, release = open_layout_buses(layout, tc, "controller")
     buses = BusSet(raw)
     ctrl = make_controller("iftc", sc.controller, arm, sc.scenario.period_s)
-    options = RunOptions(heartbeat_ms=50, consumer_heartbeat_ms=consumer_ms, sdo_timeout_s=2.0,
-                         boot_timeout_s=20.0)
+    options = RunOptions(consumer_heartbeat_ms=consumer_ms,
+                         **(VM_OPTIONS if vm else HOST_OPTIONS))  # type: ignore[arg-type]
     node = ControllerNode(sc, layout, buses, ctrl, SensorSuite.from_config(sc.sensors, arm),
                           options=options, keep_wire_log=True)
     node._release = release  # type: ignore[attr-defined]
@@ -81,11 +93,12 @@ def _close(node: ControllerNode, buses: BusSet) -> None:
     node._release()  # type: ignore[attr-defined]
 
 
-def _refused_then_runs(tc_of: Callable[[], TransportConfig], caplog: pytest.LogCaptureFixture) -> None:
+def _refused_then_runs(tc_of: Callable[[], TransportConfig], caplog: pytest.LogCaptureFixture,
+                       vm: bool = False) -> None:
     layout = load_layout(LAYOUT)
     tc = tc_of()
     with _slaves(layout, tc):
-        node, buses = _controller(layout, tc, consumer_ms=500)
+        node, buses = _controller(layout, tc, consumer_ms=VM_CONSUMER_MS if vm else 500, vm=vm)
         try:
             with pytest.raises(ConfigError, match=r"node 1: it has no consumer heartbeat object "
                                r"0x1016.*run hil control with --consumer-heartbeat-ms 0"):
@@ -94,7 +107,7 @@ def _refused_then_runs(tc_of: Callable[[], TransportConfig], caplog: pytest.LogC
             _close(node, buses)
     tc = tc_of()
     with _slaves(layout, tc) as slaves, caplog.at_level(logging.WARNING):
-        node, buses = _controller(layout, tc, consumer_ms=0)
+        node, buses = _controller(layout, tc, consumer_ms=0, vm=vm)
         try:
             result = node.run(30)
         finally:
@@ -130,7 +143,7 @@ def test_independent_slave_over_zenoh(caplog: pytest.LogCaptureFixture) -> None:
 def test_independent_slave_over_vcan(caplog: pytest.LogCaptureFixture) -> None:
     def tc() -> TransportConfig:
         return TransportConfig(kind="socketcan")
-    _refused_then_runs(tc, caplog)
+    _refused_then_runs(tc, caplog, vm=True)
 
 
 def test_independent_slave_over_a_python_can_interface(caplog: pytest.LogCaptureFixture) -> None:
