@@ -197,3 +197,40 @@ def test_cli_refuses_a_bad_override_before_starting(tmp_path: Path) -> None:
     assert r.returncode == 2
     assert "period_s" in r.stderr
     assert not (tmp_path / "controller.mcap").exists()
+
+
+def test_sync_stream_ft_sensor_runs_end_to_end_and_measures_the_contact_force(
+        reference: Trace, tmp_path: Path) -> None:
+    """The second F/T model, `sync_stream` (the sensor sends both frames at every SYNC,
+    unasked), in a lock-step run over the virtual transport: canfd_1bus with only the model
+    changed. The controller sends no request frame; the sensor samples at SYNC as the polled
+    one does, so the run is the closed loop's bit for bit, and the force the controller
+    measured is the contact force (plane_4_1 starts 20.5 mm into a 1000 N/m plane)."""
+    from hil.analysis.control import read_control_signals
+    from hil.fieldbus.layout import LAYOUT_DIR
+
+    text = (LAYOUT_DIR / "canfd_1bus.toml").read_text()
+    assert 'model = "ati_netft"' in text
+    lay_file = tmp_path / "canfd_1bus_stream.toml"
+    lay_file.write_text(text.replace('model = "ati_netft"', 'model = "sync_stream"'))
+    lay = load_layout(lay_file)
+    ft = lay.buses[0].ft_sensor
+    assert ft is not None and ft.model == "sync_stream" and not ft.polled
+    outcome = _run(tmp_path / "run", "--transport", "virtual", "--layout", str(lay_file))
+    assert outcome.returncode == 0, outcome.message
+    assert outcome.summary["cycles"] == reference.tau_cmd_wire.shape[0]
+    _assert_same_as_reference(tmp_path / "run", reference, layout=str(lay_file))
+    rec = open_recording(tmp_path / "run" / "controller.mcap")
+    # No request frame on the wire; both answer frames in every cycle.
+    ids = [fr.msg.arbitration_id for fr in rec.iter_frames(bus="can0")]
+    assert ft.base_id not in ids
+    cv = control_view(wire_cycles(rec, lay, "controller"))
+    assert cv.feedback_complete.all()
+    # The force the controller measured: the contact force of every cycle, not zeros.
+    w = read_control_signals(open_recording(tmp_path / "run" / "controller.mcap")).wrench_S
+    assert w.shape[0] == reference.tau_cmd_wire.shape[0]
+    np.testing.assert_array_equal(w[:, :3], reference.wrench_S_meas[:, :3])
+    contact = np.linalg.norm(reference.wrench_W[:, :3], axis=1)
+    assert contact.min() > 1.0  # in contact from cycle 0 (N)
+    assert np.all(np.linalg.norm(w[:, :3], axis=1) > 1.0)
+    np.testing.assert_allclose(np.linalg.norm(w[:, :3], axis=1), contact, atol=1.0)
