@@ -673,3 +673,106 @@ def test_sync_cob_id_bits_30_and_29_are_refused_bit_31_is_not() -> None:
     assert gen is not None and "0x1005 = 0x40000110 (bit 30: it generates SYNC)" in gen
     ext = sync_cob_id_problem(1, 0x2000_0110, 0x110)
     assert ext is not None and "(bit 29: a 29-bit ID)" in ext
+
+
+# --- every set-up abort names node, step, object (index:sub, EDS name) and the abort text ----
+
+
+def test_a_pdo_read_back_and_remap_abort_name_step_object_eds_name_and_abort_text(
+        channel: str) -> None:
+    """TPDO1's mapped object 2 aborts its upload (0x08000020); the drive is read-only, so the
+    remap that follows is refused at its first write. Both aborts are named in full."""
+    d = _PdoDrive(channel, (), {})
+
+    def on_read(index: int, subindex: int, od: Any) -> None:
+        if (index, subindex) == (0x1A00, 2):
+            raise SdoAbortedError(0x0800_0020)
+    d.node.add_read_callback(on_read)
+    try:
+        with pytest.raises(ConfigError) as info:
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert str(info.value) == (
+            "node 9: its PDO configuration does not match the layout and it refused to be "
+            "remapped (node 9: remap the PDOs (CiA 301 sequence): SDO transfer of 0x1800:1 "
+            "(TPDO1 communication parameter: COB-ID) aborted by the drive with code 0x06010002 "
+            "(Attempt to write a read only object)); its PDO configuration could not be read "
+            "first, so it was not restored. Differences: 0x1A00:2 TPDO1 mapped object 2 cannot "
+            "be read: read back the PDO configuration: SDO transfer of 0x1A00:2 (TPDO1 mapping "
+            "parameter: Mapped object 2) aborted by the drive with code 0x08000020 (Data cannot "
+            "be transferred or stored to the application); the layout needs 0x60640020. "
+            "Configure the drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') "
+            "or pick the layout that matches the drive")
+        assert d.writes == []
+    finally:
+        d.close()
+
+
+def test_a_refused_restore_names_the_object_eds_name_and_abort_text(channel: str) -> None:
+    """The remap is refused part-way (0x1A00:3 = 0x6077 cannot be mapped, with the mapping
+    emptied), and so is the write-back of its previous count (3 entries): the failure of the
+    restore is named in full too."""
+    preset = {(0x1A00, 3): _u32(0x6078_0010)}
+    d = _PdoDrive(channel, ALL_PDOS, preset,
+                  refuse=((0x1A00, 3, 0x6077_0010), (0x1A00, 0, 3)))
+    try:
+        with pytest.raises(ConfigError) as info:
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        remap = ("SDO transfer of 0x1A00:3 (TPDO1 mapping parameter: Mapped object 3) aborted by "
+                 "the drive with code 0x06040041 (Object cannot be mapped to the PDO)")
+        restore = ("SDO transfer of 0x1A00:0 (TPDO1 mapping parameter: Number of mapped "
+                   "objects) aborted by the drive with code 0x06040041 (Object cannot be mapped "
+                   "to the PDO)")
+        msg = str(info.value)
+        assert f"(node 9: remap the PDOs (CiA 301 sequence): {remap}); " in msg
+        assert (f"; write back the previous PDO configuration failed too ({restore}): NMT reset "
+                "node restores the drive's stored values. Differences: 0x1A00:3 TPDO1") in msg
+        assert d.writes[-1] == (0x1800, 1, 0x189)  # the COB-ID comes back in any case
+    finally:
+        d.close()
+
+
+def test_a_read_drive_info_abort_names_step_object_eds_name_and_abort_text(channel: str) -> None:
+    d = EmulatedDrive(DriveConfig(node_id=2))
+
+    def on_read(index: int, subindex: int, od: Any) -> None:
+        if index == 0x6076:
+            raise SdoAbortedError(0x0800_0000)
+    d._node.add_read_callback(on_read)
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [2])
+        assert str(info.value) == (
+            "node 2: read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016: "
+            "SDO transfer of 0x6076:0 (Motor rated torque) aborted by the drive with code "
+            "0x08000000 (General error)")
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+class _ModeStuckDrive(EmulatedDrive):
+    """Takes 0x6060 = 10 but keeps reporting another mode in 0x6061."""
+
+    def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
+        if index == 0x6061:
+            return 8  # cyclic synchronous position
+        return super()._on_sdo_read(index, subindex, od)
+
+
+def test_a_drive_whose_0x6061_does_not_read_back_10_is_refused(channel: str) -> None:
+    d = _ModeStuckDrive(DriveConfig(node_id=3))
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [3])
+        assert str(info.value) == (
+            "node 3: read modes of operation display 0x6061: 0x6061 reads 8 after writing "
+            "0x6060 = 10 (CST): the drive did not switch to cyclic synchronous torque, the only "
+            "mode the controller commands (check 0x6502 bit 9 and the drive's mode settings)")
+        assert d.mode == 10  # the write was taken; only the read-back differs
+    finally:
+        bus.shutdown()
+        srv.close()

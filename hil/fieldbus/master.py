@@ -174,16 +174,31 @@ def object_name(node: canopen.RemoteNode, index: int, subindex: int) -> str:
     return f"{where} ({obj.name}, sub-index not in the EDS)"
 
 
+def describe_abort(node: canopen.RemoteNode, exc: canopen.SdoAbortedError) -> str:
+    """`SDO transfer of 0x1A00:3 (TPDO1 mapping parameter: ...) aborted by the drive with
+    code 0x06040041 (Object cannot be mapped to the PDO)`: the object and the abort."""
+    obj = (object_name(node, exc.index, exc.subindex)
+           if isinstance(exc, SdoObjectAborted) else "an object")
+    return (f"SDO transfer of {obj} aborted by the drive with code 0x{exc.code:08X} "
+            f"({_abort_text(exc.code)})")
+
+
 def describe_sdo_error(node: canopen.RemoteNode, step: str, exc: Exception, timeout_s: float) -> str:
     """The message of a failed set-up transfer: node, step, object (index:sub and EDS name),
     abort code and its CiA 301 text, or the timeout."""
+    if isinstance(exc, canopen.SdoAbortedError):
+        return f"node {node.id}: {step}: {describe_abort(node, exc)}"
     obj = (object_name(node, exc.index, exc.subindex)
            if isinstance(exc, SdoObjectAborted | SdoObjectTimeout) else "an object")
-    if isinstance(exc, canopen.SdoAbortedError):
-        return (f"node {node.id}: {step}: SDO transfer of {obj} aborted by the drive with code "
-                f"0x{exc.code:08X} ({_abort_text(exc.code)})")
     return (f"node {node.id}: {step}: no SDO answer for {obj} within {timeout_s:g} s "
             "(--sdo-timeout); is the drive powered, on this bus, and is its node id the layout's?")
+
+
+# The set-up steps of the PDO configuration, as the messages name them.
+PDO_STEP_READ = "read back the PDO configuration"
+PDO_STEP_REMAP = "remap the PDOs (CiA 301 sequence)"
+PDO_STEP_RESTORE = "write back the previous PDO configuration"
+DRIVE_INFO_STEP = "read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016"
 
 
 def _abort_text(code: int) -> str:
@@ -372,9 +387,11 @@ def configure_drives(
                 mode = _i(sdo_upload(node, 0x6061, 0)[:1])
                 if mode != MODE_CST:
                     raise ProtocolError(
-                        f"node {node_id}: 0x6061 reads {mode} after writing 0x6060 = 10 (CST)"
-                    )
-                step = "read identity, torque scaling, factor group"
+                        f"node {node_id}: {step}: 0x6061 reads {mode} after writing 0x6060 = 10 "
+                        "(CST): the drive did not switch to cyclic synchronous torque, the only "
+                        "mode the controller commands (check 0x6502 bit 9 and the drive's mode "
+                        "settings)")
+                step = DRIVE_INFO_STEP
                 info = read_drive_info(node, mode=mode)
                 out[node_id] = dataclasses.replace(info, max_torque_written=written)
             except canopen.SdoCommunicationError as exc:
@@ -435,8 +452,8 @@ def _differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list
         try:
             got = _read(node, e)
         except canopen.SdoAbortedError as exc:
-            out.append((e, f"{e.name} {e.what}: cannot be read (abort 0x{exc.code:08X}: "
-                           f"{_abort_text(exc.code)}); the layout needs "
+            out.append((e, f"{e.name} {e.what} cannot be read: {PDO_STEP_READ}: "
+                           f"{describe_abort(node, exc)}; the layout needs "
                            f"0x{e.value:0{2 * e.size}X}"))
             continue
         if not _matches(e, got):
@@ -541,14 +558,14 @@ def _restore_pdos(node: canopen.RemoteNode, before: Sequence[PdoEntry]) -> list[
                 if (e.index, e.subindex) == (index, 2):
                     sdo_download(node, index, 2, bytes([e.value]))
         except canopen.SdoAbortedError as exc:
-            failures.append(f"0x{index:04X}: {exc}")
+            failures.append(describe_abort(node, exc))
         finally:
             if cob is not None:
                 try:
                     if _read(node, cob) != cob.value:
                         sdo_download(node, index, 1, cob.value.to_bytes(4, "little"))
                 except canopen.SdoAbortedError as exc:
-                    failures.append(f"0x{index:04X}:1 COB-ID: {exc}")
+                    failures.append(describe_abort(node, exc))
     return failures
 
 
@@ -572,17 +589,17 @@ def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) ->
         else:
             failed = _restore_pdos(node, before)
             restored = "its previous PDO configuration was written back" if not failed else (
-                f"writing back its previous PDO configuration failed too ({'; '.join(failed)}): "
+                f"{PDO_STEP_RESTORE} failed too ({'; '.join(failed)}): "
                 "NMT reset node restores the drive's stored values")
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
-            f"to be remapped ({describe_sdo_error(node, 'remap', exc, 0)}); {restored}. Differences: "
+            f"to be remapped ({describe_sdo_error(node, PDO_STEP_REMAP, exc, 0)}); {restored}. Differences: "
             + "; ".join(t for _, t in diffs) + ". Configure the "
             "drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') or pick the "
             "layout that matches the drive") from None
     left = read_pdo_differences(node, expected)
     if left:
-        raise ConfigError(f"node {node.id}: PDO configuration still differs after remapping: "
+        raise ConfigError(f"node {node.id}: {PDO_STEP_READ} after the remap: it still differs: "
                           + "; ".join(left))
 
 
