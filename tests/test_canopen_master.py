@@ -598,3 +598,181 @@ def test_a_lost_sdo_request_is_sent_again_within_the_timeout(channel: str) -> No
         t.join(2.0)
         peer.shutdown()
         bus.shutdown()
+
+
+def _fd_drive(node_id: int, **change: Any) -> tuple[EmulatedDrive, dict[str, Any]]:
+    """Drive `node_id` as the canfd_1bus layout's profile has it (command frame 0x110 = SYNC)."""
+    from hil.fieldbus.layout import load_layout
+
+    (b,) = load_layout("canfd_1bus").buses
+    profile = b.drive_profile(node_id)
+    return EmulatedDrive(DriveConfig(node_id=node_id, **{**profile, **change})), profile
+
+
+def test_an_fd_packed_drive_passes_the_sync_cob_id_check(channel: str) -> None:
+    """The emulated drive serves 0x1005 = the command frame's ID on fd_packed (0x080 otherwise)."""
+    from hil.fieldbus.layout import load_layout
+
+    d, profile = _fd_drive(3)
+    srv = _served(channel, d, EmulatedDrive(DriveConfig(node_id=4)))
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        sync = load_layout("canfd_1bus").buses[0].drive_sync_cob_id
+        assert sync == pdo.FD_COMMAND_ID == 0x110
+        infos = configure_drives(bus, [3], sync_cob_id=sync,
+                                 pdo_config={3: pdo_objects(3, **profile)})
+        assert infos[3].mode_display == 10
+        net = canopen.Network(bus)
+        net.notifier = can.Notifier(bus, net.listeners, 0.05)
+        try:
+            for nid, want in ((3, 0x110), (4, 0x080)):
+                node = net.add_node(nid, str(EDS_PATH))
+                assert node.sdo[0x1005].raw == want
+                with pytest.raises(SdoAbortedError):  # fixed by the profile: read-only
+                    node.sdo[0x1005].raw = 0x123
+        finally:
+            net.notifier.stop(0.5)
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_a_drive_whose_sync_cob_id_is_not_the_fd_command_frame_is_refused(channel: str) -> None:
+    """A standard drive (SYNC 0x080) on an fd_packed layout never applies a command: refused
+    before anything is written, naming 0x1005, the value needed and the value it has."""
+    std = EmulatedDrive(DriveConfig(node_id=2, max_torque_permille=700))
+    absent, _ = _fd_drive(5)
+    del absent._node.object_dictionary[0x1005]
+    srv = _served(channel, std, absent)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ConfigError) as info:
+            configure_drives(bus, [2], sync_cob_id=0x110, max_torque_permille={2: 1000},
+                             consumer_heartbeat=(0x7F, 500))
+        assert str(info.value) == (
+            "node 2: has SYNC COB-ID 0x1005 = 0x00000080; the fd_packed layout needs 0x1005 = "
+            "0x00000110 (CiA 301 COB-ID SYNC): the CAN FD command frame 0x110 is every drive's "
+            "SYNC on that profile. Set the drive's 0x1005 to that value (a drive that cannot "
+            "treat the command frame as its SYNC does not fit fd_packed), or use a classical "
+            "layout (SYNC 0x080)")
+        assert std.max_torque_permille == 700 and std.master_heartbeat_ms == 0  # nothing written
+        with pytest.raises(ConfigError, match=r"^node 5: has no SYNC COB-ID object 0x1005; "
+                           r"the fd_packed layout needs 0x1005 = 0x00000110"):
+            configure_drives(bus, [5], sync_cob_id=0x110)
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+def test_sync_cob_id_bits_30_and_29_are_refused_bit_31_is_not() -> None:
+    from hil.fieldbus.master import sync_cob_id_problem
+
+    assert sync_cob_id_problem(1, 0x110, 0x110) is None
+    assert sync_cob_id_problem(1, 0x8000_0110, 0x110) is None  # bit 31: don't care (CiA 301)
+    gen = sync_cob_id_problem(1, 0x4000_0110, 0x110)
+    assert gen is not None and "0x1005 = 0x40000110 (bit 30: it generates SYNC)" in gen
+    ext = sync_cob_id_problem(1, 0x2000_0110, 0x110)
+    assert ext is not None and "(bit 29: a 29-bit ID)" in ext
+
+
+# --- every set-up abort names node, step, object (index:sub, EDS name) and the abort text ----
+
+
+def test_a_pdo_read_back_and_remap_abort_name_step_object_eds_name_and_abort_text(
+        channel: str) -> None:
+    """TPDO1's mapped object 2 aborts its upload (0x08000020); the drive is read-only, so the
+    remap that follows is refused at its first write. Both aborts are named in full."""
+    d = _PdoDrive(channel, (), {})
+
+    def on_read(index: int, subindex: int, od: Any) -> None:
+        if (index, subindex) == (0x1A00, 2):
+            raise SdoAbortedError(0x0800_0020)
+    d.node.add_read_callback(on_read)
+    try:
+        with pytest.raises(ConfigError) as info:
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        assert str(info.value) == (
+            "node 9: its PDO configuration does not match the layout and it refused to be "
+            "remapped (node 9: remap the PDOs (CiA 301 sequence): SDO transfer of 0x1800:1 "
+            "(TPDO1 communication parameter: COB-ID) aborted by the drive with code 0x06010002 "
+            "(Attempt to write a read only object)); its PDO configuration could not be read "
+            "first, so it was not restored. Differences: 0x1A00:2 TPDO1 mapped object 2 cannot "
+            "be read: read back the PDO configuration: SDO transfer of 0x1A00:2 (TPDO1 mapping "
+            "parameter: Mapped object 2) aborted by the drive with code 0x08000020 (Data cannot "
+            "be transferred or stored to the application); the layout needs 0x60640020. "
+            "Configure the drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') "
+            "or pick the layout that matches the drive")
+        assert d.writes == []
+    finally:
+        d.close()
+
+
+def test_a_refused_restore_names_the_object_eds_name_and_abort_text(channel: str) -> None:
+    """The remap is refused part-way (0x1A00:3 = 0x6077 cannot be mapped, with the mapping
+    emptied), and so is the write-back of its previous count (3 entries): the failure of the
+    restore is named in full too."""
+    preset = {(0x1A00, 3): _u32(0x6078_0010)}
+    d = _PdoDrive(channel, ALL_PDOS, preset,
+                  refuse=((0x1A00, 3, 0x6077_0010), (0x1A00, 0, 3)))
+    try:
+        with pytest.raises(ConfigError) as info:
+            ensure_pdo_config(d.remote, pdo_objects(9))
+        remap = ("SDO transfer of 0x1A00:3 (TPDO1 mapping parameter: Mapped object 3) aborted by "
+                 "the drive with code 0x06040041 (Object cannot be mapped to the PDO)")
+        restore = ("SDO transfer of 0x1A00:0 (TPDO1 mapping parameter: Number of mapped "
+                   "objects) aborted by the drive with code 0x06040041 (Object cannot be mapped "
+                   "to the PDO)")
+        msg = str(info.value)
+        assert f"(node 9: remap the PDOs (CiA 301 sequence): {remap}); " in msg
+        assert (f"; write back the previous PDO configuration failed too ({restore}): NMT reset "
+                "node restores the drive's stored values. Differences: 0x1A00:3 TPDO1") in msg
+        assert d.writes[-1] == (0x1800, 1, 0x189)  # the COB-ID comes back in any case
+    finally:
+        d.close()
+
+
+def test_a_read_drive_info_abort_names_step_object_eds_name_and_abort_text(channel: str) -> None:
+    d = EmulatedDrive(DriveConfig(node_id=2))
+
+    def on_read(index: int, subindex: int, od: Any) -> None:
+        if index == 0x6076:
+            raise SdoAbortedError(0x0800_0000)
+    d._node.add_read_callback(on_read)
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [2])
+        assert str(info.value) == (
+            "node 2: read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016: "
+            "SDO transfer of 0x6076:0 (Motor rated torque) aborted by the drive with code "
+            "0x08000000 (General error)")
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
+class _ModeStuckDrive(EmulatedDrive):
+    """Takes 0x6060 = 10 but keeps reporting another mode in 0x6061."""
+
+    def _on_sdo_read(self, index: int, subindex: int, od: Any) -> int | None:
+        if index == 0x6061:
+            return 8  # cyclic synchronous position
+        return super()._on_sdo_read(index, subindex, od)
+
+
+def test_a_drive_whose_0x6061_does_not_read_back_10_is_refused(channel: str) -> None:
+    d = _ModeStuckDrive(DriveConfig(node_id=3))
+    srv = _served(channel, d)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [3])
+        assert str(info.value) == (
+            "node 3: read modes of operation display 0x6061: 0x6061 reads 8 after writing "
+            "0x6060 = 10 (CST): the drive did not switch to cyclic synchronous torque, the only "
+            "mode the controller commands (check 0x6502 bit 9 and the drive's mode settings)")
+        assert d.mode == 10  # the write was taken; only the read-back differs
+    finally:
+        bus.shutdown()
+        srv.close()

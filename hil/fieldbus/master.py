@@ -8,7 +8,7 @@ returning, so the cyclic loop can `bus.recv()` directly afterwards.
 
 Sequence of the controller process, per bus:
 
-    infos = configure_drives(bus, node_ids)          # 0x1000, 0x6072, 0x1016, PDOs, 0x6060 = 10,
+    infos = configure_drives(bus, node_ids)          # 0x1000, (0x1005), 0x6072, 0x1016, PDOs, 0x6060 = 10,
                                                      # then read_drive_info (hil scan reads it too)
     nmt_start(bus)                                   # all nodes OPERATIONAL
     codec = CyclicCodec(node_ids, fd_packed=..., velocity_tpdo=...)
@@ -174,16 +174,31 @@ def object_name(node: canopen.RemoteNode, index: int, subindex: int) -> str:
     return f"{where} ({obj.name}, sub-index not in the EDS)"
 
 
+def describe_abort(node: canopen.RemoteNode, exc: canopen.SdoAbortedError) -> str:
+    """`SDO transfer of 0x1A00:3 (TPDO1 mapping parameter: ...) aborted by the drive with
+    code 0x06040041 (Object cannot be mapped to the PDO)`: the object and the abort."""
+    obj = (object_name(node, exc.index, exc.subindex)
+           if isinstance(exc, SdoObjectAborted) else "an object")
+    return (f"SDO transfer of {obj} aborted by the drive with code 0x{exc.code:08X} "
+            f"({_abort_text(exc.code)})")
+
+
 def describe_sdo_error(node: canopen.RemoteNode, step: str, exc: Exception, timeout_s: float) -> str:
     """The message of a failed set-up transfer: node, step, object (index:sub and EDS name),
     abort code and its CiA 301 text, or the timeout."""
+    if isinstance(exc, canopen.SdoAbortedError):
+        return f"node {node.id}: {step}: {describe_abort(node, exc)}"
     obj = (object_name(node, exc.index, exc.subindex)
            if isinstance(exc, SdoObjectAborted | SdoObjectTimeout) else "an object")
-    if isinstance(exc, canopen.SdoAbortedError):
-        return (f"node {node.id}: {step}: SDO transfer of {obj} aborted by the drive with code "
-                f"0x{exc.code:08X} ({_abort_text(exc.code)})")
     return (f"node {node.id}: {step}: no SDO answer for {obj} within {timeout_s:g} s "
             "(--sdo-timeout); is the drive powered, on this bus, and is its node id the layout's?")
+
+
+# The set-up steps of the PDO configuration, as the messages name them.
+PDO_STEP_READ = "read back the PDO configuration"
+PDO_STEP_REMAP = "remap the PDOs (CiA 301 sequence)"
+PDO_STEP_RESTORE = "write back the previous PDO configuration"
+DRIVE_INFO_STEP = "read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016"
 
 
 def _abort_text(code: int) -> str:
@@ -256,6 +271,34 @@ def read_drive_info(node: canopen.RemoteNode, *, mode: int = MODE_CST) -> DriveI
     )
 
 
+SYNC_COB_ID_GENERATE = 0x4000_0000  # 0x1005 bit 30: the node produces the SYNC
+SYNC_COB_ID_EXTENDED = 0x2000_0000  # 0x1005 bit 29: 29-bit CAN-ID
+
+
+def read_sync_cob_id(node: canopen.RemoteNode) -> int | None:
+    """The drive's SYNC COB-ID 0x1005 (CiA 301), or None when it has no such object."""
+    return _read_optional(node, 0x1005, 0)
+
+
+def sync_cob_id_problem(node_id: int, got: int | None, expected: int) -> str | None:
+    """Why a drive whose 0x1005 reads `got` (None: no such object) cannot run the fd_packed
+    profile, whose command frame `expected` is every drive's SYNC; None when it can. Bit 31
+    is "don't care" (CiA 301); bit 30 (the drive generates SYNC) and bit 29 (29-bit ID) set,
+    or another CAN-ID, mean the drive would not take the command frame as its SYNC, so it
+    would never apply a command (TPDOs and RPDOs are synchronous, transmission type 1)."""
+    if got is not None and got & ~COB_ID_INVALID == expected:
+        return None
+    have = ("has no SYNC COB-ID object 0x1005" if got is None else
+            f"has SYNC COB-ID 0x1005 = 0x{got:08X}" + (
+                " (bit 30: it generates SYNC)" if got & SYNC_COB_ID_GENERATE else "")
+            + (" (bit 29: a 29-bit ID)" if got & SYNC_COB_ID_EXTENDED else ""))
+    return (f"node {node_id}: {have}; the fd_packed layout needs 0x1005 = 0x{expected:08X} "
+            f"(CiA 301 COB-ID SYNC): the CAN FD command frame 0x{expected:03X} is every "
+            "drive's SYNC on that profile. Set the drive's 0x1005 to that value (a drive "
+            "that cannot treat the command frame as its SYNC does not fit fd_packed), or use "
+            "a classical layout (SYNC 0x080)")
+
+
 def check_device_type(node_id: int, device_type: int) -> None:
     if device_type & 0xFFFF != DEVICE_TYPE & 0xFFFF:
         raise ProtocolError(
@@ -273,6 +316,7 @@ def configure_drives(
     max_torque_permille: Mapping[int, int] | None = None,
     consumer_heartbeat: tuple[int, int] | None = None,
     pdo_config: Mapping[int, Sequence[PdoEntry]] | None = None,
+    sync_cob_id: int | None = None,
 ) -> dict[int, DriveInfo]:
     """SDO setup of each drive: check 0x1000, write 0x6072 / 0x1016 / the PDOs / 0x6060 = 10,
     check 0x6061, then read what the controller needs (`read_drive_info`).
@@ -289,6 +333,12 @@ def configure_drives(
     stops for that long; a drive without 0x1016 is refused (ConfigError naming the object
     and --consumer-heartbeat-ms 0), since it would keep its torque on when the master dies.
 
+    `sync_cob_id` (`BusConfig.drive_sync_cob_id`: the fd_packed command frame's ID) is read
+    from each drive's 0x1005 before anything is written; a drive whose SYNC COB-ID differs,
+    or that has none, is refused (ConfigError: `sync_cob_id_problem`). It is not written:
+    a drive that does not already take the command frame as its SYNC does not speak the
+    project's packed profile.
+
     Every SDO transfer gives up after `sdo_timeout_s` (HilTimeoutError naming node, step
     and object); an abort raises ProtocolError naming node, step, object (index:sub and
     EDS name) and the abort code's text.
@@ -301,6 +351,11 @@ def configure_drives(
             step = "read device type"
             try:
                 check_device_type(node_id, _u(sdo_upload(node, 0x1000, 0)))
+                if sync_cob_id is not None:
+                    step = "read SYNC COB-ID 0x1005"
+                    problem = sync_cob_id_problem(node_id, read_sync_cob_id(node), sync_cob_id)
+                    if problem is not None:
+                        raise ConfigError(problem)
                 written = True
                 if max_torque_permille and node_id in max_torque_permille:
                     step = "write max torque 0x6072 from the scenario"
@@ -332,9 +387,11 @@ def configure_drives(
                 mode = _i(sdo_upload(node, 0x6061, 0)[:1])
                 if mode != MODE_CST:
                     raise ProtocolError(
-                        f"node {node_id}: 0x6061 reads {mode} after writing 0x6060 = 10 (CST)"
-                    )
-                step = "read identity, torque scaling, factor group"
+                        f"node {node_id}: {step}: 0x6061 reads {mode} after writing 0x6060 = 10 "
+                        "(CST): the drive did not switch to cyclic synchronous torque, the only "
+                        "mode the controller commands (check 0x6502 bit 9 and the drive's mode "
+                        "settings)")
+                step = DRIVE_INFO_STEP
                 info = read_drive_info(node, mode=mode)
                 out[node_id] = dataclasses.replace(info, max_torque_written=written)
             except canopen.SdoCommunicationError as exc:
@@ -395,8 +452,8 @@ def _differences(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) -> list
         try:
             got = _read(node, e)
         except canopen.SdoAbortedError as exc:
-            out.append((e, f"{e.name} {e.what}: cannot be read (abort 0x{exc.code:08X}: "
-                           f"{_abort_text(exc.code)}); the layout needs "
+            out.append((e, f"{e.name} {e.what} cannot be read: {PDO_STEP_READ}: "
+                           f"{describe_abort(node, exc)}; the layout needs "
                            f"0x{e.value:0{2 * e.size}X}"))
             continue
         if not _matches(e, got):
@@ -501,14 +558,14 @@ def _restore_pdos(node: canopen.RemoteNode, before: Sequence[PdoEntry]) -> list[
                 if (e.index, e.subindex) == (index, 2):
                     sdo_download(node, index, 2, bytes([e.value]))
         except canopen.SdoAbortedError as exc:
-            failures.append(f"0x{index:04X}: {exc}")
+            failures.append(describe_abort(node, exc))
         finally:
             if cob is not None:
                 try:
                     if _read(node, cob) != cob.value:
                         sdo_download(node, index, 1, cob.value.to_bytes(4, "little"))
                 except canopen.SdoAbortedError as exc:
-                    failures.append(f"0x{index:04X}:1 COB-ID: {exc}")
+                    failures.append(describe_abort(node, exc))
     return failures
 
 
@@ -532,17 +589,17 @@ def ensure_pdo_config(node: canopen.RemoteNode, expected: Sequence[PdoEntry]) ->
         else:
             failed = _restore_pdos(node, before)
             restored = "its previous PDO configuration was written back" if not failed else (
-                f"writing back its previous PDO configuration failed too ({'; '.join(failed)}): "
+                f"{PDO_STEP_RESTORE} failed too ({'; '.join(failed)}): "
                 "NMT reset node restores the drive's stored values")
         raise ConfigError(
             f"node {node.id}: its PDO configuration does not match the layout and it refused "
-            f"to be remapped ({describe_sdo_error(node, 'remap', exc, 0)}); {restored}. Differences: "
+            f"to be remapped ({describe_sdo_error(node, PDO_STEP_REMAP, exc, 0)}); {restored}. Differences: "
             + "; ".join(t for _, t in diffs) + ". Configure the "
             "drive's PDOs to the layout (docs/fieldbus.md, 'PDO configuration') or pick the "
             "layout that matches the drive") from None
     left = read_pdo_differences(node, expected)
     if left:
-        raise ConfigError(f"node {node.id}: PDO configuration still differs after remapping: "
+        raise ConfigError(f"node {node.id}: {PDO_STEP_READ} after the remap: it still differs: "
                           + "; ".join(left))
 
 
