@@ -41,8 +41,11 @@ def test_shared_flags_mean_the_same() -> None:
                 seen.setdefault(opt, {})[name] = a
     assert set(seen["--to"]) == {"export"}
     assert all(a.dest == "quiet" for a in seen.get("-q", {}).values())
-    assert {"sim", "demo", "report", "replay", "sweep"} <= set(seen["-q"])
-    assert {"sim", "demo"} <= set(seen["--duration"])
+    assert {"sim", "demo", "report", "replay", "sweep", "run"} <= set(seen["-q"])
+    assert {"sim", "demo", "run", "control", "plant"} <= set(seen["--duration"])
+    assert {"sim", "demo", "run", "control", "plant", "scan"} <= set(seen["-v"])
+    assert all(a.dest == "verbose" for a in seen["-v"].values())
+    assert all(a.dest == "duration" for a in seen["--duration"].values())
     assert {"sim", "demo", "report", "run"} <= set(seen["--out"])
     assert {"run", "control", "plant", "demo"} <= set(seen["--live"])
 

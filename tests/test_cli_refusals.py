@@ -127,12 +127,16 @@ def test_run_refuses_a_flag_it_would_ignore(argv: list[str], flags: list[str], t
 
 def test_run_without_recording_says_so(tmp_path: Path, arm_fmu_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
-    """`--no-record` prints no folder as "recordings" (it would name old files, if any)."""
+    """`--no-record` prints no folder as "recordings" (it would name old files, if any);
+    `--duration` sets the simulated time, `-q` silences the progress."""
     del arm_fmu_path
     out = tmp_path / "run"
-    assert main(["run", "plane_4_1", "--transport", "virtual", "--set", "scenario.duration_s=0.05",
-                 "--out", str(out), "--no-record"]) == 0
-    text = capsys.readouterr().out
+    assert main(["run", "plane_4_1", "--transport", "virtual", "--duration", "0.05",
+                 "--out", str(out), "--no-record", "-q"]) == 0
+    captured = capsys.readouterr()
+    text = captured.out
+    assert captured.err == ""  # -q: no progress
+    assert "  cycles" in text and text.split("  cycles", 1)[1].split()[0] == "50"  # --duration took effect
     line = next(ln for ln in text.splitlines() if ln.strip().startswith("recordings"))
     assert line.split(None, 1)[1] == "none (--no-record)", line
     assert not list(out.glob("*.mcap"))

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -49,6 +50,8 @@ def add_run_arguments(p: argparse.ArgumentParser, *, per_process: bool = True) -
     p.add_argument("scenario", help="scenario name (hil/scenarios/*.toml) or path to a TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set scenario.duration_s=2 (repeatable)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds (= --set scenario.duration_s=S; default: the scenario's)")
     p.add_argument("--layout", default=DEFAULT_LAYOUT,
                    help=f"bus layout name (hil/data/layouts) or TOML path (default {DEFAULT_LAYOUT})")
     p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
@@ -117,8 +120,14 @@ def setup_logging(verbose: bool) -> None:
                         format="%(asctime)s %(processName)s %(name)s %(levelname)s: %(message)s")
 
 
-def scenario_of(args: argparse.Namespace) -> Scenario:
-    return load_scenario(args.scenario, parse_overrides(args.overrides))
+def scenario_of(args: argparse.Namespace, duration_s: float | None = None) -> Scenario:
+    """The scenario with its `--set` overrides; `duration_s` (a `--duration` flag) last."""
+    overrides = parse_overrides(args.overrides)
+    if duration_s is not None:
+        if not (duration_s > 0 and math.isfinite(duration_s)):
+            raise ConfigError(f"--duration {duration_s:g}: must be a finite number of seconds > 0")
+        overrides.append(("scenario.duration_s", repr(float(duration_s))))
+    return load_scenario(args.scenario, overrides)
 
 
 def layout_of(args: argparse.Namespace, sc: Scenario) -> Layout:

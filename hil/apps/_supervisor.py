@@ -72,6 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--progress", action="store_true",
                         help="progress on stderr even when it is not a terminal (then one line per "
                              "25 %%, no redraws)")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress on stderr, not even in a terminal")
     parser.add_argument("--node-priority", type=int, default=NODE_FIFO_PRIORITY, metavar="PRIO",
                         help="lock-step: SCHED_FIFO priority of the two node processes when "
                              f"permitted (default {NODE_FIFO_PRIORITY}: the short watchdogs must not "
@@ -140,6 +142,8 @@ def _common_argv(args: argparse.Namespace, endpoint: str, key_prefix: str,
     argv = [str(args.scenario)]
     for o in args.overrides:
         argv += ["--set", o]
+    if args.duration is not None:
+        argv += ["--duration", repr(float(args.duration))]
     argv += ["--layout", args.layout, "--transport", args.transport]
     if args.transport == "zenoh":
         argv += ["--endpoint", endpoint, "--key-prefix", key_prefix]
@@ -304,7 +308,7 @@ def preflight(args: argparse.Namespace) -> Any:
     )
 
     transport_of(args)  # flags of another transport: refused, not ignored
-    sc = scenario_of(args)
+    sc = scenario_of(args, args.duration)
     layout_of(args, sc)
     fault_plan_of(args.faults, sc)
     arm, _ = load_arms(sc)
@@ -521,7 +525,7 @@ def run_in_process(args: argparse.Namespace) -> RunOutcome:
     from hil.transport.buses import open_layout_buses
     from hil.transport.busset import BusSet
 
-    sc = scenario_of(args)
+    sc = scenario_of(args, args.duration)
     layout = layout_of(args, sc)
     arm, ctrl_arm = load_arms(sc)
     sensors = sensors_of(sc, arm)

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     tune_interpreter()
     pin_cpu(opts.cpu)
     hold_pm_qos(opts.cpu_dma_latency_us)
-    sc = scenario_of(args)
+    sc = scenario_of(args, args.duration)
     layout = layout_of(args, sc)
     plan = fault_plan_of(args.faults, sc)
     arm, ctrl_arm = load_arms(sc)

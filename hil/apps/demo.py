@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.apps._common import add_live_argument
+from hil.apps._common import add_live_argument, setup_logging
 from hil.apps._supervisor import add_arguments as add_run_arguments
 from hil.apps._supervisor import execute, print_summary
 from hil.errors import HilError
@@ -41,6 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a scenario field, e.g. --set controller.k_p=600 (repeatable)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level (the run's too)")
     add_option_flags(parser, "run")
     add_live_argument(parser)
 
@@ -52,6 +53,8 @@ def _run_args(args: argparse.Namespace) -> argparse.Namespace:
             "--layout", args.layout, "--out", str(args.out)] + ([] if args.quiet else ["--progress"])
     for o in args.overrides:
         argv += ["--set", o]
+    if args.verbose:
+        argv.append("-v")
     argv += RunOptions.from_args(args).to_argv("run")
     if args.duration is not None:
         argv += ["--set", f"scenario.duration_s={args.duration}"]
@@ -72,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.scenario import load_scenario, parse_overrides
     from hil.sensors import SensorSuite
 
+    setup_logging(args.verbose)
     rargs = _run_args(args)
     sc = load_scenario(rargs.scenario, parse_overrides(rargs.overrides))
     print(f"hil demo: {sc.scenario.name} ({sc.scenario.duration_s:g} s at {sc.scenario.period_s * 1e3:g} ms), "

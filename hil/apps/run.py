@@ -22,6 +22,7 @@ from hil.apps._supervisor import (
     options_of,
     print_summary,
 )
+from hil.errors import ConfigError
 
 __all__ = ["NODE_FIFO_PRIORITY", "RunOutcome", "add_arguments", "execute", "fifo_allowed",
            "live_ports", "options_of", "print_summary", "run"]
@@ -29,7 +30,9 @@ __all__ = ["NODE_FIFO_PRIORITY", "RunOutcome", "add_arguments", "execute", "fifo
 
 def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
-    outcome = execute(args, show_progress=sys.stderr.isatty() or args.progress)
+    if args.quiet and args.progress:
+        raise ConfigError("-q/--quiet and --progress: choose one")
+    outcome = execute(args, show_progress=(sys.stderr.isatty() or args.progress) and not args.quiet)
     if outcome.returncode != 0:
         print(f"hil run: {outcome.message}", file=sys.stderr)
         return outcome.returncode

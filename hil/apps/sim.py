@@ -13,11 +13,13 @@ output directory (default `out/sim/`), with a progress bar on stderr.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from hil.analysis.metrics import RunMetrics, csv_text, markdown_table
+from hil.apps._common import setup_logging
 from hil.apps._simulate import metrics_of, run_one
 from hil.errors import ConfigError
 from hil.model import load_arm
@@ -40,13 +42,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds of every scenario (= --set scenario.duration_s=S; "
                              "default: each scenario's own)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
 
 
 def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
     overrides = parse_overrides(args.overrides)
     if args.duration is not None:
-        if not args.duration > 0:
-            raise ConfigError(f"--duration {args.duration}: must be > 0 s")
+        if not (args.duration > 0 and math.isfinite(args.duration)):
+            raise ConfigError(f"--duration {args.duration:g}: must be a finite number of seconds > 0")
         overrides = [*overrides, ("scenario.duration_s", str(args.duration))]
     names: Sequence[str] = args.scenarios or shipped_scenarios()
     scenarios = [load_scenario(n, overrides) for n in names]
