@@ -297,21 +297,30 @@ def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:
 
 
 _AXES = ("x", "y", "z", "rx", "ry", "rz")
+PAPER_K_D_N_M = 10.0  # the paper's K_d, every axis (Section 4)
 
 
 def _check_k_d_on_force_axes(cfg: ControllerConfig, data: Mapping[str, Any], path: str) -> None:
-    """Refuse a per-axis K_d on a force axis unless `k_d_on_force_axes` says what it means.
+    """Refuse a K_d on a force axis unless `k_d_on_force_axes` says what it means.
 
-    IFTC and AVIC drop K_d along force axes by default (see ControllerConfig); a list that
-    sets one there would otherwise be silently ignored by them (issue 20)."""
-    if "k_d_on_force_axes" in data or not isinstance(data.get("k_d_n_m"), list | tuple):
+    IFTC and AVIC drop K_d along force axes by default (see ControllerConfig); a value set
+    there would otherwise be silently ignored by them (issue 20). A per-axis list with a
+    non-zero force-axis entry, and a scalar other than the paper's K_d = 10 N/m (which the
+    shipped scenarios give and docs/results.md describes as dropped there), must say which."""
+    raw = data.get("k_d_n_m")
+    if "k_d_on_force_axes" in data or raw is None:
+        return
+    scalar = not isinstance(raw, list | tuple)
+    if scalar and cfg.k_d_n_m[0] == PAPER_K_D_N_M:
         return
     hit = [i for i in range(6) if cfg.force_axes[i] and cfg.k_d_n_m[i] != 0.0]
     if hit:
         i = hit[0]
         pre = f"{path}." if path else ""
+        what = f"{pre}k_d_n_m = {cfg.k_d_n_m[i]} (one value for every axis)" if scalar \
+            else f"{pre}k_d_n_m[{i}] = {cfg.k_d_n_m[i]}"
         raise ConfigError(
-            f"{pre}k_d_n_m[{i}] = {cfg.k_d_n_m[i]} is along force axis {_AXES[i]}: IC uses it, but IFTC "
+            f"{what} is along force axis {_AXES[i]}: IC uses it, but IFTC "
             f"and AVIC take K_d = 0 there by default (the force error alone drives X_c). Set "
             f"{pre}k_d_on_force_axes = true to make them use it too (steady force error "
             f"F_d K_d / (K_e + K_d)), or = false to keep it for IC only, or write 0 there."

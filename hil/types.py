@@ -66,7 +66,8 @@ class ControllerConfig:
     # IC always uses k_d_n_m on every axis. True: IFTC and AVIC use k_d_n_m there too, which
     # leaves the steady force error F_d K_d / (K_e + K_d) against a wall of stiffness K_e.
     # A per-axis list k_d_n_m with a non-zero entry on a force axis must say which (the loader
-    # refuses it otherwise); a scalar k_d_n_m (the paper's "K_d per axis") needs nothing.
+    # refuses it otherwise); so must a scalar other than the paper's 10 N/m (the scalar 10,
+    # as the shipped scenarios give it, needs nothing).
     k_d_on_force_axes: bool = False
     # AVIC adaptation rate [1]: stable iff sigma / L < B_d / M_d (with an ideal inner loop).
     sigma: float = 0.01

@@ -275,6 +275,13 @@ def test_per_axis_k_d_on_a_force_axis_must_be_declared() -> None:
         assert sc.controller.k_d_n_m[1] == 25.0 and sc.controller.k_d_on_force_axes is (flag == "true")
     # Zero along the force axis needs no declaration.
     load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=[10.0, 0.0, 10.0, 10.0, 10.0, 10.0]"]))
+    # A scalar other than the paper's 10 N/m acts on the force axis for IC only: it must say so too.
+    with pytest.raises(ConfigError, match=r"controller\.k_d_n_m = 50.0 \(one value for every axis\) is "
+                                          r"along force axis y.*controller\.k_d_on_force_axes = true"):
+        load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=50"]))
+    sc = load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=50", "controller.k_d_on_force_axes=false"]))
+    assert sc.controller.k_d_n_m == (50.0,) * 6 and sc.controller.k_d_on_force_axes is False
+    assert load_scenario("plane_4_1", parse_overrides(["controller.k_d_n_m=10"])).controller.k_d_n_m == (10.0,) * 6
 
 
 @pytest.mark.parametrize("kind", ["ic", "avic", "iftc"])
