@@ -501,6 +501,19 @@ def _served(channel: str, *drives: EmulatedDrive) -> DriveServer:
     return srv
 
 
+def _set_up_refusal(channel: str, drive: EmulatedDrive) -> str:
+    """`configure_drives` against `drive` alone: the ProtocolError's message it must raise."""
+    srv = _served(channel, drive)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            configure_drives(bus, [drive.node_id])
+        return str(info.value)
+    finally:
+        bus.shutdown()
+        srv.close()
+
+
 def test_a_drive_without_0x1016_is_refused_naming_the_object_and_the_flag(channel: str) -> None:
     d = EmulatedDrive(DriveConfig(node_id=4))
     del d._node.object_dictionary[0x1016]  # a drive with no heartbeat consumer
@@ -527,18 +540,10 @@ def test_an_sdo_abort_names_step_object_eds_name_and_abort_text(channel: str) ->
     mode = d._node.object_dictionary[0x6060]
     assert isinstance(mode, ODVariable)
     mode.access_type = "ro"  # a drive that refuses the mode write
-    srv = _served(channel, d)
-    bus = can.Bus(interface="virtual", channel=channel)
-    try:
-        with pytest.raises(ProtocolError) as info:
-            configure_drives(bus, [2])
-        assert str(info.value) == (
-            "node 2: write modes of operation 0x6060 = 10 (CST): SDO transfer of 0x6060:0 "
-            "(Modes of operation) aborted by the drive with code 0x06010002 (Attempt to write a "
-            "read only object)")
-    finally:
-        bus.shutdown()
-        srv.close()
+    assert _set_up_refusal(channel, d) == (
+        "node 2: write modes of operation 0x6060 = 10 (CST): SDO transfer of 0x6060:0 "
+        "(Modes of operation) aborted by the drive with code 0x06010002 (Attempt to write a "
+        "read only object)")
 
 
 def test_every_object_of_the_shipped_eds_uploads_from_the_drive(channel: str) -> None:
@@ -738,18 +743,10 @@ def test_a_read_drive_info_abort_names_step_object_eds_name_and_abort_text(chann
         if index == 0x6076:
             raise SdoAbortedError(0x0800_0000)
     d._node.add_read_callback(on_read)
-    srv = _served(channel, d)
-    bus = can.Bus(interface="virtual", channel=channel)
-    try:
-        with pytest.raises(ProtocolError) as info:
-            configure_drives(bus, [2])
-        assert str(info.value) == (
-            "node 2: read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016: "
-            "SDO transfer of 0x6076:0 (Motor rated torque) aborted by the drive with code "
-            "0x08000000 (General error)")
-    finally:
-        bus.shutdown()
-        srv.close()
+    assert _set_up_refusal(channel, d) == (
+        "node 2: read identity 0x1018, torque scaling, factor group, polarity 0x607E, 0x1016: "
+        "SDO transfer of 0x6076:0 (Motor rated torque) aborted by the drive with code "
+        "0x08000000 (General error)")
 
 
 class _ModeStuckDrive(EmulatedDrive):
@@ -763,16 +760,8 @@ class _ModeStuckDrive(EmulatedDrive):
 
 def test_a_drive_whose_0x6061_does_not_read_back_10_is_refused(channel: str) -> None:
     d = _ModeStuckDrive(DriveConfig(node_id=3))
-    srv = _served(channel, d)
-    bus = can.Bus(interface="virtual", channel=channel)
-    try:
-        with pytest.raises(ProtocolError) as info:
-            configure_drives(bus, [3])
-        assert str(info.value) == (
-            "node 3: read modes of operation display 0x6061: 0x6061 reads 8 after writing "
-            "0x6060 = 10 (CST): the drive did not switch to cyclic synchronous torque, the only "
-            "mode the controller commands (check 0x6502 bit 9 and the drive's mode settings)")
-        assert d.mode == 10  # the write was taken; only the read-back differs
-    finally:
-        bus.shutdown()
-        srv.close()
+    assert _set_up_refusal(channel, d) == (
+        "node 3: read modes of operation display 0x6061: 0x6061 reads 8 after writing "
+        "0x6060 = 10 (CST): the drive did not switch to cyclic synchronous torque, the only "
+        "mode the controller commands (check 0x6502 bit 9 and the drive's mode settings)")
+    assert d.mode == 10  # the write was taken; only the read-back differs
