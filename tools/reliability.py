@@ -1054,7 +1054,8 @@ def write_doc(path: Path, rows: Sequence[Row], soak_result: SoakResult | None, q
         "",
         "Written by `python tools/reliability.py` (" + ("`--quick` subset" if quick else
                                                          "full list") + f"), on {machine()}.",
-        "The CI-sized subset runs in `tests/test_reliability.py`.",
+        "The CI-sized subset runs in `tests/test_reliability.py`. File paths in messages: OUT is "
+        "the run's `--out` folder.",
         "",
         f"**Goal:** {GOAL}.",
         "",
@@ -1202,6 +1203,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         stranger = stranger_injection(args.out / "stranger")
         print(stranger.markdown())
         write_doc(args.doc, rows, soak_result, args.quick, args.feedback_timeout, stranger)
+        # Messages quote files of the run's --out folder: the document names it OUT, not the
+        # folder of whoever generated it.
+        text = args.doc.read_text()
+        for root in {str(args.out.resolve()), str(args.out)}:
+            text = text.replace(root + "/", "OUT/")
+        args.doc.write_text(text)
     return 0 if all(r.meets for r in rows) else 1
 
 
