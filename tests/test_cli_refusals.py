@@ -140,3 +140,24 @@ def test_run_without_recording_says_so(tmp_path: Path, arm_fmu_path: Path,
     line = next(ln for ln in text.splitlines() if ln.strip().startswith("recordings"))
     assert line.split(None, 1)[1] == "none (--no-record)", line
     assert not list(out.glob("*.mcap"))
+
+
+@pytest.mark.parametrize("command", ["run", "control", "plant", "scan"])
+@pytest.mark.parametrize("transport", ["virtual", "socketcan"])
+def test_a_transport_flag_is_refused_only_when_given(command: str, transport: str) -> None:
+    """The refusal of another transport's flags must not trip on a command's own defaults
+    (`hil scan --transport socketcan` on a real bus is the first thing a user runs)."""
+    import argparse
+    import importlib
+
+    from hil.apps._common import transport_of
+    from hil.cli import COMMANDS
+    from hil.errors import ConfigError
+
+    parser = argparse.ArgumentParser()
+    importlib.import_module(COMMANDS[command][0]).add_arguments(parser)
+    args = parser.parse_args(["plane_4_1", "--transport", transport])
+    assert transport_of(args).kind == transport
+    given = parser.parse_args(["plane_4_1", "--transport", transport, "--key-prefix", "x/y"])
+    with pytest.raises(ConfigError, match="--key-prefix: not for --transport"):
+        transport_of(given)

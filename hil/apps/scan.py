@@ -14,6 +14,7 @@ import argparse
 
 from hil.apps._common import (
     DEFAULT_LAYOUT,
+    DEFAULT_TCP_ENDPOINT,
     layout_of,
     load_arms,
     scenario_of,
@@ -39,9 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"bus layout name or TOML path (default {DEFAULT_LAYOUT})")
     p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
                    help="what carries the CAN frames (default zenoh: against hil plant)")
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="Zenoh endpoint of hil plant")
+    p.add_argument("--endpoint", default=None,
+                   help=f"Zenoh endpoint of hil plant (default {DEFAULT_TCP_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, help="your own Zenoh json5 config")
-    p.add_argument("--key-prefix", default="hil/can", help="Zenoh key prefix of the buses")
+    p.add_argument("--key-prefix", default=None, help="Zenoh key prefix of the buses (default hil/can)")
     p.add_argument("--zenoh-transport", choices=ZENOH_TRANSPORTS, default=None,
                    help="Zenoh unicast transport, as for hil control")
     p.add_argument("--channels", default=None,
