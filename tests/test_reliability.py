@@ -271,6 +271,22 @@ def test_documented_stop_rows(name: str, out_root: Path) -> None:
         assert row.off_source == "EMCY" and row.off_ms is not None and row.off_ms >= 0.9 * case.limit
 
 
+def test_a_rows_own_flags_override_the_harness_defaults(tmp_path: Path) -> None:
+    """The relaxed rows switch the master heartbeat off; the bus harness's explicit defaults
+    (heartbeat 10 ms, consumer 90 ms) came after them and silently won, so a stalled CI
+    machine could still trip a row on EMCY 0x8130 before its fault."""
+    import argparse
+
+    from hil.apps import run as run_app
+
+    parser = argparse.ArgumentParser()
+    run_app.add_arguments(parser)
+    args = parser.parse_args(R._run_args(RELAXED["silence"], tmp_path, 0.6))
+    assert args.heartbeat_ms == 0 and args.idle_timeout_s == 5.0
+    shipped = parser.parse_args(R._run_args(R.fault_cases()[0], tmp_path, 0.6))
+    assert shipped.heartbeat_ms == R.HEARTBEAT_MS and shipped.consumer_heartbeat_ms == R.CONSUMER_HEARTBEAT_MS
+
+
 # fault -> (counter the controller keeps, or None for a fault nobody needs to see)
 TOLERATED = {"stray_plant": None, "duplicate": "duplicate_frame", "reorder": None}
 

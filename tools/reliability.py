@@ -283,11 +283,13 @@ def fault_cases(feedback_timeout_s: float = FEEDBACK_TIMEOUT_S) -> list[FaultCas
 
 def _run_args(case: FaultCase, out: Path, duration_s: float) -> list[str]:
     argv = [SCENARIO, "--set", f"scenario.duration_s={duration_s}", "--out", str(out),
-            "--transport", case.transport, "--layout", case.layout, *case.extra_argv]
+            "--transport", case.transport, "--layout", case.layout]
     if case.process_fault is None:
-        # In one process (virtual bus), with the shipped defaults given explicitly.
+        # In one process (virtual bus), with the shipped defaults given explicitly; before the
+        # case's own flags, which override them (argparse: the last one wins).
         argv += ["--idle-timeout", "1.0", "--heartbeat-ms", str(HEARTBEAT_MS),
                  "--consumer-heartbeat-ms", str(CONSUMER_HEARTBEAT_MS)]
+    argv += case.extra_argv
     if case.plan:
         plan_path = out / "faults.toml"
         plan_path.write_text(case.plan)
