@@ -35,6 +35,7 @@ itself before and after a change, or with the baseline row, not across machines.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import re
 import shutil
@@ -278,6 +279,14 @@ def _child(name: str, cycles: int, lib: str) -> None:
         region = dll.hil_bench_region
     for _ in range(20):
         warm_up()
+    if name in PAIR_WORKLOADS:
+        # Both processes run their loops with the cyclic collector paused (hil.control.
+        # gc_pause, the default): no gen-0 pass may land in a counted cycle here either.
+        # (Before 2026-12-24 it ran enabled, so the whole-cycle counts held a pass every
+        # ~700 net allocations, attributed to whichever side was running.)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
     region.argtypes = (fn_t, ctypes.c_long)
     cb = fn_t(cycle)
     region(cb, cycles)

@@ -3,7 +3,9 @@
 For counting a whole cycle of each process (bench_instructions) without a transport, threads
 or waits: the controller's send hands its frames to the plant at once and the plant serves
 them (receive, latch, sample, send, FMU step, record) before the send returns; the plant's
-replies wait in the controller's inbox for its next `_wait_feedback`. Both nodes record to
+replies wait in the controller's inbox for its next `_wait_feedback`. (Until 2026-12-24 the
+plant's share ticked the drives after every frame and served frame by frame, so its replies
+left in two sends instead of one; the serve loop does neither, and its count was ~X higher.) Both nodes record to
 real MCAP files through their BusSets and Recorders, as in `hil run`. The controller cycle is
 one lock-step cycle of `hil.control.loop.ControlLoop` over the node's own parts: the CANopen
 master's `read` (receive, decode, collect), the `ControlStep` (measurement, law, safety,
@@ -114,20 +116,28 @@ class NodePair:
         self._fb = fb
 
     def _pump(self) -> None:
-        """The plant serves what the controller just sent (its `_serve` loop, without waits)."""
+        """The plant serves what the controller just sent, as `PlantNode.serve` does without
+        its waits: per receive the drives' supervision deadlines and clock tick, then
+        `serve_ready` (the frames that arrived together, their replies sent together), and
+        the at_sync step once nothing waits."""
         hooks = self.on_plant
         if hooks is not None:
             hooks[0]()
         buses, node = self.plant_buses, self.plant
-        hosts = node.hosts.values()
+        hosts = node.hosts
         while True:
+            for h in hosts.values():
+                h.next_deadline_ns()
             item = buses.recv(0)
-            for h in hosts:
-                h.tick(time.monotonic_ns())
             if item is None:
-                node.step_pending()  # at_sync: the step the serve loop runs when idle
+                node.step_pending()
                 break
-            node.handle_frame(*item)
+            now_ns = time.monotonic_ns()
+            for name, h in hosts.items():
+                hb = h.tick(now_ns)
+                if hb:
+                    buses.send_all(name, hb)
+            node.serve_ready(*item)
         if hooks is not None:
             hooks[1]()
 

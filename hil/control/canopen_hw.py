@@ -75,6 +75,16 @@ class _BusCycle:
         self.tpdo_ids = self.codec.feedback.frame_ids
 
 
+def _feedback_index(cycles: Sequence[_BusCycle]) -> tuple[tuple[Feedback, ...], dict[str, Feedback], bool]:
+    """The buses' feedback collectors; the one each bus name's TPDOs go to (the first cycle
+    of the name, as `_on_frame` picks it); whether one bus carries joints 0..5 in order."""
+    fb_of: dict[str, Feedback] = {}
+    for c in cycles:
+        fb_of.setdefault(c.name, c.codec.feedback)
+    one = len(cycles) == 1 and cycles[0].joints == tuple(range(6))
+    return tuple(c.codec.feedback for c in cycles), fb_of, one
+
+
 class CanopenMaster:
     """A CANopen master over `buses` for the drives and the F/T sensor of `layout`.
 
@@ -113,6 +123,7 @@ class CanopenMaster:
             for b in layout.buses
         ]
         self.ft_bus = ft_bus.name
+        self._fbs, self._fb_of, self._one_bus_in_order = _feedback_index(self.cycles)
         self.ft = FtDecoder(ft_bus.ft_sensor)
         self.all_nodes = tuple(n for b in layout.buses for n in b.node_ids)
         self.drive_infos: dict[int, DriveInfo] = {}
@@ -191,7 +202,7 @@ class CanopenMaster:
         if self._emcy:
             e = self._emcy[0]
             raise SafetyStop(f"EMCY 0x{e.error_code:04X} from node {e.node_id}")
-        if any(s != State.OPERATION_ENABLED for s in self._states):
+        if self._states.count(State.OPERATION_ENABLED) != len(self._states):
             raise SafetyStop(f"cycle {k}: drive states {[s.name for s in self._states]}")
         return fb
 
@@ -303,7 +314,37 @@ class CanopenMaster:
             self._ft_expected = (self._ft_expected + 1) & 0xFFFF
 
     def _feedback_complete(self) -> bool:
-        return self.ft.complete and all(c.codec.feedback.complete for c in self.cycles)
+        if not self.ft.complete:
+            return False
+        for fb in self._fbs:  # noqa: SIM110 (a loop: no generator object per call, per frame)
+            if not fb.complete:
+                return False
+        return True
+
+    def _take(self, bus_name: str, msgs: list[can.Message], limit: int) -> int:
+        """The frames of one transport batch in order, at most `limit`, until this cycle's
+        feedback is complete or a frame faults the bus; returns how many were taken (the
+        caller hands the rest back, as the frame-by-frame loop left them unread). A
+        well-formed TPDO not seen yet this cycle, outside the cycle after a miss, is
+        `Feedback.take`n in one call; every other frame goes through `_on_frame`."""
+        fb = self._fb_of.get(bus_name)
+        seen = self._seen_this_cycle
+        n = 0
+        for msg in msgs:
+            if n >= limit:
+                break
+            n += 1
+            if fb is not None and not self._suspect and msg.arbitration_id not in seen and fb.take(msg):
+                seen.add(msg.arbitration_id)
+                if not fb.complete:
+                    continue
+            else:
+                self._on_frame(bus_name, msg)
+                if self._bus_fault is not None:
+                    break
+            if self._feedback_complete():
+                break
+        return n
 
     def _on_frame(self, bus_name: str, msg: can.Message) -> None:
         """One received frame: feedback, F/T, EMCY, or something to count and report.
@@ -439,22 +480,35 @@ class CanopenMaster:
                 deadline_ns = min(deadline_ns, now + self.silent_grace_ns)
                 left_ns = deadline_ns - now
             if left_ns <= 0:
-                item = self.buses.recv(0) if late_left > 0 else None
-                if item is None:
+                got = self.buses.recv_batch(0) if late_left > 0 else None
+                if got is None:
                     return False
-                late_left -= 1
-                self._on_frame(*item)
+                name, msgs = got
+                n = self._take(name, msgs, late_left)
+                late_left -= n
+                self.buses.unread(name, msgs[n:])
                 continue
             if self.heartbeat_ns > 0:
                 # A long wait (a stalled plant) must not silence the master's heartbeat.
                 self._heartbeat()
                 left_ns = min(left_ns, max(self._next_heartbeat_ns - now, 0))
-            item = self.buses.recv(max(left_ns, 0) * 1e-9)
-            if item is not None:
-                self._on_frame(*item)
+            got = self.buses.recv_batch(max(left_ns, 0) * 1e-9)
+            if got is not None:
+                name, msgs = got
+                n = self._take(name, msgs, len(msgs))
+                if n < len(msgs):
+                    self.buses.unread(name, msgs[n:])
         return True
 
     def _collect(self) -> DriveFeedback:
+        if self._one_bus_in_order:
+            # One bus whose slots are the joints 0..5: its lists are the arrays, in order.
+            fb = self._fbs[0]
+            self._states = fb.states()
+            return DriveFeedback(np.array(fb.position_counts, dtype=np.int64),
+                                 np.array(fb.velocity_counts_s, dtype=np.int64),
+                                 np.array(fb.torque_permille, dtype=np.int64),
+                                 np.array(self.ft.wrench_counts, dtype=np.int64))
         for c in self.cycles:
             fb = c.codec.feedback
             for slot, j in enumerate(c.joints):

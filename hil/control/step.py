@@ -84,7 +84,7 @@ class ControlStep:
             dq = np.zeros(6) if q_prev is None else (meas.q_rad - q_prev) / dt_s
             meas = Measurement(meas.t_ns, meas.q_rad, dq, meas.wrench_S, meas.tau_prev_nm)
         u = np.asarray(self.controller.update(meas), dtype=np.float64)
-        if u.shape != (6,) or not np.all(np.isfinite(u)):
+        if u.shape != (6,) or not np.isfinite(u).all():
             raise SafetyStop(f"{self.label} {k} (t = {meas.t_ns * 1e-9:.4f} s): the controller "
                              f"returned a non-finite or misshaped torque: {u}")
         self._q_prev = meas.q_rad

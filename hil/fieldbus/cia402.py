@@ -87,6 +87,21 @@ _VOLTAGE_ON = {
 }
 
 
+
+def _state_statusword(state: State) -> int:
+    """A state's statusword bits: state, remote, voltage enabled, CST follows the target."""
+    sw = _STATE_BITS[state] | SW_REMOTE
+    if state in _VOLTAGE_ON:
+        sw |= SW_VOLTAGE_ENABLED
+    if state == State.OPERATION_ENABLED:
+        sw |= SW_CST_FOLLOWS_TARGET
+    return sw
+
+
+# Indexed by the state's value (an IntEnum): one lookup per TPDO, no enum hashing.
+_STATUSWORD_OF_STATE = tuple(_state_statusword(State(v)) for v in range(max(State) + 1))
+
+
 def decode_controlword(cw: int, previous_cw: int) -> Command:
     """The command in `cw`; `previous_cw` is needed for the fault-reset rising edge."""
     if cw & 0x80:
@@ -156,9 +171,14 @@ class Cia402StateMachine:
         `reset_inhibited`: the fault's cause is still present, so a fault-reset edge is
         consumed without leaving FAULT (the master must send a new edge once it is gone).
         """
+        s = self.state
+        if s is State.OPERATION_ENABLED and cw & 0x8F == 0x0F:
+            # The cyclic case, every SYNC of a running drive: ENABLE OPERATION (bit 7 clear,
+            # so no reset edge either) keeps OPERATION ENABLED; the table's answer, early.
+            self.last_cw = cw & 0xFFFF
+            return None
         cmd = decode_controlword(cw, self.last_cw)
         self.last_cw = cw & 0xFFFF
-        s = self.state
         if s in (State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE):
             return None  # automatic states: the controlword is ignored
         if s == State.FAULT:
@@ -224,6 +244,8 @@ class Cia402StateMachine:
 
     def cycle(self) -> int | None:
         """Complete the automatic transitions at a drive cycle (SYNC): 14, or 12 after a quick stop."""
+        if self.state is State.OPERATION_ENABLED:  # the cyclic case: nothing to complete
+            return None
         if self.state == State.FAULT_REACTION_ACTIVE:
             self.state = State.FAULT
             return 14
@@ -237,14 +259,10 @@ class Cia402StateMachine:
     @property
     def torque_enabled(self) -> bool:
         """Only OPERATION ENABLED produces torque (quick stop and fault reaction: torque off in CST)."""
-        return self.state == State.OPERATION_ENABLED
+        return self.state is State.OPERATION_ENABLED or self.state == State.OPERATION_ENABLED
 
     def statusword(self, *, limit_active: bool = False, warning: bool = False) -> int:
-        sw = _STATE_BITS[self.state] | SW_REMOTE
-        if self.state in _VOLTAGE_ON:
-            sw |= SW_VOLTAGE_ENABLED
-        if self.state == State.OPERATION_ENABLED:
-            sw |= SW_CST_FOLLOWS_TARGET
+        sw = _STATUSWORD_OF_STATE[self.state]
         if limit_active:
             sw |= SW_INTERNAL_LIMIT
         if warning:

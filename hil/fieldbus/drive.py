@@ -260,6 +260,15 @@ class EmulatedDrive:
         self._rpdo_id = pdo.RPDO1_BASE + self.node_id
         self._sdo_rx_id = pdo.SDO_RX_BASE + self.node_id
         self.sync_id = config.fd_command_id if config.fd_slot is not None else pdo.SYNC_ID
+        # The FD command frame's own branch of `on_frame` (the cyclic path, every SYNC):
+        # only for an id no earlier branch of the dispatch could claim.
+        fd_id, slot = config.fd_command_id, config.fd_slot
+        self._fd_id: int | None = None
+        self._fd_len = self._fd_off = 0
+        if (slot is not None and 0 <= slot < config.fd_slots and 4 * config.fd_slots <= 64
+                and fd_id != pdo.NMT_ID and fd_id & 0x780 != pdo.HEARTBEAT_BASE
+                and fd_id != self._sdo_rx_id):
+            self._fd_id, self._fd_len, self._fd_off = fd_id, pdo.fd_command_length(config.fd_slots), 4 * slot
         self.nmt_state = pdo.HB_BOOTUP
         self._reset_application()
 
@@ -511,6 +520,17 @@ class EmulatedDrive:
         can_id = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return []
+        if can_id == self._fd_id and can_id != self._rpdo_id:
+            # What the dispatch below does for it: nothing unless OPERATIONAL (BOOTUP
+            # included), EMCY on a wrong length, else this drive's slot.
+            if self.nmt_state != pdo.HB_OPERATIONAL:
+                return []
+            data = msg.data
+            if len(data) != self._fd_len:
+                return [self._emcy(pdo.EMCY_PDO_LENGTH)]
+            self._pending_cw, self._pending_torque = pdo.FD_SLOT.unpack_from(data, self._fd_off)
+            self._syncs_without_rpdo = 0
+            return []
         try:
             if can_id == pdo.NMT_ID:
                 return self._on_nmt(msg)
@@ -589,9 +609,15 @@ class EmulatedDrive:
 
     def sample(self, sample: JointSample) -> list[can.Message]:
         """SYNC: sample the plant's values into the TPDOs; returns the frames to send."""
-        self._position = sample.position_counts
-        self._velocity = sample.velocity_counts_s
-        tq = sample.torque_actual_permille
+        return self.sample_wire(sample.position_counts, sample.velocity_counts_s,
+                                sample.torque_actual_permille)
+
+    def sample_wire(self, position_counts: int, velocity_counts_s: int,
+                    torque_actual_permille: int | None = None) -> list[can.Message]:
+        """`sample` of a `JointSample`'s values, without the object (the plant's cyclic path)."""
+        self._position = position_counts
+        self._velocity = velocity_counts_s
+        tq = torque_actual_permille
         self._torque_actual = self._applied_torque if tq is None else tq
         out = self._flush()
         if self.nmt_state != pdo.HB_OPERATIONAL:

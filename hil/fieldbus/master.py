@@ -624,6 +624,11 @@ class Feedback:
         self.error_code = [0] * n
         self._expected = n * (2 if self._vel else 1)
         self._seen: set[int] = set()
+        # `take`'s table: TPDO COB-ID -> (slot, which layout): 0 FD, 1 TPDO1, 2 TPDO2.
+        self._take_of: dict[int, tuple[int, int]] = {
+            pdo.TPDO1_BASE + nid: (i, 0 if fd_packed else 1) for i, nid in enumerate(self.node_ids)}
+        if self._vel:
+            self._take_of.update({pdo.TPDO2_BASE + nid: (i, 2) for i, nid in enumerate(self.node_ids)})
 
     def reset(self) -> None:
         self._seen.clear()
@@ -672,8 +677,47 @@ class Feedback:
             return True
         return False
 
+    def take(self, msg: can.Message) -> bool:
+        """`on_frame` for a well-formed TPDO of this bus's drives (a standard data frame of
+        its length), in one call: the cyclic path's common case. Returns False for anything
+        else, which `on_frame` then checks (and raises on, if malformed); what it stores is
+        what `on_frame` stores for the same frame."""
+        can_id = msg.arbitration_id
+        entry = self._take_of.get(can_id)
+        if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return False
+        slot, kind = entry
+        data = msg.data
+        if kind == 0:
+            if len(data) != pdo.FD_TPDO_LEN:
+                return False
+            (self.statusword[slot], self.position_counts[slot], self.velocity_counts_s[slot],
+             self.torque_permille[slot]) = pdo.FD_TPDO.unpack(data)
+        elif kind == 1:
+            if len(data) != pdo.TPDO1_LEN:
+                return False
+            self.statusword[slot], self.position_counts[slot], self.torque_permille[slot] = \
+                pdo.TPDO1.unpack(data)
+        else:
+            if len(data) != pdo.TPDO2_LEN:
+                return False
+            self.velocity_counts_s[slot], self.error_code[slot], _mode = pdo.TPDO2.unpack(data)
+        self._seen.add(can_id)
+        return True
+
     def states(self) -> list[State]:
-        return [state_from_statusword(sw) for sw in self.statusword]
+        return [state_of(sw) for sw in self.statusword]
+
+
+_STATE_OF: dict[int, State] = {}
+
+
+def state_of(statusword: int) -> State:
+    """`state_from_statusword`, remembered per statusword (at most 65536 of them)."""
+    st = _STATE_OF.get(statusword)
+    if st is None:
+        st = _STATE_OF[statusword] = state_from_statusword(statusword)
+    return st
 
 
 class CyclicCodec:

@@ -81,10 +81,16 @@ FD_TPDO_LEN = FD_TPDO.size  # 12
 
 def fd_length(n: int) -> int:
     """Smallest valid CAN FD payload length holding `n` bytes."""
+    if 0 <= n <= 64:
+        return _FD_LENGTH_OF[n]
     for length in FD_LENGTHS:
         if length >= n:
             return length
     raise FrameError(f"{n} bytes do not fit one CAN FD frame (max 64); split the frame")
+
+
+# fd_length(n) for n = 0..64, looked up on the cyclic path (every frame sent or checked).
+_FD_LENGTH_OF = tuple(next(length for length in FD_LENGTHS if length >= n) for n in range(65))
 
 
 def _check_node(node_id: int) -> None:

@@ -53,7 +53,6 @@ from hil.fieldbus.drive import (
     DriveConfig,
     DriveHost,
     EmulatedDrive,
-    JointSample,
     heartbeat_phase_ms,
     u32_ratio,
 )
@@ -383,7 +382,7 @@ class PlantNode:
         out: dict[str, list[can.Message]] = {name: [] for name in self.hosts}
         joint_bus = self.joint_bus
         for j, d in enumerate(self.drives):
-            out[joint_bus[j]] += d.sample(JointSample(pos[j], vel[j], ta[j]))
+            out[joint_bus[j]] += d.sample_wire(pos[j], vel[j], ta[j])
         out[self.ft_bus] += self.ft.sample(ft_counts, anticipate_request=self.bus_timing)
         if self.bus_timing and self._ft_request_ns:
             # The polled sensor's request follows SYNC on the wire: the replies queue behind it.

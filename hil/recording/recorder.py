@@ -230,6 +230,7 @@ class Recorder:
         self._lock_acquire = self._ring_lock.acquire
         self._lock_release = self._ring_lock.release
         self._topic_ids: dict[tuple[Any, ...], int] = {}
+        self._last_task: tuple[Any, str, int] | None = None  # task_state_packed's last topic
         self._topic_kinds: dict[int, int] = {}
         self._task_bytes: dict[int, int] = {}  # packed task state topic id -> buffer bytes
         self._shipped_enq = 0  # `enqueued` when the last ship took its snapshot
@@ -414,6 +415,9 @@ class Recorder:
         (too many records in flight or writer failed; counted and reported)."""
         return self.frames(channel, (msg,), mono_ns, wall_ns, None if hw_ns is None else (hw_ns,)) == 1
 
+    # The one-check batch and the checked per-frame path, inline on purpose: a call per frame costs
+    # more than packing it.
+    # long function: every process's hot path, inline (see above).
     def frames(self, channel: FrameChannel, msgs: Sequence[can.Message], mono_ns: int, wall_ns: int,
                hw_ns: Sequence[int | None] | None = None) -> int:
         """Record frames with the same times (and `hw_ns[i]` each, if given), under one lock;
@@ -422,23 +426,54 @@ class Recorder:
             raise ConfigError(f"frames(): {len(msgs)} frames but {len(hw_ns)} hw times")
         idx = channel.index
         ring = self._ring
-        cap = self._cap
         accepted = 0
+        too_long: list[can.Message] | None = None
         self._lock_acquire()
         try:
-            for i, m in enumerate(msgs):
+            # The common case: the batch fits before the ring's end (frames of at most 64
+            # bytes), in the in-flight limit, no wrap pending, no error: one check for the
+            # batch, none per frame. A longer frame (malformed) and what follows take the
+            # checked path.
+            o = self._head
+            start = 0
+            if (self._wrap is None and self.enqueued + len(msgs) <= self._enq_limit
+                    and self._error is None and not self._closing
+                    and o + len(msgs) * (_R_FRAME_SIZE + 64) <= self._cap):
+                no_hw = _NO_NS
+                for m in msgs:
+                    remote = m.is_remote_frame
+                    data = b"" if remote else m.data
+                    nd = len(data)
+                    if nd > 64:
+                        break
+                    hw = no_hw if hw_ns is None else hw_ns[start]
+                    _pack_frame(ring, o, _FRAME, idx, m.arbitration_id,
+                                m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
+                                | m.error_state_indicator << 3 | m.is_error_frame << 4 | remote << 5,
+                                m.dlc, nd, mono_ns, wall_ns, no_hw if hw is None else hw)
+                    o += _R_FRAME_SIZE
+                    ring[o:o + nd] = data
+                    o += nd
+                    start += 1
+                self._head = o
+                self.enqueued += start
+                accepted = start
+            for i in range(start, len(msgs)):
+                m = msgs[i]
                 remote = m.is_remote_frame
                 data = b"" if remote else m.data
                 nd = len(data)
+                if nd > 64:
+                    # No CAN frame: the hil.CanFrame schema (and the writer's templates)
+                    # stop at CAN FD's 64 bytes. Kept whole as an event, after the lock.
+                    too_long = [] if too_long is None else too_long
+                    too_long.append(m)
+                    continue
                 n = _R_FRAME_SIZE + nd
-                o = self._head
-                # The common case inline; `_reserve` handles wrap, limits, errors, closing.
-                if not (self._wrap is None and o + n <= cap and self.enqueued < self._enq_limit
-                        and self._error is None and not self._closing):
-                    o = self._reserve(n)
-                    if o < 0:
-                        self.dropped += 1
-                        continue
+                o = self._reserve(n)
+                if o < 0:
+                    self.dropped += 1
+                    continue
                 hw = None if hw_ns is None else hw_ns[i]
                 _pack_frame(ring, o, _FRAME, idx, m.arbitration_id,
                             m.is_extended_id | m.is_fd << 1 | m.bitrate_switch << 2
@@ -450,6 +485,12 @@ class Recorder:
                 accepted += 1
         finally:
             self._lock_release()
+        if too_long is not None:
+            for m in too_long:
+                self.event("malformed_frame", f"{channel.topic}: frame 0x{m.arbitration_id:X} with "
+                           f"{len(m.data)} data bytes (a CAN FD frame holds at most 64), not a "
+                           f"frame record: data {bytes(m.data).hex()}", level="warning",
+                           process=channel.process)
         if self.enqueued - self._shipped_enq >= self._hot_n:
             self._ship_nowait()
         return accepted
@@ -532,7 +573,12 @@ class Recorder:
         buffer order; X, X_c, X_d, F_d become the fields, the rest the internals). The
         writer process splits it: the control loop pays one copy, not a tuple per vector."""
         mv = memoryview(values).cast("B")
-        tid = self._topic_id(_TASK_PACKED, topic, layout)
+        last = self._last_task
+        if last is not None and last[0] is layout and last[1] == topic:
+            tid = last[2]  # the same layout object as last cycle: no hash of its 17 pairs
+        else:
+            tid = self._topic_id(_TASK_PACKED, topic, layout)
+            self._last_task = (layout, topic, tid)
         if mv.nbytes != self._task_bytes[tid]:
             raise ConfigError(f"packed task state on {topic}: {mv.nbytes} bytes, the layout "
                               f"wants {self._task_bytes[tid]}")

@@ -103,6 +103,7 @@ class BusSet:
         self.names = tuple(self.buses)
         self._single = self.buses[self.names[0]] if len(self.names) == 1 else None
         self._ready: deque[can.Message] = deque()
+        self._front: deque[tuple[str, can.Message]] = deque()  # several buses: `unread` frames
         self._queue: queue.SimpleQueue[tuple[str, can.Message]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -144,6 +145,9 @@ class BusSet:
                 self._ready.extend(msgs[1:])
             self.received += 1
             return self.names[0], msgs[0]
+        if self._front:
+            self.received += 1
+            return self._front.popleft()
         if not self._threads:
             self._start_readers()
         try:
@@ -153,6 +157,35 @@ class BusSet:
             return None
         self.received += 1
         return item
+
+    def recv_batch(self, timeout_s: float | None) -> tuple[str, list[can.Message]] | None:
+        """Like `recv`, but every frame one transport message brought at once: (bus name,
+        frames in arrival order), or None on timeout. With several buses, one frame at a
+        time (the reader threads' queue holds frames, not transport messages). A caller
+        that stops part-way hands the rest back with `unread`, so `recv` sees them next."""
+        if self._single is not None:
+            if self._ready:
+                msgs = list(self._ready)
+                self._ready.clear()
+            else:
+                msgs = recv_batch(self._single, timeout_s)
+                if not msgs:
+                    return None
+            self.received += len(msgs)
+            return self.names[0], msgs
+        item = self.recv(timeout_s)
+        return None if item is None else (item[0], [item[1]])
+
+    def unread(self, bus_name: str, msgs: list[can.Message]) -> None:
+        """Give back frames of a `recv_batch` not used yet: the next receive returns them
+        first, in their order."""
+        if not msgs:
+            return
+        self.received -= len(msgs)
+        if self._single is not None:
+            self._ready.extendleft(reversed(msgs))
+            return
+        self._front.extendleft(reversed([(bus_name, m) for m in msgs]))
 
     def wait_for_peer(self, bus_name: str, timeout_s: float) -> bool:
         """Wait until a peer listens on the bus (Zenoh discovery), through every wrapper."""
