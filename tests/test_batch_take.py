@@ -104,11 +104,29 @@ CASES: dict[str, Callable[[int], list[can.Message]]] = {
     "a drive leaves operation enabled": lambda c: [_tpdo(1, 7, sw=563 if c == 3 else SW), *_set(c, c)[1:]],
     "an incomplete set": lambda c: _set(c, c)[:5] + _ft(c) if c == 2 else _set(c, c),
     "a stale F/T set": lambda c: (_ft(c - 1) + _set(c, c)) if c == 3 else _set(c, c),
+    "a short F/T frame": lambda c: [*_set(c, c)[:7], can.Message(
+        arbitration_id=_ft(c)[1].arbitration_id, data=bytes(5), is_extended_id=False)],
+    "an F/T id as an error frame": lambda c: [*_set(c, c)[:6], can.Message(
+        arbitration_id=_ft(c)[0].arbitration_id, is_error_frame=True), *_ft(c)],
+    "a skipped F/T counter": lambda c: _set(c + (c >= 3), c),
 }
 
 
-def _run(whole: bool, frames_of: Callable[[int], list[can.Message]]) -> list[object]:
+def _reference_take(hw: CanopenMaster, bus_name: str, msgs: list[can.Message], limit: int) -> int:
+    """`_take` without its shortcuts: every frame through `_on_frame` (the code before)."""
+    n = 0
+    for msg in msgs[:limit]:
+        n += 1
+        hw._on_frame(bus_name, msg)
+        if hw._bus_fault is not None or hw._feedback_complete():
+            break
+    return n
+
+
+def _run(whole: bool, frames_of: Callable[[int], list[can.Message]], reference: bool = False) -> list[object]:
     hw, bus = _master(whole)
+    if reference:
+        hw._take = lambda name, msgs, limit: _reference_take(hw, name, msgs, limit)  # type: ignore[method-assign,assignment]
     out: list[object] = []
     for c in range(1, 6):
         hw.write(np.zeros(6, np.int64))
@@ -130,9 +148,11 @@ def _run(whole: bool, frames_of: Callable[[int], list[can.Message]]) -> list[obj
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_batch_is_read_as_frame_by_frame(case: str) -> None:
+    reference = _run(False, CASES[case], reference=True)
     one_by_one = _run(False, CASES[case])
     batched = _run(True, CASES[case])
-    assert batched == one_by_one
+    assert one_by_one == reference
+    assert batched == reference
     assert any(x is not None for x in batched)  # the case produced feedback or a stop
 
 
@@ -150,6 +170,9 @@ def test_the_cases_exercise_what_they_say() -> None:
     assert extras[1] == {} and extras[4] == {"duplicate_frame": 1}
     assert _run(False, CASES["an incomplete set"])[3] is None
     assert "drive states" in str(_run(False, CASES["a drive leaves operation enabled"]))
+    assert "malformed" in str(_run(False, CASES["a short F/T frame"], reference=True))
+    assert "error frame" in str(_run(False, CASES["an F/T id as an error frame"], reference=True))
+    assert "sample_counter_jump" in str(_run(False, CASES["a skipped F/T counter"], reference=True))
 
 
 def _fields(fb: Feedback) -> tuple[object, ...]:

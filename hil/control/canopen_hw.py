@@ -148,6 +148,11 @@ class CanopenMaster:
         self._ft_jump: int | None = None  # a counter ahead of the expected one, not yet confirmed
         self._heard_stale = False  # this cycle discarded a stale reply set (the peer is alive)
         self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
+        # The sensor's reply ids `_take` hands to the decoder directly: not a TPDO id of the
+        # sensor's bus (a TPDO is matched first, in `_on_frame` too).
+        ft_fb = self._fb_of.get(self.ft_bus)
+        self._ft_ids = frozenset(i for i in ft_bus.ft_sensor.frame_ids
+                                 if ft_fb is None or i not in ft_fb.frame_ids)
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
         self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID,
                          ft_bus.ft_sensor.base_id} | {
@@ -299,8 +304,9 @@ class CanopenMaster:
 
     def _send_cycle(self, torque_wire: np.ndarray) -> None:
         self._heartbeat()
+        wire = np.asarray(torque_wire).tolist()  # Python ints, once (not a numpy scalar a joint)
         for c in self.cycles:
-            tq = [int(torque_wire[j]) for j in c.joints]
+            tq = wire if self._one_bus_in_order else [wire[j] for j in c.joints]
             frames = c.codec.cycle_frames(self._cws[c.name], tq)
             if c.name == self.ft_bus:
                 frames = frames + self.ft.cycle_frames()  # a polled sensor's request, after SYNC
@@ -329,15 +335,27 @@ class CanopenMaster:
         `Feedback.take`n in one call; every other frame goes through `_on_frame`."""
         fb = self._fb_of.get(bus_name)
         seen = self._seen_this_cycle
+        ft_ids = self._ft_ids if bus_name == self.ft_bus else ()
         n = 0
         for msg in msgs:
             if n >= limit:
                 break
             n += 1
-            if fb is not None and not self._suspect and msg.arbitration_id not in seen and fb.take(msg):
-                seen.add(msg.arbitration_id)
+            cid = msg.arbitration_id
+            if fb is not None and not self._suspect and cid not in seen and fb.take(msg):
+                seen.add(cid)
                 if not fb.complete:
                     continue
+            elif cid in ft_ids and not msg.is_error_frame:
+                # The sensor's reply frame (no TPDO id: `_ft_ids` leaves those out), what
+                # `_on_frame` does with it, without its search through the TPDOs.
+                try:
+                    self.ft.on_frame(msg)
+                except FrameError as exc:
+                    self._bus_fault = self._bus_fault or f"bus {bus_name}: malformed frame 0x{cid:03X}: {exc}"
+                    break
+                if cid == self._ft_b_id and self._ft_expected is not None:
+                    self._check_sample_counter()
             else:
                 self._on_frame(bus_name, msg)
                 if self._bus_fault is not None:
