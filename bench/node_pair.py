@@ -4,8 +4,9 @@ For counting a whole cycle of each process (bench_instructions) without a transp
 or waits: the controller's send hands its frames to the plant at once and the plant serves
 them (receive, latch, sample, send, FMU step, record) before the send returns; the plant's
 replies wait in the controller's inbox for its next `_wait_feedback`. (Until 2026-12-24 the
-plant's share ticked the drives after every frame and served frame by frame, so its replies
-left in two sends instead of one; the serve loop does neither, and its count was ~X higher.) Both nodes record to
+plant's share ticked the drives after every frame, skipped the serve loop's deadline look-ups
+and served frame by frame, its replies in two sends instead of one; on commit 7252be8 the
+faithful share counts 1.6 % more instructions: 1 538 602 against 1 513 676 a cycle.) Both nodes record to
 real MCAP files through their BusSets and Recorders, as in `hil run`. The controller cycle is
 one lock-step cycle of `hil.control.loop.ControlLoop` over the node's own parts: the CANopen
 master's `read` (receive, decode, collect), the `ControlStep` (measurement, law, safety,
