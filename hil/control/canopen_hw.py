@@ -49,8 +49,8 @@ from hil.errors import ConfigError, FrameError, HilError, HilTimeoutError, Safet
 from hil.fieldbus import pdo
 from hil.fieldbus.checks import drive_findings, joint_scaling
 from hil.fieldbus.cia402 import CW_ENABLE_OPERATION, CW_QUICK_STOP, State
-from hil.fieldbus.ftsensor import FtDecoder
-from hil.fieldbus.layout import MASTER_NODE_ID, Layout  # the master's heartbeat node (0x77F)
+from hil.fieldbus.ftsensor import FtDecoder, FtSensorConfig
+from hil.fieldbus.layout import MASTER_NODE_ID, BusConfig, Layout
 from hil.fieldbus.master import CyclicCodec, DriveInfo, Feedback, configure_drives, next_controlword
 from hil.fieldbus.pdo_map import pdo_objects
 from hil.fieldbus.profile import EDS_PATH
@@ -73,6 +73,20 @@ class _BusCycle:
         self.codec = CyclicCodec(node_ids, fd_packed=fd_packed, velocity_tpdo=velocity_tpdo,
                                  sync_counter=sync_counter)
         self.tpdo_ids = self.codec.feedback.frame_ids
+
+
+def _checked_ft_bus(layout: Layout, buses: BusSet, boot_timeout_s: float) -> tuple[BusConfig, FtSensorConfig]:
+    """The master's wiring checked (every layout bus opened, a bus with the F/T sensor, a
+    boot timeout); the sensor's bus and its configuration."""
+    if not boot_timeout_s > 0:
+        raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
+    missing = [b.name for b in layout.buses if b.name not in buses.buses]
+    if missing:
+        raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
+    ft_bus = layout.ft_bus()
+    if ft_bus is None or ft_bus.ft_sensor is None:
+        raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
+    return ft_bus, ft_bus.ft_sensor
 
 
 def _feedback_index(cycles: Sequence[_BusCycle]) -> tuple[tuple[Feedback, ...], dict[str, Feedback], bool]:
@@ -98,14 +112,7 @@ class CanopenMaster:
                  heartbeat_ms: int = 0, consumer_heartbeat_ms: int = 0,
                  eds_path: Path = EDS_PATH, silent_wait_ns: int = 0,
                  silent_text: str = "", silent_grace_ns: int = 1_000_000) -> None:
-        if not boot_timeout_s > 0:
-            raise ConfigError(f"boot timeout {boot_timeout_s} s: must be > 0 (--boot-timeout)")
-        missing = [b.name for b in layout.buses if b.name not in buses.buses]
-        if missing:
-            raise ConfigError(f"layout {layout.name} needs buses {missing} that were not opened")
-        ft_bus = layout.ft_bus()
-        if ft_bus is None or ft_bus.ft_sensor is None:
-            raise ConfigError(f"layout {layout.name}: no bus carries the F/T sensor")
+        ft_bus, ft_sensor = _checked_ft_bus(layout, buses, boot_timeout_s)
         self.layout, self.buses, self.sensors, self.recorder = layout, buses, sensors, recorder
         # Real time: a silent peer's reply is waited for this much longer (see `read`).
         self.silent_wait_ns, self.silent_text, self.silent_grace_ns = silent_wait_ns, silent_text, silent_grace_ns
@@ -124,7 +131,7 @@ class CanopenMaster:
         ]
         self.ft_bus = ft_bus.name
         self._fbs, self._fb_of, self._one_bus_in_order = _feedback_index(self.cycles)
-        self.ft = FtDecoder(ft_bus.ft_sensor)
+        self.ft = FtDecoder(ft_sensor)
         self.all_nodes = tuple(n for b in layout.buses for n in b.node_ids)
         self.drive_infos: dict[int, DriveInfo] = {}
         self._cws: dict[str, list[int]] = {c.name: [0] * len(c.node_ids) for c in self.cycles}
@@ -147,15 +154,13 @@ class CanopenMaster:
         self._ft_expected: int | None = None  # F/T sample counter the current cycle's reply carries
         self._ft_jump: int | None = None  # a counter ahead of the expected one, not yet confirmed
         self._heard_stale = False  # this cycle discarded a stale reply set (the peer is alive)
-        self._ft_b_id = ft_bus.ft_sensor.frame_ids[1]
+        self._ft_b_id = ft_sensor.frame_ids[1]
         # The sensor's reply ids `_take` hands to the decoder directly: not a TPDO id of the
         # sensor's bus (a TPDO is matched first, in `_on_frame` too).
-        ft_fb = self._fb_of.get(self.ft_bus)
-        self._ft_ids = frozenset(i for i in ft_bus.ft_sensor.frame_ids
-                                 if ft_fb is None or i not in ft_fb.frame_ids)
+        self._ft_ids = frozenset(ft_sensor.frame_ids) - self._fb_of[self.ft_bus].frame_ids
         # Frames this master sends itself (a bus that echoes them must not count them as strays).
         self._own_ids = {pdo.SYNC_ID, pdo.NMT_ID, pdo.FD_COMMAND_ID, 0x700 + MASTER_NODE_ID,
-                         ft_bus.ft_sensor.base_id} | {
+                         ft_sensor.base_id} | {
             base + n for n in self.all_nodes for base in (pdo.RPDO1_BASE, pdo.SDO_RX_BASE, pdo.SDO_TX_BASE)}
 
     # --- the Hardware protocol ----------------------------------------------------------
