@@ -362,7 +362,9 @@ def run(quick: bool = False) -> BenchReport:
         f"whole cycles: the real PlantNode and ControllerNode (IFTC, plane 4.1, canfd_1bus, both recording "
         f"to MCAP) over an in-process loopback bus in one thread (bench/node_pair.py), each process's "
         f"share counted apart (counting switched around the plant's share; {toggles:.0f} instructions per "
-        f"switch pair subtracted); the before column is this benchmark's count at {BEFORE_16_NAME}",
+        f"switch pair subtracted), the collector paused as in the nodes; the before column is this "
+        f"benchmark's count at {BEFORE_16_NAME}, taken before 2026-12-24 with the collector running and the "
+        f"plant served frame by frame (docs/performance.md, 2026-12-24, counts both trees with this one)",
         f"repeatability: the codec workload run twice gave {ipc['zenoh_codec']:.0f} and {again:.0f} "
         f"instructions per cycle",
         "ratio column = baseline / value; counts repeat exactly within a run and within ~0.2 % between "
