@@ -61,9 +61,12 @@ def _report_of_run(name: str, out: Path) -> tuple[BusLoadStats, ...]:
     p = argparse.ArgumentParser()
     run_app.add_arguments(p)
     period = f"{load_layout(name).period_ns / 1e9:g}"  # classical_3bus_vel: 2 ms
+    # The heartbeats' bus time is measured here, not their supervision: the drives consume
+    # the master's at 1000 ms, as a sweep's runs do (CI, 2026-12-24: this threaded one-process
+    # run stalled 107 ms inside the loaded test process and tripped the shipped 90 ms).
     args = p.parse_args(["plane_4_1", "--set", "scenario.duration_s=0.4", "--set",
                          f"scenario.period_s={period}", "--layout", name,
-                         "--transport", "virtual", "--out", str(out)])
+                         "--transport", "virtual", "--consumer-heartbeat-ms", "1000", "--out", str(out)])
     outcome = run_app.execute(args)
     assert outcome.returncode == 0, outcome.message
     rep = build_report(out / "controller.mcap")

@@ -8,6 +8,7 @@ with one endpoint each. Runs are 0.1-1 s of simulated time."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -489,3 +490,25 @@ def test_hil_fault_plans_are_a_dimension(tmp_path: Path) -> None:
 
     events, clean = plant_events(rows["stray.toml"]), plant_events(rows["none"])
     assert len(events) > len(clean)  # the plant recorded the injected faults
+
+
+def test_sweep_hil_heartbeat_supervision(tmp_path: Path) -> None:
+    """A sweep's HIL run without faults supervises the master heartbeat at 1000 ms (runs
+    share the CPUs); one with a fault plan keeps hil run's default, and the flag parses."""
+    from hil.apps import _supervisor
+    from hil.options import RunOptions
+    from hil.sweep.runner import SWEEP_CONSUMER_HEARTBEAT_MS, hil_argv
+
+    plan = plan_sweep(spec_from_dict({"sweep": {"scenarios": ["plane_4_1"], "controllers": ["iftc"],
+                                                "hil": True}}))
+    task = next(iter(plan.tasks.values()))
+    argv = hil_argv(task, tmp_path / "arm.fmu", tmp_path)
+    i = argv.index("--consumer-heartbeat-ms")
+    assert argv[i + 1] == str(SWEEP_CONSUMER_HEARTBEAT_MS) == "1000"
+    p = argparse.ArgumentParser()
+    _supervisor.add_arguments(p)
+    assert p.parse_args(argv).consumer_heartbeat_ms == 1000
+    faulty = dataclasses.replace(task, fault_plan_toml='[[fault]]\nkind = "drop"\n')
+    argv_f = hil_argv(faulty, tmp_path / "arm.fmu", tmp_path)
+    assert "--consumer-heartbeat-ms" not in argv_f and "--faults" in argv_f
+    assert p.parse_args(argv_f).consumer_heartbeat_ms == RunOptions().consumer_heartbeat_ms == 90

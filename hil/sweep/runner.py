@@ -190,12 +190,17 @@ def closed_loop_trace(task: RunTask, fmu_path: Path | None) -> Trace:
         plant.close()
 
 
-def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[str, bytes]]:
-    from hil.analysis.control import read_control_signals, trace_from_signals
-    from hil.apps import _supervisor
-    from hil.model import load_arm
-    from hil.recording.reader import open_recording
-    from hil.sensors import SensorSuite
+# A HIL run of a sweep without a fault plan supervises the master's heartbeat at this
+# consumer time instead of hil run's 90 ms: the sweep's runs share the machine's CPUs
+# (n workers, four processes each, lock-step), and a run descheduled for 90 ms is not a lost
+# master (CI, 2026-12-24: two parallel runs on 2 CPUs tripped EMCY 0x8130 after 107 ms). A
+# dead controller still stops its drives within a second; a fault plan keeps hil run's 90 ms,
+# so a heartbeat fault behaves in a sweep as in hil run.
+SWEEP_CONSUMER_HEARTBEAT_MS = 1000
+
+
+def hil_argv(task: RunTask, fmu_path: Path, work: Path) -> list[str]:
+    """`hil run`'s arguments for one sweep task (its scenario and fault plan written to `work`)."""
     from hil.transport.zenoh_config import unix_endpoint
 
     scen = work / "scenario.toml"
@@ -210,8 +215,21 @@ def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[s
         plan = work / "faults.toml"
         plan.write_text(task.fault_plan_toml)
         argv += ["--faults", str(plan)]
+    else:
+        argv += ["--consumer-heartbeat-ms", str(SWEEP_CONSUMER_HEARTBEAT_MS)]
     if task.hil_timeout_s:
         argv += ["--timeout", str(task.hil_timeout_s)]
+    return argv
+
+
+def _hil_trace(task: RunTask, fmu_path: Path, work: Path) -> tuple[Trace, dict[str, bytes]]:
+    from hil.analysis.control import read_control_signals, trace_from_signals
+    from hil.apps import _supervisor
+    from hil.model import load_arm
+    from hil.recording.reader import open_recording
+    from hil.sensors import SensorSuite
+
+    argv = hil_argv(task, fmu_path, work)
     p = argparse.ArgumentParser()
     _supervisor.add_arguments(p)
     outcome = _supervisor.execute(p.parse_args(argv))
