@@ -509,7 +509,8 @@ class CanopenMaster:
                 name, msgs = got
                 n = self._take(name, msgs, late_left)
                 late_left -= n
-                self.buses.unread(name, msgs[n:])
+                if n < len(msgs):
+                    self.buses.unread(name, msgs[n:])
                 continue
             if self.heartbeat_ns > 0:
                 # A long wait (a stalled plant) must not silence the master's heartbeat.

@@ -259,6 +259,7 @@ class Cia402StateMachine:
     @property
     def torque_enabled(self) -> bool:
         """Only OPERATION ENABLED produces torque (quick stop and fault reaction: torque off in CST)."""
+        # `is` first (the cyclic case, cheaper than IntEnum's ==); == still for a plain int state.
         return self.state is State.OPERATION_ENABLED or self.state == State.OPERATION_ENABLED
 
     def statusword(self, *, limit_active: bool = False, warning: bool = False) -> int:

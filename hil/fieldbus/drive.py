@@ -267,7 +267,7 @@ class EmulatedDrive:
         self._fd_len = self._fd_off = 0
         if (slot is not None and 0 <= slot < config.fd_slots and 4 * config.fd_slots <= 64
                 and fd_id != pdo.NMT_ID and fd_id & 0x780 != pdo.HEARTBEAT_BASE
-                and fd_id != self._sdo_rx_id):
+                and fd_id != self._sdo_rx_id and fd_id != self._rpdo_id):
             self._fd_id, self._fd_len, self._fd_off = fd_id, pdo.fd_command_length(config.fd_slots), 4 * slot
         self.nmt_state = pdo.HB_BOOTUP
         self._reset_application()
@@ -520,7 +520,7 @@ class EmulatedDrive:
         can_id = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return []
-        if can_id == self._fd_id and can_id != self._rpdo_id:
+        if can_id == self._fd_id:
             # What the dispatch below does for it: nothing unless OPERATIONAL (BOOTUP
             # included), EMCY on a wrong length, else this drive's slot.
             if self.nmt_state != pdo.HB_OPERATIONAL:

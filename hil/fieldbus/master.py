@@ -641,10 +641,7 @@ class Feedback:
     @property
     def frame_ids(self) -> frozenset[int]:
         """The IDs of one cycle's TPDOs on this bus."""
-        ids = [pdo.TPDO1_BASE + n for n in self.node_ids]
-        if self._vel:
-            ids += [pdo.TPDO2_BASE + n for n in self.node_ids]
-        return frozenset(ids)
+        return frozenset(self._take_of)
 
     @property
     def complete(self) -> bool:
